@@ -1,0 +1,544 @@
+"""Streaming reader and atomic writer of vo_mrcl logs (MCAP, ROS 2 ``cdr`` messages).
+
+The reader yields typed :mod:`vo_mrcl.records` in log-time order across topics, one chunk at a
+time (the MCAP chunk index drives a merge, so memory holds only the chunks that overlap in time).
+The writer takes the same records and writes the contract's topics and schemas; the file appears
+under its final name only when it is complete.
+"""
+
+from __future__ import annotations
+
+import heapq
+import os
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.writer import CompressionType
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.writer import Writer as Ros2Writer
+
+from vo_mrcl.errors import LogError, LogWriteError
+from vo_mrcl.records import (
+    CameraInfo,
+    GroundTruth,
+    Image,
+    LedObservation,
+    Odometry,
+    Record,
+    StaticTransform,
+)
+from vo_mrcl.geometry import quat_to_yaw, yaw_to_quat
+from vo_mrcl.schemas import ros2_name, schema_text
+
+SCENARIO_ATTACHMENT = "scenario.toml"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+# Topic suffix after /<robot>/ -> (record type, ROS 2 type). Longest suffixes first.
+TOPIC_KINDS: dict[str, tuple[type, str]] = {
+    "camera/image_raw/compressed": (Image, "sensor_msgs/CompressedImage"),
+    "camera/image_raw": (Image, "sensor_msgs/Image"),
+    "camera/camera_info": (CameraInfo, "sensor_msgs/CameraInfo"),
+    "ground_truth": (GroundTruth, "geometry_msgs/PoseStamped"),
+    "odom": (Odometry, "nav_msgs/Odometry"),
+    "led": (LedObservation, "vo_mrcl_msgs/LedObservation"),
+}
+TF_STATIC = "/tf_static"
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    topic: str
+    robot: str  # '' for /tf_static and unknown topics
+    kind: type | None  # record type, None for topics vo_mrcl does not read
+    schema_name: str
+    message_count: int
+
+
+def parse_topic(topic: str) -> tuple[str, type | None, str]:
+    """(robot, record type, expected ROS 2 type) of a contract topic; (``''``, None, '') if not."""
+    if topic == TF_STATIC:
+        return "", StaticTransform, "tf2_msgs/TFMessage"
+    if topic.startswith("/"):
+        for suffix, (kind, ros_type) in TOPIC_KINDS.items():
+            tail = "/" + suffix
+            if topic.endswith(tail) and len(topic) > len(tail) + 1:
+                robot = topic[1 : -len(tail)]
+                if "/" not in robot:
+                    return robot, kind, ros_type
+    return "", None, ""
+
+
+def topic_for(record: Record) -> str:
+    """The contract topic of a record."""
+    if isinstance(record, StaticTransform):
+        return TF_STATIC
+    if isinstance(record, Image):
+        return f"/{record.robot}/camera/image_raw" + ("/compressed" if record.compressed else "")
+    suffix = {Odometry: "odom", LedObservation: "led", GroundTruth: "ground_truth",
+              CameraInfo: "camera/camera_info"}[type(record)]
+    return f"/{record.robot}/{suffix}"
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+
+class LogReader:
+    """Read a vo_mrcl log without loading it into memory.
+
+    >>> with LogReader("run.mcap") as log:
+    ...     for record in log.records(kinds={Odometry, LedObservation}):
+    ...         ...
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._file = _open_log(self.path)
+        try:
+            self._reader = make_reader(self._file, decoder_factories=[])
+            self._summary = self._reader.get_summary() if isinstance(
+                self._reader, SeekingReader) else None
+        except (McapError, struct.error, ValueError, EOFError) as err:
+            self._file.close()
+            raise LogError(f"{self.path}: cannot read the MCAP summary ({err}); "
+                           "the file may be truncated or corrupt") from err
+        self._decoders: dict[int, Any] = {}
+        self._factory = DecoderFactory()
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._file.close()
+
+    # -- what is in the log --
+
+    @property
+    def has_index(self) -> bool:
+        return self._summary is not None and bool(self._summary.chunk_indexes)
+
+    def topics(self) -> list[TopicInfo]:
+        """Every topic with its schema and message count (from the summary; 0 if unindexed)."""
+        if self._summary is None:
+            return self._scan_topics()
+        counts = self._summary.statistics.channel_message_counts if (
+            self._summary.statistics) else {}
+        out = []
+        for cid, channel in sorted(self._summary.channels.items()):
+            schema = self._summary.schemas.get(channel.schema_id)
+            robot, kind, _ = parse_topic(channel.topic)
+            out.append(TopicInfo(channel.topic, robot, kind, schema.name if schema else "",
+                                 counts.get(cid, 0)))
+        return out
+
+    def _scan_topics(self) -> list[TopicInfo]:
+        self._file.seek(0)
+        seen: dict[str, TopicInfo] = {}
+        counts: dict[str, int] = {}
+        try:
+            for schema, channel, _ in NonSeekingReader(self._file).iter_messages():
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                if channel.topic not in seen:
+                    robot, kind, _ = parse_topic(channel.topic)
+                    seen[channel.topic] = TopicInfo(channel.topic, robot, kind,
+                                                    schema.name if schema else "", 0)
+        except (McapError, struct.error, ValueError, EOFError):
+            pass  # a truncated log: report what was readable
+        return [TopicInfo(t.topic, t.robot, t.kind, t.schema_name, counts[t.topic])
+                for t in seen.values()]
+
+    def robots(self) -> list[str]:
+        """Robot namespaces that have at least one contract topic, in first-seen order."""
+        names: list[str] = []
+        for info in self.topics():
+            if info.robot and info.robot not in names:
+                names.append(info.robot)
+        return names
+
+    def time_range_ns(self) -> tuple[int, int] | None:
+        stats = self._summary.statistics if self._summary else None
+        if stats is None or stats.message_count == 0:
+            return None
+        return stats.message_start_time, stats.message_end_time
+
+    def scenario_text(self) -> str | None:
+        """The embedded ``scenario.toml`` attachment, or None."""
+        if self._summary is not None and self._summary.attachment_indexes:
+            for index in self._summary.attachment_indexes:
+                if index.name == SCENARIO_ATTACHMENT:
+                    break
+            else:
+                return None
+        try:
+            for attachment in self._reader.iter_attachments():
+                if attachment.name == SCENARIO_ATTACHMENT:
+                    return attachment.data.decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise LogError(f"{self.path}: attachment {SCENARIO_ATTACHMENT} is not UTF-8 text; "
+                           "re-embed the scenario") from err
+        except (McapError, struct.error, ValueError, EOFError):
+            return None
+        return None
+
+    # -- messages --
+
+    def raw_messages(
+        self, topics: Iterable[str] | None = None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """(schema, channel, message) in log-time order, undecoded (for copying a log through)."""
+        wanted = list(topics) if topics is not None else None
+        try:
+            if self.has_index:
+                yield from self._reader.iter_messages(topics=wanted, log_time_order=True)
+            else:
+                self._file.seek(0)
+                stream = NonSeekingReader(self._file).iter_messages(topics=wanted,
+                                                                    log_time_order=False)
+                yield from _reorder(stream)
+        except (McapError, struct.error, EOFError) as err:
+            raise LogError(f"{self.path}: the log is corrupt or truncated ({err}); "
+                           "repair it with `mcap recover`") from err
+
+    def records(
+        self, kinds: Iterable[type] | None = None, robots: Iterable[str] | None = None
+    ) -> Iterator[Record]:
+        """Typed records of the contract topics in log-time order; other topics are skipped."""
+        kind_set = set(kinds) if kinds is not None else None
+        robot_set = set(robots) if robots is not None else None
+        selected = []
+        for info in self.topics():
+            if info.kind is None:
+                continue
+            if kind_set is not None and info.kind not in kind_set:
+                continue
+            if robot_set is not None and info.robot and info.robot not in robot_set:
+                continue
+            selected.append(info.topic)
+        if not selected:
+            return
+        for schema, channel, message in self.raw_messages(selected):
+            yield from self.decode(schema, channel, message)
+
+    def decode(self, schema: Schema | None, channel: Channel, message: Message) -> list[Record]:
+        """The typed record(s) of one raw message (a TFMessage gives one per transform)."""
+        robot, kind, ros_type = parse_topic(channel.topic)
+        if kind is None:
+            return []
+        decoder = self._decoders.get(channel.id)
+        if decoder is None:
+            decoder = self._decoder_for(schema, channel, ros_type)
+        try:
+            msg = decoder(message.data)
+            return _to_records(kind, robot, channel.topic, msg)
+        except LogError:
+            raise
+        except Exception as err:  # the CDR decoder raises many types on bad bytes
+            raise LogError(f"{self.path}: {channel.topic} at log time {message.log_time} ns: "
+                           f"cannot decode the message ({type(err).__name__}: {err}); "
+                           "the message does not match its schema") from err
+
+    def _decoder_for(self, schema: Schema | None, channel: Channel, ros_type: str) -> Any:
+        expected = {ros_type, ros2_name(ros_type)}
+        if schema is None or channel.message_encoding != "cdr" or schema.encoding != "ros2msg":
+            raise LogError(f"{self.path}: {channel.topic}: needs ros2msg/cdr messages of type "
+                           f"{ros2_name(ros_type)}; record the topic as ROS 2 messages")
+        if schema.name not in expected:
+            raise LogError(f"{self.path}: {channel.topic}: has type {schema.name}, expected "
+                           f"{ros2_name(ros_type)}; remap the topic or fix the recorder")
+        try:
+            decoder = self._factory.decoder_for("cdr", schema)
+        except Exception as err:
+            raise LogError(f"{self.path}: {channel.topic}: cannot parse schema {schema.name} "
+                           f"({err}); fix the embedded message definition") from err
+        if decoder is None:
+            raise LogError(f"{self.path}: {channel.topic}: no decoder for {schema.name}")
+        self._decoders[channel.id] = decoder
+        return decoder
+
+
+def _open_log(path: Path) -> IO[bytes]:
+    if path.is_dir():
+        raise LogError(f"{path}: is a directory; give an .mcap file "
+                       "(convert rosbag2 folders with tools/convert_bag.py)")
+    try:
+        handle = open(path, "rb")  # noqa: SIM115 - owned by LogReader
+    except FileNotFoundError as err:
+        raise LogError(f"{path}: no such log file; check the path") from err
+    except PermissionError as err:
+        raise LogError(f"{path}: permission denied; make the log readable") from err
+    except OSError as err:
+        raise LogError(f"{path}: cannot open the log ({err.strerror})") from err
+    magic = handle.read(len(MCAP_MAGIC))
+    if magic != MCAP_MAGIC:
+        handle.close()
+        what = "empty" if not magic else "not an MCAP file"
+        raise LogError(f"{path}: {what}; give a log recorded as MCAP "
+                       "(ros2 bag record -s mcap, or convert it with tools/)")
+    handle.seek(0)
+    return handle
+
+
+def _reorder(
+    stream: Iterator[tuple[Schema | None, Channel, Message]], window_ns: int = 5_000_000_000
+) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """Sort an unindexed stream by log time, assuming no message is more than ``window_ns`` late.
+
+    Bounded memory: only the messages of the last ``window_ns`` of log time are held.
+    """
+    heap: list[tuple[int, int, tuple[Schema | None, Channel, Message]]] = []
+    newest = None
+    for seq, item in enumerate(stream):
+        t = item[2].log_time
+        newest = t if newest is None else max(newest, t)
+        heapq.heappush(heap, (t, seq, item))
+        while heap and heap[0][0] < newest - window_ns:
+            yield heapq.heappop(heap)[2]
+    while heap:
+        yield heapq.heappop(heap)[2]
+
+
+def _stamp_ns(header: Any) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _xyz(p: Any) -> tuple[float, float, float]:
+    return (float(p.x), float(p.y), float(p.z))
+
+
+def _xyzw(q: Any) -> tuple[float, float, float, float]:
+    return (float(q.x), float(q.y), float(q.z), float(q.w))
+
+
+def _to_records(kind: type, robot: str, topic: str, msg: Any) -> list[Record]:
+    if kind is Odometry:
+        pose = msg.pose.pose
+        return [Odometry(robot, _stamp_ns(msg.header), float(pose.position.x),
+                         float(pose.position.y), float(quat_to_yaw(_xyzw(pose.orientation))),
+                         float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z))]
+    if kind is LedObservation:
+        return [LedObservation(
+            robot, _stamp_ns(msg.header), int(msg.led_id), _xyz(msg.position_world),
+            _xyz(msg.position_camera), float(msg.u), float(msg.v), float(msg.radius),
+            tuple(float(c) for c in msg.pixel_covariance),
+            tuple(float(c) for c in msg.position_covariance), msg.header.frame_id)]
+    if kind is Image:
+        if topic.endswith("/compressed"):
+            return [Image(robot, _stamp_ns(msg.header), msg.format, bytes(msg.data),
+                          compressed=True, frame_id=msg.header.frame_id)]
+        return [Image(robot, _stamp_ns(msg.header), msg.encoding, bytes(msg.data),
+                      int(msg.width), int(msg.height), int(msg.step),
+                      frame_id=msg.header.frame_id)]
+    if kind is GroundTruth:
+        return [GroundTruth(robot, _stamp_ns(msg.header), _xyz(msg.pose.position),
+                            _xyzw(msg.pose.orientation))]
+    if kind is CameraInfo:
+        return [CameraInfo(robot, _stamp_ns(msg.header), int(msg.width), int(msg.height),
+                           tuple(float(v) for v in msg.k), tuple(float(v) for v in msg.d),
+                           msg.distortion_model, msg.header.frame_id)]
+    if kind is StaticTransform:
+        return [StaticTransform(_stamp_ns(tf.header), tf.header.frame_id, tf.child_frame_id,
+                                _xyz(tf.transform.translation), _xyzw(tf.transform.rotation),
+                                robot=tf.child_frame_id.split("/")[0]
+                                if "/" in tf.child_frame_id else "")
+                for tf in msg.transforms]
+    raise AssertionError(kind)
+
+
+# --- writing -----------------------------------------------------------------------------------
+
+
+def _header(stamp_ns: int, frame_id: str) -> dict[str, Any]:
+    return {"stamp": {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000},
+            "frame_id": frame_id}
+
+
+def _point(p: Iterable[float]) -> dict[str, float]:
+    x, y, z = p
+    return {"x": x, "y": y, "z": z}
+
+
+def _quat(q: Iterable[float]) -> dict[str, float]:
+    x, y, z, w = q
+    return {"x": x, "y": y, "z": z, "w": w}
+
+
+def _to_message(record: Record) -> tuple[str, dict[str, Any]]:
+    """(short ROS 2 type, message dict) of a record."""
+    if isinstance(record, Odometry):
+        quat = yaw_to_quat(record.yaw_rad)
+        return "nav_msgs/Odometry", {
+            "header": _header(record.stamp_ns, f"{record.robot}/odom"),
+            "child_frame_id": f"{record.robot}/base_footprint",
+            "pose": {"pose": {"position": _point((record.x_m, record.y_m, 0.0)),
+                              "orientation": _quat(quat)}, "covariance": [0.0] * 36},
+            "twist": {"twist": {"linear": _point((record.v_mps, 0.0, 0.0)),
+                                "angular": _point((0.0, 0.0, record.w_radps))},
+                      "covariance": [0.0] * 36},
+        }
+    if isinstance(record, LedObservation):
+        return "vo_mrcl_msgs/LedObservation", {
+            "header": _header(record.stamp_ns,
+                              record.frame_id or f"{record.robot}/camera_optical"),
+            "led_id": record.led_id,
+            "position_world": _point(record.position_world_m),
+            "position_camera": _point(record.position_camera_m),
+            "u": record.u, "v": record.v, "radius": record.radius_px,
+            "pixel_covariance": list(record.pixel_covariance),
+            "position_covariance": list(record.position_covariance),
+        }
+    if isinstance(record, Image):
+        frame = record.frame_id or f"{record.robot}/camera_optical"
+        if record.compressed:
+            return "sensor_msgs/CompressedImage", {
+                "header": _header(record.stamp_ns, frame), "format": record.encoding,
+                "data": record.data}
+        return "sensor_msgs/Image", {
+            "header": _header(record.stamp_ns, frame), "height": record.height,
+            "width": record.width, "encoding": record.encoding, "is_bigendian": 0,
+            "step": record.step or record.width, "data": record.data}
+    if isinstance(record, GroundTruth):
+        return "geometry_msgs/PoseStamped", {
+            "header": _header(record.stamp_ns, "world"),
+            "pose": {"position": _point(record.position_m),
+                     "orientation": _quat(record.quat_xyzw)}}
+    if isinstance(record, CameraInfo):
+        fx, _, cx, _, fy, cy, _, _, _ = record.k
+        return "sensor_msgs/CameraInfo", {
+            "header": _header(record.stamp_ns,
+                              record.frame_id or f"{record.robot}/camera_optical"),
+            "height": record.height, "width": record.width,
+            "distortion_model": record.distortion_model, "d": list(record.d),
+            "k": list(record.k), "r": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+            "p": [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0,
+                    "do_rectify": False}}
+    if isinstance(record, StaticTransform):
+        return "tf2_msgs/TFMessage", {"transforms": [_transform(record)]}
+    raise TypeError(f"not a record: {record!r}")
+
+
+def _transform(tf: StaticTransform) -> dict[str, Any]:
+    return {"header": _header(tf.stamp_ns, tf.parent_frame), "child_frame_id": tf.child_frame,
+            "transform": {"translation": _point(tf.translation_m),
+                          "rotation": _quat(tf.quat_xyzw)}}
+
+
+class LogWriter:
+    """Write records to an MCAP log atomically: ``path`` appears only after :meth:`close`.
+
+    Used as a context manager; if the block raises, the partial file is removed.
+    """
+
+    def __init__(self, path: str | Path, scenario_text: str | None = None,
+                 overwrite: bool = False, chunk_size: int = 1 << 20) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise LogWriteError(f"{self.path}: already exists; remove it or pass --force")
+        if self.path.is_dir():
+            raise LogWriteError(f"{self.path}: is a directory; give a file name ending .mcap")
+        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.partial")
+        try:
+            self._file = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()/abort()
+        except OSError as err:
+            raise LogWriteError(f"{self.path}: cannot create ({err.strerror}); check the "
+                                "folder exists and is writable") from err
+        self._writer = Ros2Writer(self._file, chunk_size=chunk_size,
+                                  compression=CompressionType.ZSTD)
+        self._schemas: dict[str, Schema] = {}
+        self._raw_schemas: dict[int, int] = {}
+        self._raw_channels: dict[int, int] = {}
+        self._done = False
+        if scenario_text is not None:
+            self._writer.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml",
+                                        scenario_text.encode("utf-8"))
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def _schema(self, short: str) -> Schema:
+        schema = self._schemas.get(short)
+        if schema is None:
+            schema = self._writer.register_msgdef(ros2_name(short), schema_text(short))
+            self._schemas[short] = schema
+        return schema
+
+    def write(self, record: Record, topic: str | None = None) -> None:
+        """Write one record on its contract topic (or ``topic``)."""
+        short, message = _to_message(record)
+        self.write_message(topic or topic_for(record), short, message, record.stamp_ns)
+
+    def write_static_transforms(self, transforms: list[StaticTransform]) -> None:
+        """All static transforms in one ``/tf_static`` message, as tf2 publishes them."""
+        message = {"transforms": [_transform(tf) for tf in transforms]}
+        self.write_message(TF_STATIC, "tf2_msgs/TFMessage", message,
+                           min(tf.stamp_ns for tf in transforms))
+
+    def write_message(self, topic: str, short_type: str, message: dict[str, Any],
+                      stamp_ns: int) -> None:
+        """Write any message of :data:`vo_mrcl.schemas.DEFINITIONS` given as a dict."""
+        try:
+            self._writer.write_message(topic, self._schema(short_type), message,
+                                       log_time=stamp_ns, publish_time=stamp_ns)
+        except OSError as err:
+            self.abort()
+            raise LogWriteError(f"{self.path}: write failed ({err.strerror}); "
+                                "free disk space and run again") from err
+
+    def copy_raw(self, schema: Schema | None, channel: Channel, message: Message) -> None:
+        """Copy a message read by :meth:`LogReader.raw_messages` through unchanged."""
+        inner = self._writer._writer  # the underlying mcap.writer.Writer
+        try:
+            if schema is not None and schema.id not in self._raw_schemas:
+                self._raw_schemas[schema.id] = inner.register_schema(
+                    schema.name, schema.encoding, schema.data)
+            if channel.id not in self._raw_channels:
+                self._raw_channels[channel.id] = inner.register_channel(
+                    channel.topic, channel.message_encoding,
+                    self._raw_schemas.get(channel.schema_id, 0), dict(channel.metadata))
+            inner.add_message(self._raw_channels[channel.id], message.log_time,
+                              message.data, message.publish_time, message.sequence)
+        except OSError as err:
+            self.abort()
+            raise LogWriteError(f"{self.path}: write failed ({err.strerror}); "
+                                "free disk space and run again") from err
+
+    def close(self) -> None:
+        if self._done:
+            return
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            os.replace(self._tmp, self.path)
+        except OSError as err:
+            self.abort()
+            raise LogWriteError(f"{self.path}: could not finish writing ({err.strerror}); "
+                                "free disk space and run again") from err
+        self._done = True
+
+    def abort(self) -> None:
+        """Drop the partial output."""
+        if self._done:
+            return
+        self._done = True
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        self._tmp.unlink(missing_ok=True)

@@ -1,0 +1,517 @@
+"""The scenario: LED map, robots, cameras, initial relative poses, noise and solver settings.
+
+A scenario is a TOML file (format in docs/log-format.md, contract in the project's spec). Loading
+validates every key and returns frozen, typed objects; any problem raises
+:class:`~vo_mrcl.errors.ScenarioError` with the file, the key and the fix in one line. Unknown keys
+are not an error: they are listed in :attr:`Scenario.warnings` for the caller to show.
+
+Optional sections (``[noise]``, ``[solver]``, ``[simulation]``) are flat tables whose keys and
+defaults are the fields of :class:`NoiseSettings`, :class:`SolverSettings` and
+:class:`SimulationSettings`: adding a field there is all it takes to add a setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+import numpy as np
+
+from vo_mrcl.errors import ScenarioError
+from vo_mrcl.geometry import (
+    FloatArray,
+    distort_normalized,
+    quat_to_rotation,
+    quat_to_yaw,
+    rigid_matrix,
+    undistort_normalized,
+)
+
+QUAT_NORM_TOLERANCE = 1e-3  # contract rule 11
+
+
+# --- typed objects -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics, rolling-shutter timing and mounting of one robot's upward camera."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple[float, float, float, float]  # k1 k2 p1 p2 (OpenCV order)
+    row_time_s: float
+    exposure_s: float
+    translation_base_camera_m: tuple[float, float, float]  # camera_optical in base_footprint
+    quat_base_camera_xyzw: tuple[float, float, float, float]
+
+    @property
+    def K(self) -> FloatArray:
+        """Camera matrix (3, 3)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def T_base_camera(self) -> FloatArray:
+        """Homogeneous (4, 4) pose of ``camera_optical`` in ``base_footprint``."""
+        return rigid_matrix(self.translation_base_camera_m, self.quat_base_camera_xyzw)
+
+    @property
+    def readout_s(self) -> float:
+        """Time from the start of row 0 to the start of the last row."""
+        return (self.height - 1) * self.row_time_s
+
+    def project(self, p_camera: np.ndarray) -> FloatArray:
+        """Pixels (..., 2) of points (..., 3) in the optical frame (z > 0 in front)."""
+        p = np.asarray(p_camera, dtype=float)
+        xy = p[..., :2] / p[..., 2:3]
+        xy = distort_normalized(xy, self.distortion)
+        return np.stack([self.fx * xy[..., 0] + self.cx, self.fy * xy[..., 1] + self.cy], axis=-1)
+
+    def normalized(self, uv: np.ndarray) -> FloatArray:
+        """Undistorted normalized coordinates (..., 2) of pixels (..., 2): x/z, y/z."""
+        px = np.asarray(uv, dtype=float)
+        xy = np.stack([(px[..., 0] - self.cx) / self.fx, (px[..., 1] - self.cy) / self.fy], -1)
+        return undistort_normalized(xy, self.distortion)
+
+
+@dataclass(frozen=True)
+class Led:
+    """One ceiling LED: a horizontal disk modulated by a 50 % square wave."""
+
+    id: int
+    position_world_m: tuple[float, float, float]
+    radius_m: float
+    frequency_hz: float
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    """Pose of a robot's odom frame in its reference robot's odom frame (the paper's T21, Q21)."""
+
+    reference: str
+    translation_m: tuple[float, float, float]
+    quat_xyzw: tuple[float, float, float, float]
+    sigma: tuple[float, float, float]  # 1-sigma of x (m), y (m), yaw (rad)
+
+    @property
+    def T_ref_odom(self) -> FloatArray:
+        """Planar pose (x, y, yaw) of this robot's odom frame in the reference's odom frame."""
+        return np.array(
+            [self.translation_m[0], self.translation_m[1], float(quat_to_yaw(self.quat_xyzw))]
+        )
+
+
+@dataclass(frozen=True)
+class Robot:
+    name: str
+    camera: Camera
+    initial_relative_pose: RelativePose | None = None
+
+
+@dataclass(frozen=True)
+class NoiseSettings:
+    """Measurement noise the estimators assume (all optional, ``[noise]``)."""
+
+    pixel_sigma: float = 1.0  # px, used when a message's pixel_covariance is all zero
+    position_camera_sigma: float = 0.02  # m, used when position_covariance is all zero
+    odom_sigma_xy_floor: float = 1e-4  # m, per odometry factor
+    odom_sigma_xy_per_sqrt_m: float = 0.01  # m per sqrt(m travelled)
+    odom_sigma_yaw_floor: float = 1e-4  # rad, per odometry factor
+    odom_sigma_yaw_per_sqrt_m: float = 0.01  # rad per sqrt(m travelled)
+    odom_sigma_yaw_per_sqrt_rad: float = 0.01  # rad per sqrt(rad turned)
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Estimator settings (all optional, ``[solver]``)."""
+
+    robust_kernel: str = "huber"  # huber | cauchy | none
+    robust_k: float = 1.345  # kernel width in sigmas
+    gate_sigma: float = 5.0  # reject LED residuals above this many sigmas
+    node_rate_hz: float = 10.0  # node rate for logs without camera frames
+    pairing_tolerance_s: float = 0.05  # closed form: max time between paired observations
+    fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Ground-truth settings the simulator uses (``[simulation]``); estimators never read them."""
+
+    protocol: str = "static"  # static | moving
+    duration_s: float = 60.0  # moving protocol length
+    camera_rate_hz: float = 10.0
+    odom_rate_hz: float = 30.0
+    static_points: int = 35
+    static_captures: int = 6
+    # Start pose of the first robot in world; the others follow from the relative poses.
+    start_pose_world: tuple[float, float, float] = (0.3, 1.6, 0.0)
+    # Region (x_min, y_min, x_max, y_max) the moving protocol keeps the robots in.
+    arena_m: tuple[float, float, float, float] = (-1.0, 0.0, 6.0, 3.0)
+    # Wheel odometry errors: systematic (relative radius error per wheel, separation error)
+    # and random (std of the relative error per metre travelled, per wheel).
+    wheel_radius_error_left: float = 0.0
+    wheel_radius_error_right: float = 0.0
+    wheel_separation_error: float = 0.0
+    wheel_noise_per_sqrt_m: float = 0.0
+    heading_source: str = "wheels"  # wheels | gyro
+    gyro_bias_rad_s: float = 0.0
+    gyro_noise_rad_s: float = 0.0
+    # LED observations in detection-only mode.
+    pixel_noise_px: float = 0.5
+    # Image formation.
+    led_gain: float = 230.0  # DN for a fully exposed row
+    ambient_dn: float = 2.0
+    read_noise_dn: float = 0.6
+    blur_sigma_px: float = 0.7
+    # LED dropout: seconds of each ``dropout_period_s`` with no LED visible (0 = none).
+    dropout_fraction: float = 0.0
+    dropout_period_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. ``robots`` keep the file's order; ``leds`` are keyed by id."""
+
+    source: str
+    robots: tuple[Robot, ...]
+    leds: Mapping[int, Led]
+    noise: NoiseSettings = field(default_factory=NoiseSettings)
+    solver: SolverSettings = field(default_factory=SolverSettings)
+    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    text: str = ""
+    warnings: tuple[str, ...] = ()
+
+    def robot(self, name: str) -> Robot:
+        for robot in self.robots:
+            if robot.name == name:
+                return robot
+        raise ScenarioError(f"{self.source}: no robot named {name!r}; robots are {self.names}")
+
+    @property
+    def names(self) -> list[str]:
+        return [robot.name for robot in self.robots]
+
+    def led_frequencies(self) -> dict[int, float]:
+        return {led_id: led.frequency_hz for led_id, led in self.leds.items()}
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError as err:
+        raise ScenarioError(f"{p}: no such scenario file; check the path") from err
+    except IsADirectoryError as err:
+        raise ScenarioError(f"{p}: is a directory; give a scenario .toml file") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScenarioError(f"{p}: cannot read the scenario ({err}); check the file") from err
+    return parse_scenario(text, source=str(p))
+
+
+def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    """Validate scenario TOML ``text``; ``source`` names it in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{source}: not valid TOML ({err}); fix the syntax") from err
+    return _Parser(source).scenario(data, text)
+
+
+class _Parser:
+    """Walks the TOML tree, keeping the key path for messages and collecting warnings."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.warnings: list[str] = []
+
+    def fail(self, key: str, problem: str, fix: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {key}: {problem}; {fix}")
+
+    # -- primitive getters --
+
+    def table(self, data: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
+        if key not in data:
+            raise self.fail(_join(where, key), "missing table", f"add a [{_join(where, key)}] table")
+        value = data[key]
+        if not isinstance(value, dict):
+            raise self.fail(_join(where, key), "must be a table", "write it as [section]")
+        return value
+
+    def get(self, data: Mapping[str, Any], key: str, where: str, kind: type) -> Any:
+        if key not in data:
+            raise self.fail(_join(where, key), "missing required key", f"add `{key} = ...`")
+        return self.check(data[key], _join(where, key), kind)
+
+    def check(self, value: Any, key: str, kind: type) -> Any:
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise self.fail(key, f"must be a number, got {_show(value)}", "give a number")
+            if not math.isfinite(value):
+                raise self.fail(key, f"must be finite, got {value}", "give a finite number")
+            return float(value)
+        if kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise self.fail(key, f"must be an integer, got {_show(value)}", "give an integer")
+            return value
+        if kind is str:
+            if not isinstance(value, str):
+                raise self.fail(key, f"must be a string, got {_show(value)}", 'quote it: "..."')
+            return value
+        raise TypeError(kind)
+
+    def vector(self, data: Mapping[str, Any], key: str, where: str, n: int) -> tuple[float, ...]:
+        if key not in data:
+            raise self.fail(_join(where, key), "missing required key", f"add `{key} = [...]`")
+        value = data[key]
+        full = _join(where, key)
+        if not isinstance(value, list) or len(value) != n:
+            raise self.fail(full, f"must be a list of {n} numbers, got {_show(value)}",
+                            f"give {n} numbers")
+        return tuple(self.check(v, f"{full}[{i}]", float) for i, v in enumerate(value))
+
+    def positive(self, value: float, key: str) -> float:
+        if value <= 0:
+            raise self.fail(key, f"must be > 0, got {value}", "give a positive value")
+        return value
+
+    def quaternion(self, data: Mapping[str, Any], key: str, where: str) -> tuple[float, ...]:
+        q = np.array(self.vector(data, key, where, 4))
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+            raise self.fail(_join(where, key), f"quaternion norm is {norm:.6f}, not 1",
+                            "give a unit quaternion in x y z w order")
+        return tuple(float(v) for v in q / norm)
+
+    def unknown(self, data: Mapping[str, Any], known: set[str], where: str) -> None:
+        extra = sorted(set(data) - known)
+        if extra:
+            self.warnings.append(
+                f"{self.source}: [{where}]: unknown key(s) {', '.join(extra)} ignored; "
+                "check their spelling"
+            )
+
+    # -- sections --
+
+    def camera(self, data: Mapping[str, Any], where: str) -> Camera:
+        keys = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "row_time", "exposure"}
+        self.unknown(data, keys | {"extrinsic"}, where)
+        width = self.get(data, "width", where, int)
+        height = self.get(data, "height", where, int)
+        for name, value in (("width", width), ("height", height)):
+            self.positive(value, _join(where, name))
+        fx, fy, cx, cy = (self.get(data, k, where, float) for k in ("fx", "fy", "cx", "cy"))
+        self.positive(fx, _join(where, "fx"))
+        self.positive(fy, _join(where, "fy"))
+        distortion = self.vector(data, "distortion", where, 4)
+        row_time = self.positive(self.get(data, "row_time", where, float), _join(where, "row_time"))
+        exposure = self.positive(self.get(data, "exposure", where, float), _join(where, "exposure"))
+        ext_where = _join(where, "extrinsic")
+        extrinsic = self.table(data, "extrinsic", where)
+        self.unknown(extrinsic, {"translation", "quaternion"}, ext_where)
+        return Camera(
+            width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
+            distortion=distortion,  # type: ignore[arg-type]
+            row_time_s=row_time, exposure_s=exposure,
+            translation_base_camera_m=self.vector(extrinsic, "translation", ext_where, 3),  # type: ignore[arg-type]
+            quat_base_camera_xyzw=self.quaternion(extrinsic, "quaternion", ext_where),  # type: ignore[arg-type]
+        )
+
+    def led(self, data: Any, where: str) -> Led:
+        if not isinstance(data, dict):
+            raise self.fail(where, "must be a table", "write each LED as a [[leds]] table")
+        self.unknown(data, {"id", "position", "radius", "frequency"}, where)
+        led_id = self.get(data, "id", where, int)
+        if led_id <= 0:
+            raise self.fail(_join(where, "id"), f"must be a positive integer, got {led_id}",
+                            "number LEDs from 1 (0 means 'not decoded' in logs)")
+        return Led(
+            id=led_id,
+            position_world_m=self.vector(data, "position", where, 3),  # type: ignore[arg-type]
+            radius_m=self.positive(self.get(data, "radius", where, float), _join(where, "radius")),
+            frequency_hz=self.positive(
+                self.get(data, "frequency", where, float), _join(where, "frequency")
+            ),
+        )
+
+    def relative_pose(self, data: Any, where: str) -> RelativePose:
+        if not isinstance(data, dict):
+            raise self.fail(where, "must be a table", "write it as [robots.initial_relative_pose]")
+        self.unknown(data, {"reference", "translation", "quaternion", "sigma"}, where)
+        sigma = self.vector(data, "sigma", where, 3)
+        for i, s in enumerate(sigma):
+            if s <= 0:
+                raise self.fail(f"{_join(where, 'sigma')}[{i}]", f"must be > 0, got {s}",
+                                "give positive 1-sigma values for x, y (m) and yaw (rad)")
+        return RelativePose(
+            reference=self.get(data, "reference", where, str),
+            translation_m=self.vector(data, "translation", where, 3),  # type: ignore[arg-type]
+            quat_xyzw=self.quaternion(data, "quaternion", where),  # type: ignore[arg-type]
+            sigma=sigma,  # type: ignore[arg-type]
+        )
+
+    def settings(self, data: Mapping[str, Any], key: str, cls: type) -> Any:
+        """A flat optional section whose keys are the fields of dataclass ``cls``."""
+        if key not in data:
+            return cls()
+        table = self.table(data, key, "")
+        hints = get_type_hints(cls)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        self.unknown(table, set(fields), key)
+        values: dict[str, Any] = {}
+        for name in fields:
+            if name not in table:
+                continue
+            kind = hints[name]
+            full = _join(key, name)
+            if kind in (int, float, str):
+                values[name] = self.check(table[name], full, kind)
+            else:  # fixed-length tuple of floats
+                n = len(getattr(cls(), name))
+                values[name] = self.vector(table, name, key, n)
+        return cls(**values)
+
+    def scenario(self, data: Mapping[str, Any], text: str) -> Scenario:
+        self.unknown(data, {"camera", "leds", "robots", "noise", "solver", "simulation"}, "")
+        camera_table = self.table(data, "camera", "")
+        default_camera = self.camera(camera_table, "camera")
+
+        led_list = data.get("leds")
+        if not isinstance(led_list, list) or not led_list:
+            raise self.fail("leds", "missing or empty", "add at least one [[leds]] table")
+        leds: dict[int, Led] = {}
+        for i, entry in enumerate(led_list):
+            led = self.led(entry, f"leds[{i}]")
+            if led.id in leds:
+                raise self.fail(f"leds[{i}].id", f"duplicate LED id {led.id}",
+                                "give every LED a unique id")
+            leds[led.id] = led
+
+        robot_list = data.get("robots")
+        if not isinstance(robot_list, list) or not robot_list:
+            raise self.fail("robots", "missing or empty", "add at least one [[robots]] table")
+        robots: list[Robot] = []
+        for i, entry in enumerate(robot_list):
+            where = f"robots[{i}]"
+            if not isinstance(entry, dict):
+                raise self.fail(where, "must be a table", "write each robot as [[robots]]")
+            self.unknown(entry, {"name", "camera", "initial_relative_pose"}, where)
+            name = self.get(entry, "name", where, str)
+            if not name or "/" in name or name.strip() != name:
+                raise self.fail(_join(where, "name"), f"invalid robot name {name!r}",
+                                "use a topic-safe name such as robot1")
+            if name in (r.name for r in robots):
+                raise self.fail(_join(where, "name"), f"duplicate robot name {name!r}",
+                                "give every robot a unique name")
+            camera = default_camera
+            if "camera" in entry:
+                camera = self.robot_camera(camera_table, entry["camera"], f"{where}.camera")
+            rel = None
+            if "initial_relative_pose" in entry:
+                rel = self.relative_pose(entry["initial_relative_pose"],
+                                         f"{where}.initial_relative_pose")
+            robots.append(Robot(name=name, camera=camera, initial_relative_pose=rel))
+        self.check_links(robots)
+
+        return Scenario(
+            source=self.source,
+            robots=tuple(robots),
+            leds=leds,
+            noise=self.settings(data, "noise", NoiseSettings),
+            solver=self.settings(data, "solver", SolverSettings),
+            simulation=self.settings(data, "simulation", SimulationSettings),
+            text=text,
+            warnings=tuple(self.warnings),
+        )
+
+    def robot_camera(self, default: Mapping[str, Any], override: Any, where: str) -> Camera:
+        """Contract rule 1: merge key by key; an extrinsic table replaces the default whole."""
+        if not isinstance(override, dict):
+            raise self.fail(where, "must be a table", "write it as [robots.camera]")
+        merged = dict(default)
+        merged.update(override)
+        return self.camera(merged, where)
+
+    def check_links(self, robots: list[Robot]) -> None:
+        """Contract rule 2: references name another robot and form no cycle."""
+        names = [r.name for r in robots]
+        parent = {
+            r.name: r.initial_relative_pose.reference
+            for r in robots
+            if r.initial_relative_pose is not None
+        }
+        for i, robot in enumerate(robots):
+            ref = parent.get(robot.name)
+            key = f"robots[{i}].initial_relative_pose.reference"
+            if ref is None:
+                continue
+            if ref == robot.name:
+                raise self.fail(key, f"{robot.name!r} refers to itself", "name another robot")
+            if ref not in names:
+                raise self.fail(key, f"unknown reference robot {ref!r}",
+                                f"use one of {', '.join(names)}")
+        for i, robot in enumerate(robots):
+            seen = [robot.name]
+            node = robot.name
+            while node in parent:
+                node = parent[node]
+                if node in seen:
+                    chain = " -> ".join([*seen, node])
+                    raise self.fail(f"robots[{i}].initial_relative_pose.reference",
+                                    f"relative poses form a cycle ({chain})",
+                                    "remove one reference so the links form a tree")
+                seen.append(node)
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+# --- derived quantities used by several stages ---------------------------------------------------
+
+
+def odom_frames_in_root(scenario: Scenario) -> dict[str, tuple[str, FloatArray, FloatArray]]:
+    """For every robot: (root robot, T_root_odom (x, y, yaw), sigma (3,) of the chained link).
+
+    Chains robot3 -> robot2 -> robot1 are composed; a robot with no link is its own root with the
+    identity. Sigmas of chained links add in quadrature (a first-order approximation only used
+    for seeding and reporting; the graph keeps each link as its own factor).
+    """
+    from vo_mrcl.geometry import se2_compose  # local: geometry is a leaf module
+
+    by_name = {r.name: r for r in scenario.robots}
+    out: dict[str, tuple[str, FloatArray, FloatArray]] = {}
+    for robot in scenario.robots:
+        T = np.zeros(3)
+        var = np.zeros(3)
+        node = robot
+        while node.initial_relative_pose is not None:
+            rel = node.initial_relative_pose
+            T = se2_compose(rel.T_ref_odom, T)
+            var = var + np.square(rel.sigma)
+            node = by_name[rel.reference]
+        out[robot.name] = (node.name, T, np.sqrt(var))
+    return out
+
+
+def camera_rotation_is_upward(camera: Camera) -> bool:
+    """True if the optical axis points up (within 30 degrees), as the paper's method assumes."""
+    R = quat_to_rotation(camera.quat_base_camera_xyzw)
+    return bool(R[2, 2] > math.cos(math.radians(30)))
