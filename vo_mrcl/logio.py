@@ -24,6 +24,7 @@ from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from vo_mrcl.errors import LogError, LogWriteError
+from vo_mrcl.geometry import quat_to_yaw, yaw_to_quat
 from vo_mrcl.records import (
     CameraInfo,
     GroundTruth,
@@ -33,7 +34,6 @@ from vo_mrcl.records import (
     Record,
     StaticTransform,
 )
-from vo_mrcl.geometry import quat_to_yaw, yaw_to_quat
 from vo_mrcl.schemas import ros2_name, schema_text
 
 SCENARIO_ATTACHMENT = "scenario.toml"

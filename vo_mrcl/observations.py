@@ -1,0 +1,238 @@
+"""Time-ordered observations: what the estimators consume, collected from one pass over a log.
+
+:func:`collect` streams a log once and keeps, per robot, the odometry track, the LED observations
+(from ``/<robot>/led``, or from the front end run on the images as they stream by), the camera
+frame times and the ground truth (for metrics only; estimators never read it). Images are
+dropped as soon as they are processed, so memory grows with the number of poses, not the
+number of pixels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vo_mrcl.errors import LogError
+from vo_mrcl.estimates import Trajectory
+from vo_mrcl.geometry import FloatArray, interpolate_se2
+from vo_mrcl.logio import LogReader
+from vo_mrcl.records import GroundTruth, Image, LedObservation, Odometry
+from vo_mrcl.scenario import Camera, Scenario
+
+# A front end: (robot, image record) -> LED observations of that image.
+Detector = Callable[[str, Image], list[LedObservation]]
+# Progress callback: fraction of the log's time range read, in [0, 1].
+Progress = Callable[[float], None]
+
+MAP_TOLERANCE_M = 0.05  # position_world further than this from the map entry: counted
+
+
+@dataclass(frozen=True)
+class OdometryTrack:
+    """One robot's odometry: ``stamps_ns`` (N,) strictly increasing, ``poses`` (N, 3) =
+    T_odom_base (x, y, yaw) as the robot's dead reckoning reported them (eqs. 6-8)."""
+
+    robot: str
+    stamps_ns: NDArray[np.int64]
+    poses: FloatArray
+
+    def __post_init__(self) -> None:
+        if len(self.stamps_ns) == 0:
+            raise LogError(f"/{self.robot}/odom: no messages; the topic is required")
+        if self.poses.shape != (len(self.stamps_ns), 3):
+            raise ValueError("poses must be (N, 3)")
+
+    def pose_at(self, stamps_ns: Iterable[int] | NDArray[np.int64]) -> FloatArray:
+        """T_odom_base (M, 3) interpolated at ``stamps_ns`` (clamped outside the track)."""
+        q = np.asarray(stamps_ns, dtype=np.int64)
+        if len(self.stamps_ns) == 1:
+            return np.repeat(self.poses[:1], q.size, axis=0).reshape(q.shape + (3,))
+        return interpolate_se2(self.stamps_ns, self.poses, q)
+
+    @property
+    def start_ns(self) -> int:
+        return int(self.stamps_ns[0])
+
+    @property
+    def end_ns(self) -> int:
+        return int(self.stamps_ns[-1])
+
+
+@dataclass
+class RobotObservations:
+    robot: str
+    camera: Camera
+    odometry: OdometryTrack
+    leds: list[LedObservation]  # decoded, in the map; sorted by stamp
+    frame_stamps_ns: NDArray[np.int64]  # camera frames (image or LED message times), sorted
+    undecoded: int = 0  # led_id 0
+    unknown_ids: int = 0  # led_id not in the map
+    map_mismatch: int = 0  # position_world disagrees with the map (kept, map wins)
+    non_finite: int = 0  # observations with neither finite pixels nor finite position
+
+    def pixel_stamp_ns(self, obs: LedObservation) -> int:
+        """When the LED centre was exposed (contract rule 5): row ``v`` plus half the exposure."""
+        if not np.isfinite(obs.v):
+            return obs.stamp_ns + int(round(0.5 * self.camera.exposure_s * 1e9))
+        offset_s = obs.v * self.camera.row_time_s + 0.5 * self.camera.exposure_s
+        return obs.stamp_ns + int(round(offset_s * 1e9))
+
+
+@dataclass
+class Observations:
+    scenario: Scenario
+    robots: dict[str, RobotObservations]
+    ground_truth: dict[str, Trajectory] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    source: str = ""
+
+    @property
+    def start_ns(self) -> int:
+        return min(r.odometry.start_ns for r in self.robots.values())
+
+    @property
+    def end_ns(self) -> int:
+        return max(r.odometry.end_ns for r in self.robots.values())
+
+
+class _Collector:
+    """Per-robot accumulators; lists of numbers, turned into arrays at the end."""
+
+    def __init__(self) -> None:
+        self.odom_ns: list[int] = []
+        self.odom: list[tuple[float, float, float]] = []
+        self.leds: list[LedObservation] = []
+        self.frames: list[int] = []
+        self.gt_ns: list[int] = []
+        self.gt: list[tuple[float, float, float]] = []
+        self.images = 0
+        self.undecoded = 0
+        self.unknown_ids = 0
+        self.map_mismatch = 0
+        self.non_finite = 0
+
+
+def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = None,
+            progress: Progress | None = None) -> Observations:
+    """Read odometry, LED observations, frames and ground truth of every scenario robot.
+
+    Robots with a ``/<robot>/led`` topic use it; robots with only images run ``detector`` on
+    each image (a :class:`LogError` if there is none). Observations whose ``led_id`` is 0 or not
+    in the map are counted and dropped.
+    """
+    topics = reader.topics()
+    present = {t.topic for t in topics}
+    log_robots = [r for r in reader.robots() if r]
+    names = scenario.names
+    warnings: list[str] = []
+    extra = [r for r in log_robots if r not in names]
+    if extra:
+        warnings.append(f"{reader.path}: robots {', '.join(extra)} are in the log but not in "
+                        f"the scenario ({scenario.source}); they are ignored")
+    for name in names:
+        if f"/{name}/odom" not in present:
+            raise LogError(f"{reader.path}: required topic /{name}/odom is missing (robot "
+                           f"{name!r} of {scenario.source}); topics present: "
+                           f"{', '.join(sorted(present)) or 'none'}")
+    has_led = {name: f"/{name}/led" in present for name in names}
+    has_images = {name: any(t in present for t in (f"/{name}/camera/image_raw",
+                                                    f"/{name}/camera/image_raw/compressed"))
+                  for name in names}
+    for name in names:
+        if not has_led[name] and has_images[name] and detector is None:
+            raise LogError(f"{reader.path}: robot {name!r} has images but no /{name}/led "
+                           "topic; run `vo-mrcl detect` first")
+
+    acc = {name: _Collector() for name in names}
+    time_range = reader.time_range_ns()
+    kinds = {Odometry, LedObservation, GroundTruth, Image}
+    last_report = 0
+    for count, record in enumerate(reader.records(kinds=kinds, robots=names)):
+        a = acc.get(record.robot)
+        if a is None:
+            continue
+        if isinstance(record, Odometry):
+            pose = (record.x_m, record.y_m, record.yaw_rad)
+            if not np.all(np.isfinite(pose)):
+                raise LogError(f"{reader.path}: /{record.robot}/odom at {record.stamp_ns} ns: "
+                               "non-finite pose; fix the odometry source")
+            a.odom_ns.append(record.stamp_ns)
+            a.odom.append(pose)
+        elif isinstance(record, LedObservation):
+            if has_led[record.robot]:
+                a.frames.append(record.stamp_ns)
+                _add_led(a, record, scenario)
+        elif isinstance(record, Image):
+            if not has_led[record.robot]:
+                a.frames.append(record.stamp_ns)
+                assert detector is not None
+                for obs in detector(record.robot, record):
+                    _add_led(a, obs, scenario)
+        elif isinstance(record, GroundTruth):
+            a.gt_ns.append(record.stamp_ns)
+            a.gt.append(tuple(record.pose))
+        if progress is not None and time_range and count - last_report >= 2000:
+            last_report = count
+            span = max(1, time_range[1] - time_range[0])
+            progress(min(1.0, (record.stamp_ns - time_range[0]) / span))
+
+    robots: dict[str, RobotObservations] = {}
+    truth: dict[str, Trajectory] = {}
+    for name in names:
+        a = acc[name]
+        if not a.odom_ns:
+            raise LogError(f"{reader.path}: /{name}/odom has no messages; the topic is required")
+        stamps, poses = _strictly_increasing(a.odom_ns, a.odom)
+        leds = sorted(a.leds, key=lambda o: o.stamp_ns)
+        robots[name] = RobotObservations(
+            robot=name, camera=scenario.robot(name).camera,
+            odometry=OdometryTrack(name, stamps, poses), leds=leds,
+            frame_stamps_ns=np.unique(np.asarray(a.frames, np.int64)),
+            undecoded=a.undecoded, unknown_ids=a.unknown_ids, map_mismatch=a.map_mismatch,
+            non_finite=a.non_finite)
+        if a.gt_ns:
+            gt_stamps, gt_poses = _strictly_increasing(a.gt_ns, a.gt)
+            truth[name] = Trajectory(name, gt_stamps, gt_poses)
+        if a.unknown_ids:
+            warnings.append(f"{reader.path}: /{name}/led: {a.unknown_ids} observations have an "
+                            "led_id not in the scenario's map; they are ignored")
+        if a.map_mismatch:
+            warnings.append(f"{reader.path}: /{name}/led: {a.map_mismatch} observations give a "
+                            "position_world that disagrees with the map; the map is used")
+    if progress is not None:
+        progress(1.0)
+    return Observations(scenario, robots, truth, warnings, str(reader.path))
+
+
+def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
+    if obs.led_id == 0:
+        a.undecoded += 1
+        return
+    led = scenario.leds.get(obs.led_id)
+    if led is None:
+        a.unknown_ids += 1
+        return
+    pixels_ok = np.isfinite(obs.u) and np.isfinite(obs.v)
+    position_ok = bool(np.all(np.isfinite(obs.position_camera_m)))
+    if not pixels_ok and not position_ok:
+        a.non_finite += 1
+        return
+    world = np.asarray(obs.position_world_m, dtype=float)
+    if np.all(np.isfinite(world)) and np.linalg.norm(world - led.position_world_m) > \
+            MAP_TOLERANCE_M:
+        a.map_mismatch += 1
+    a.leds.append(obs)
+
+
+def _strictly_increasing(stamps: list[int], values: list[tuple[float, float, float]]
+                         ) -> tuple[NDArray[np.int64], FloatArray]:
+    """Sort by stamp and keep the first of duplicated stamps."""
+    t = np.asarray(stamps, np.int64)
+    v = np.asarray(values, float).reshape(-1, 3)
+    order = np.argsort(t, kind="stable")
+    t, v = t[order], v[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    return t[keep], v[keep]
