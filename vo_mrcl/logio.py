@@ -8,6 +8,7 @@ under its final name only when it is complete.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import os
 import struct
@@ -23,6 +24,7 @@ from mcap.writer import CompressionType
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from vo_mrcl.cdr import FAST_DECODERS, same_fields
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.geometry import quat_to_yaw, yaw_to_quat
 from vo_mrcl.records import (
@@ -108,6 +110,7 @@ class LogReader:
             raise LogError(f"{self.path}: cannot read the MCAP summary ({err}); "
                            "the file may be truncated or corrupt") from err
         self._decoders: dict[int, Any] = {}
+        self._fast: dict[int, Any] = {}
         self._factory = DecoderFactory()
 
     def __enter__(self) -> LogReader:
@@ -235,6 +238,12 @@ class LogReader:
         decoder = self._decoders.get(channel.id)
         if decoder is None:
             decoder = self._decoder_for(schema, channel, ros_type)
+        fast = self._fast.get(channel.id)
+        if fast is not None:
+            try:
+                return [fast(robot, message.data)]
+            except (struct.error, ValueError, UnicodeDecodeError):
+                pass  # let the generic decoder say what is wrong
         try:
             msg = decoder(message.data)
             return _to_records(kind, robot, channel.topic, msg)
@@ -261,6 +270,9 @@ class LogReader:
         if decoder is None:
             raise LogError(f"{self.path}: {channel.topic}: no decoder for {schema.name}")
         self._decoders[channel.id] = decoder
+        if ros_type in FAST_DECODERS and same_fields(schema.data.decode("utf-8", "replace"),
+                                                     ros_type):
+            self._fast[channel.id] = FAST_DECODERS[ros_type]
         return decoder
 
 
@@ -537,8 +549,6 @@ class LogWriter:
         if self._done:
             return
         self._done = True
-        try:
+        with contextlib.suppress(OSError):
             self._file.close()
-        except OSError:
-            pass
         self._tmp.unlink(missing_ok=True)

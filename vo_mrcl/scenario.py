@@ -139,6 +139,8 @@ class SolverSettings:
     gate_sigma: float = 5.0  # reject LED residuals above this many sigmas
     node_rate_hz: float = 10.0  # node rate for logs without camera frames
     pairing_tolerance_s: float = 0.05  # closed form: max time between paired observations
+    closed_form_timing: str = "image"  # closed form: odometry at the image stamp (paper) | pixel
+    closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
     fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
 
 
@@ -175,6 +177,19 @@ class SimulationSettings:
     # LED dropout: seconds of each ``dropout_period_s`` with no LED visible (0 = none).
     dropout_fraction: float = 0.0
     dropout_period_s: float = 10.0
+    # More image formation (vo_mrcl.render.ImageFormation).
+    electrons_per_dn: float = 4.0  # shot noise variance = signal_dn / electrons_per_dn; 0 = none
+    supersampling: int = 4  # sub-samples per pixel and axis for the LED disk's coverage
+    pose_block_rows: int = 1  # image rows sharing one pose (1 = rolling shutter per row)
+    png_compression: int = 3  # cv2 PNG level 0-9 of simulated compressed images
+    # Simulated robots, trajectories and timing (vo_mrcl.simulate).
+    relative_pose_perturbation: bool = True  # true relative pose = nominal + N(0, sigma)
+    encoder_ticks_per_rev: int = 0  # wheel encoder quantization (TurtleBot3: 4096); 0 = none
+    waypoint_radius_m: float = 0.6  # waypoints/static points within this of the robot's LED
+    moving_region: str = "led"  # led (near the LED seen at start) | arena (anywhere in arena_m)
+    start_rest_s: float = 1.0  # robots stand still this long at the start (contract rule 12)
+    settle_s: float = 0.5  # static protocol: wait after stopping before the first capture
+    start_time_s: float = 1.7e9  # stamp of the first message (s since the epoch)
 
 
 @dataclass(frozen=True)

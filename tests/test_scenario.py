@@ -1,0 +1,190 @@
+"""Scenario loading: the paper's setup, rules of the contract, and one-line errors."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vo_mrcl.errors import ScenarioError
+from vo_mrcl.scenario import load_scenario, odom_frames_in_root, parse_scenario
+
+GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
+PAPER = GRAPHS / "paper_two_robot.toml"
+
+MINIMAL = """
+[camera]
+width = 640
+height = 480
+fx = 500.0
+fy = 500.0
+cx = 319.5
+cy = 239.5
+distortion = [0.0, 0.0, 0.0, 0.0]
+row_time = 1.0e-5
+exposure = 2.0e-5
+[camera.extrinsic]
+translation = [0.0, 0.0, 0.2]
+quaternion = [0.0, 0.0, 0.0, 1.0]
+
+[[leds]]
+id = 1
+position = [1.0, 2.0, 2.7]
+radius = 0.09
+frequency = 1000.0
+
+[[robots]]
+name = "a"
+
+[[robots]]
+name = "b"
+[robots.initial_relative_pose]
+reference = "a"
+translation = [1.0, 0.0, 0.0]
+quaternion = [0.0, 0.0, 0.7071068, 0.7071068]
+sigma = [0.01, 0.01, 0.02]
+"""
+
+
+def test_paper_scenario_matches_table_one() -> None:
+    s = load_scenario(PAPER)
+    assert s.names == ["robot1", "robot2"]
+    assert s.leds[1].position_world_m == (5.0, 0.8, 2.7)
+    assert s.leds[2].position_world_m == (3.0, 0.8, 2.7)
+    assert s.leds[3].position_world_m == (0.0, 1.75, 2.7)
+    assert all(led.radius_m == pytest.approx(0.09) for led in s.leds.values())
+    rel = s.robots[1].initial_relative_pose
+    assert rel is not None and rel.reference == "robot1"
+    np.testing.assert_allclose(rel.T_ref_odom, [3.0, -0.9, 0.0])
+    cam = s.robots[0].camera
+    assert (cam.width, cam.height, cam.exposure_s) == (2048, 1536, 2.0e-5)
+    # The extrinsic makes the optical axis point up and the image's down direction forward.
+    R = cam.T_base_camera[:3, :3]
+    np.testing.assert_allclose(R[:, 2], [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(R[:, 1], [1, 0, 0], atol=1e-6)
+    assert s.warnings == ()
+
+
+def test_every_shipped_scenario_loads() -> None:
+    files = sorted(GRAPHS.glob("*.toml"))
+    assert len(files) >= 2
+    for path in files:
+        s = load_scenario(path)
+        assert s.robots and s.leds
+
+
+def test_projection_of_a_point_on_the_axis_is_the_principal_point() -> None:
+    cam = parse_scenario(MINIMAL).robots[0].camera
+    np.testing.assert_allclose(cam.project(np.array([0.0, 0.0, 2.0])), [319.5, 239.5])
+    # 0.1 m right and 0.05 m down at 2 m: 500 * 0.05 = 25 px and 12.5 px.
+    np.testing.assert_allclose(cam.project(np.array([0.1, 0.05, 2.0])), [344.5, 252.0])
+    np.testing.assert_allclose(cam.normalized(np.array([344.5, 252.0])), [0.05, 0.025])
+
+
+def test_relative_pose_chain_composes() -> None:
+    text = MINIMAL + """
+[[robots]]
+name = "c"
+[robots.initial_relative_pose]
+reference = "b"
+translation = [2.0, 0.0, 0.0]
+quaternion = [0.0, 0.0, 0.0, 1.0]
+sigma = [0.01, 0.01, 0.02]
+"""
+    frames = odom_frames_in_root(parse_scenario(text))
+    root, T, sigma = frames["c"]
+    assert root == "a"
+    # b is at (1, 0) turned +90 deg; c is 2 m along b's x axis: (1, 2), yaw 90 deg.
+    np.testing.assert_allclose(T, [1.0, 2.0, np.pi / 2], atol=1e-6)
+    np.testing.assert_allclose(sigma, np.sqrt(2) * np.array([0.01, 0.01, 0.02]))
+    assert frames["a"][0] == "a"
+
+
+def test_per_robot_camera_merges_key_by_key() -> None:
+    text = MINIMAL.replace('name = "a"', 'name = "a"\n[robots.camera]\nfx = 600.0\n')
+    s = parse_scenario(text)
+    assert s.robot("a").camera.fx == 600.0
+    assert s.robot("a").camera.fy == 500.0
+    assert s.robot("b").camera.fx == 500.0
+
+
+def test_optional_sections_have_defaults_and_accept_overrides() -> None:
+    s = parse_scenario(MINIMAL + "\n[noise]\npixel_sigma = 2\n")
+    assert s.noise.pixel_sigma == 2.0
+    assert s.solver.robust_kernel == "huber"
+
+
+def test_unknown_keys_warn_with_their_names() -> None:
+    s = parse_scenario(MINIMAL + "\n[noise]\npixel_sigm = 2\n", source="x.toml")
+    assert len(s.warnings) == 1
+    assert "pixel_sigm" in s.warnings[0] and "x.toml" in s.warnings[0]
+
+
+def _error(text: str) -> str:
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(text, source="bad.toml")
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith("bad.toml: ")
+    return message
+
+
+@pytest.mark.parametrize(
+    "key",
+    ["width", "height", "fx", "fy", "cx", "cy", "distortion", "row_time", "exposure"],
+)
+def test_missing_camera_key_names_it(key: str) -> None:
+    text = re.sub(rf"^{key} = .*$", "", MINIMAL, count=1, flags=re.M)
+    assert f"camera.{key}: missing required key" in _error(text)
+
+
+@pytest.mark.parametrize("key", ["id", "position", "radius", "frequency"])
+def test_missing_led_key_names_it(key: str) -> None:
+    text = re.sub(rf"^{key} = .*$", "", MINIMAL, count=1, flags=re.M)
+    assert f"leds[0].{key}: missing required key" in _error(text)
+
+
+def test_wrong_type_names_key_and_value() -> None:
+    message = _error(MINIMAL.replace("fx = 500.0", 'fx = "fast"'))
+    assert "camera.fx: must be a number, got 'fast'" in message
+
+
+def test_unknown_reference_robot() -> None:
+    message = _error(MINIMAL.replace('reference = "a"', 'reference = "zz"'))
+    assert "robots[1].initial_relative_pose.reference: unknown reference robot 'zz'" in message
+
+
+def test_duplicate_led_id() -> None:
+    led = MINIMAL[MINIMAL.index("[[leds]]") : MINIMAL.index("[[robots]]")]
+    message = _error(MINIMAL.replace(led, led + led))
+    assert "leds[1].id: duplicate LED id 1" in message
+
+
+def test_duplicate_robot_name() -> None:
+    assert "duplicate robot name 'a'" in _error(MINIMAL.replace('name = "b"', 'name = "a"'))
+
+
+def test_cycle_is_an_error() -> None:
+    text = MINIMAL.replace('name = "a"', """name = "a"
+[robots.initial_relative_pose]
+reference = "b"
+translation = [1.0, 0.0, 0.0]
+quaternion = [0.0, 0.0, 0.0, 1.0]
+sigma = [0.01, 0.01, 0.02]""")
+    assert "cycle" in _error(text)
+
+
+def test_non_unit_quaternion_and_negative_sigma() -> None:
+    assert "quaternion norm" in _error(MINIMAL.replace("[0.0, 0.0, 0.0, 1.0]", "[0, 0, 0, 2]"))
+    assert "sigma[1]: must be > 0" in _error(MINIMAL.replace(
+        "sigma = [0.01, 0.01, 0.02]", "sigma = [0.01, -0.01, 0.02]"))
+
+
+def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
+    assert "not valid TOML" in _error("[camera\nwidth=1")
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(ScenarioError, match="is a directory"):
+        load_scenario(tmp_path)

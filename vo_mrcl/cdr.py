@@ -1,0 +1,104 @@
+"""Fast CDR decoders for the high-rate messages (odometry, LED observations, ground truth).
+
+The generic ros2msg decoder of mcap_ros2 walks the schema for every message, which dominates the
+time to read an hour-long log. For the three message types that arrive at high rate, the layout
+is fixed by their definitions, so a few ``struct.unpack_from`` calls do the job. They are used
+only when the log's schema declares exactly our fields (:func:`same_fields`); anything else goes
+through the generic decoder.
+
+CDR (XCDR1): a 4-byte encapsulation header (byte 1 = 1 for little endian), then fields aligned to
+their own size, counted from the end of that header.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+
+from vo_mrcl.geometry import quat_to_yaw
+from vo_mrcl.records import GroundTruth, LedObservation, Odometry, Record
+from vo_mrcl.schemas import DEFINITIONS
+
+
+def _fields(text: str) -> list[tuple[str, str]]:
+    """(type, name) of the top-level fields of a ros2msg text; constants and comments dropped."""
+    out = []
+    for raw in text.split("=" * 80)[0].splitlines():
+        line = raw.split("#", 1)[0].strip()
+        parts = line.split()
+        if len(parts) < 2 or "=" in line:  # blank, or a constant such as `int32 ADD=0`
+            continue
+        kind = parts[0].split("/")[-1]  # pkg/msg/Name, pkg/Name and Name all match
+        out.append((kind, parts[1]))
+    return out
+
+
+def same_fields(schema_text: str, short: str) -> bool:
+    """True if a log's schema text declares the same top-level fields as our ``short`` type."""
+    return _fields(schema_text) == _fields(DEFINITIONS[short])
+
+
+def _reader(data: bytes) -> tuple[str, int]:
+    if len(data) < 4:
+        raise ValueError("message shorter than the CDR header")
+    return ("<" if data[1] & 1 else ">"), 4
+
+
+def _align(pos: int, n: int) -> int:
+    rel = pos - 4
+    return pos + (-rel % n)
+
+
+def _string(data: bytes, pos: int, e: str) -> tuple[str, int]:
+    pos = _align(pos, 4)
+    (length,) = struct.unpack_from(e + "I", data, pos)
+    pos += 4
+    end = pos + length
+    if length == 0 or end > len(data):
+        raise ValueError("bad string length")
+    return data[pos : end - 1].decode("utf-8"), end
+
+
+def _header(data: bytes, e: str, pos: int) -> tuple[int, str, int]:
+    sec, nanosec = struct.unpack_from(e + "iI", data, pos)
+    frame_id, pos = _string(data, pos + 8, e)
+    return sec * 1_000_000_000 + nanosec, frame_id, pos
+
+
+def decode_odometry(robot: str, data: bytes) -> Odometry:
+    e, pos = _reader(data)
+    stamp, _, pos = _header(data, e, pos)
+    _, pos = _string(data, pos, e)  # child_frame_id
+    pos = _align(pos, 8)
+    x, y, _z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, pos)
+    pos += 8 * (7 + 36)
+    v, _, _, _, _, w = struct.unpack_from(e + "6d", data, pos)
+    if pos + 8 * (6 + 36) > len(data):
+        raise ValueError("truncated Odometry")
+    return Odometry(robot, stamp, x, y, float(quat_to_yaw((qx, qy, qz, qw))), v, w)
+
+
+def decode_led(robot: str, data: bytes) -> LedObservation:
+    e, pos = _reader(data)
+    stamp, frame_id, pos = _header(data, e, pos)
+    pos = _align(pos, 4)
+    (led_id,) = struct.unpack_from(e + "I", data, pos)
+    pos = _align(pos + 4, 8)
+    v = struct.unpack_from(e + "22d", data, pos)
+    return LedObservation(robot, stamp, led_id, v[0:3], v[3:6], v[6], v[7], v[8], v[9:13],
+                          v[13:22], frame_id)
+
+
+def decode_pose_stamped(robot: str, data: bytes) -> GroundTruth:
+    e, pos = _reader(data)
+    stamp, _, pos = _header(data, e, pos)
+    pos = _align(pos, 8)
+    x, y, z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, pos)
+    return GroundTruth(robot, stamp, (x, y, z), (qx, qy, qz, qw))
+
+
+FAST_DECODERS: dict[str, Callable[[str, bytes], Record]] = {
+    "nav_msgs/Odometry": decode_odometry,
+    "vo_mrcl_msgs/LedObservation": decode_led,
+    "geometry_msgs/PoseStamped": decode_pose_stamped,
+}

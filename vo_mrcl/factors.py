@@ -1,0 +1,171 @@
+"""Measurement models of the graph: the LED projection and the LED position in the camera frame.
+
+The reference model lives here as pure functions with analytic Jacobians with respect to the
+robot's ``Pose2`` in GTSAM's convention (right perturbation in the body frame,
+``x' = x * Exp([vx, vy, w])``, tangent order ``(vx, vy, w)``; error = prediction - measurement).
+It is the paper's camera model (eqs. 1-5: pinhole, LED centroid in pixels, LED in the camera frame)
+made exact: the LED's known world point goes through the planar robot pose lifted to 3-D, the
+camera extrinsic ``T_base_camera`` and the intrinsics with OpenCV ``k1 k2 p1 p2`` distortion.
+
+The graph's hot path does not call Python per linearization: it uses GTSAM's C++
+``PlanarProjectionFactor1`` (Pose2 robot, camera offset as Pose3, Cal3DS2, known landmark, pixel
+measurement), which implements the same model; ``tests/test_factors.py`` shows that both give the
+same errors and Jacobians. A front end that gives ``position_camera`` but no pixels is expressed
+with the same C++ factor: the measured point becomes its normalized image coordinates
+``(x/z, y/z)`` (an ideal camera with unit focal length and no distortion) and its 3x3
+covariance is propagated to those two coordinates to first order. The depth ``z`` of an upward
+camera carries no information on a planar pose beyond the map's LED height, so nothing is lost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from vo_mrcl.geometry import FloatArray
+from vo_mrcl.scenario import Camera
+
+MIN_DEPTH_M = 1e-6  # a point closer to the camera plane than this cannot be projected
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A predicted measurement ``value`` (m,) and its Jacobian ``H`` (m, 3) wrt the Pose2."""
+
+    value: FloatArray
+    H: FloatArray
+
+
+def _rz(yaw: float) -> FloatArray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def led_in_camera(pose: FloatArray, T_base_camera: FloatArray, led_world_m: FloatArray
+                  ) -> Prediction:
+    """LED point in the camera optical frame (the paper's (x_t_i, y_t_i, z_t_i), eq. 5).
+
+    ``pose`` = T_world_base (x, y, yaw); ``T_base_camera`` (4, 4); ``led_world_m`` (3,).
+    Returns the (3,) point and its (3, 3) Jacobian wrt the Pose2 tangent (vx, vy, w).
+    """
+    x, y, yaw = (float(v) for v in pose)
+    R_wb = _rz(yaw)
+    d = np.asarray(led_world_m, dtype=float) - np.array([x, y, 0.0])
+    p_base = R_wb.T @ d
+    # Body-frame perturbation: translation moves the base by R_wb [vx, vy], so p_base moves by
+    # -[vx, vy]; a rotation w turns p_base by -w about z.
+    dp_base = np.array([[-1.0, 0.0, p_base[1]], [0.0, -1.0, -p_base[0]], [0.0, 0.0, 0.0]])
+    R_bc = T_base_camera[:3, :3]
+    p_cam = R_bc.T @ (p_base - T_base_camera[:3, 3])
+    return Prediction(p_cam, R_bc.T @ dp_base)
+
+
+def normalized_from_camera(p_cam: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Normalized coordinates (x/z, y/z) of a camera-frame point and their (2, 3) Jacobian."""
+    X, Y, Z = (float(v) for v in p_cam)
+    if Z < MIN_DEPTH_M:
+        raise ValueError(f"point behind the camera (z = {Z:.3g} m)")
+    J = np.array([[1.0 / Z, 0.0, -X / Z**2], [0.0, 1.0 / Z, -Y / Z**2]])
+    return np.array([X / Z, Y / Z]), J
+
+
+def distort_with_jacobian(xy: FloatArray, distortion: tuple[float, float, float, float]
+                          ) -> tuple[FloatArray, FloatArray]:
+    """OpenCV radial-tangential distortion of normalized (2,) coordinates and its (2, 2) Jacobian."""
+    k1, k2, p1, p2 = distortion
+    x, y = float(xy[0]), float(xy[1])
+    r2 = x * x + y * y
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    dradial = k1 + 2.0 * k2 * r2  # d radial / d r2
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    J = np.array([
+        [radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x,
+         2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y],
+        [2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y,
+         radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x],
+    ])
+    return np.array([xd, yd]), J
+
+
+def project_led(pose: FloatArray, camera: Camera, led_world_m: FloatArray) -> Prediction:
+    """Pixel (u, v) of the LED seen from ``pose`` (eqs. 1-5 with distortion) and its (2, 3)
+    Jacobian wrt the Pose2 tangent. The reference for ``PlanarProjectionFactor1``."""
+    pc = led_in_camera(pose, camera.T_base_camera, led_world_m)
+    xy, J_n = normalized_from_camera(pc.value)
+    xyd, J_d = distort_with_jacobian(xy, camera.distortion)
+    F = np.diag([camera.fx, camera.fy])
+    uv = F @ xyd + np.array([camera.cx, camera.cy])
+    return Prediction(uv, F @ J_d @ J_n @ pc.H)
+
+
+def pixel_error(pose: FloatArray, camera: Camera, led_world_m: FloatArray, uv: FloatArray
+                ) -> Prediction:
+    """Error h(pose) - (u, v) of one LED observation (GTSAM's sign), with its Jacobian."""
+    pred = project_led(pose, camera, led_world_m)
+    return Prediction(pred.value - np.asarray(uv, dtype=float), pred.H)
+
+
+def normalized_error(pose: FloatArray, T_base_camera: FloatArray, led_world_m: FloatArray,
+                     xy_measured: FloatArray) -> Prediction:
+    """Error of the position_camera factor in normalized coordinates, with its Jacobian."""
+    pc = led_in_camera(pose, T_base_camera, led_world_m)
+    xy, J_n = normalized_from_camera(pc.value)
+    return Prediction(xy - np.asarray(xy_measured, dtype=float), J_n @ pc.H)
+
+
+# --- C++ factor construction --------------------------------------------------------------------
+
+IDEAL_CALIBRATION = gtsam.Cal3DS2(1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def calibration(camera: Camera) -> gtsam.Cal3DS2:
+    """GTSAM's Cal3DS2 of a scenario camera (zero skew; k1 k2 p1 p2 in OpenCV order)."""
+    k1, k2, p1, p2 = camera.distortion
+    return gtsam.Cal3DS2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy, k1, k2, p1, p2)
+
+
+def camera_offset(camera: Camera) -> gtsam.Pose3:
+    """The camera extrinsic T_base_camera as GTSAM's Pose3 (the factor's ``bTc``)."""
+    return gtsam.Pose3(camera.T_base_camera)
+
+
+def pixel_factor(key: int, led_world_m: FloatArray, uv: FloatArray, offset: gtsam.Pose3,
+                 cal: gtsam.Cal3DS2, model: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
+    """C++ LED projection factor on Pose2 ``key`` (same model as :func:`pixel_error`)."""
+    return gtsam.PlanarProjectionFactor1(key, np.asarray(led_world_m, dtype=float),
+                                         np.asarray(uv, dtype=float), offset, cal, model)
+
+
+def position_camera_measurement(p_cam: FloatArray, cov: FloatArray
+                                ) -> tuple[FloatArray, FloatArray]:
+    """Normalized coordinates (2,) of a measured camera-frame LED point and their (2, 2)
+    covariance, propagated to first order from the point's (3, 3) covariance."""
+    xy, J = normalized_from_camera(np.asarray(p_cam, dtype=float))
+    return xy, J @ np.asarray(cov, dtype=float) @ J.T
+
+
+def position_camera_factor(key: int, led_world_m: FloatArray, xy: FloatArray,
+                           offset: gtsam.Pose3, model: gtsam.noiseModel.Base
+                           ) -> gtsam.NonlinearFactor:
+    """C++ factor for an LED position in the camera frame, given as normalized ``xy`` (see
+    :func:`position_camera_measurement`); same model as :func:`normalized_error`."""
+    return gtsam.PlanarProjectionFactor1(key, np.asarray(led_world_m, dtype=float),
+                                         np.asarray(xy, dtype=float), offset,
+                                         IDEAL_CALIBRATION, model)
+
+
+def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: object) -> FloatArray:
+    """Sigmas (K, 3) of odometry increments that grow with distance and rotation travelled.
+
+    Random wheel errors add up like a random walk, so variances are linear in distance and
+    turn; the floors keep very short increments from being infinitely certain.
+    """
+    d = np.abs(np.asarray(distance_m, dtype=float))
+    a = np.abs(np.asarray(turn_rad, dtype=float))
+    sxy = np.sqrt(noise.odom_sigma_xy_floor ** 2 + noise.odom_sigma_xy_per_sqrt_m ** 2 * d)
+    syaw = np.sqrt(noise.odom_sigma_yaw_floor ** 2 + noise.odom_sigma_yaw_per_sqrt_m ** 2 * d
+                   + noise.odom_sigma_yaw_per_sqrt_rad ** 2 * a)
+    return np.stack([sxy, sxy, syaw], axis=-1)
