@@ -216,10 +216,10 @@ def _bounding_box(camera: Camera, led: Led, pose_at: Callable[[float], np.ndarra
         vs.append(uv[:, 1])
     u = np.concatenate(us)
     v = np.concatenate(vs)
-    col0 = max(int(math.floor(u.min())) - margin_px, -margin_px)
-    col1 = min(int(math.ceil(u.max())) + margin_px + 1, camera.width + margin_px)
-    row0 = max(int(math.floor(v.min())) - margin_px, -margin_px)
-    row1 = min(int(math.ceil(v.max())) + margin_px + 1, camera.height + margin_px)
+    col0 = max(math.floor(u.min()) - margin_px, -margin_px)
+    col1 = min(math.ceil(u.max()) + margin_px + 1, camera.width + margin_px)
+    row0 = max(math.floor(v.min()) - margin_px, -margin_px)
+    row1 = min(math.ceil(v.max()) + margin_px + 1, camera.height + margin_px)
     if col1 <= max(col0, 0) or row1 <= max(row0, 0) or col0 >= camera.width \
             or row0 >= camera.height:
         return None
@@ -310,7 +310,7 @@ def render_image(
     ``[phase + k*row_time, phase + k*row_time + exposure]``.
     """
     frame = _background(camera.height, camera.width, formation, rng)
-    margin = int(math.ceil(3.0 * formation.blur_sigma_px)) + 2
+    margin = math.ceil(3.0 * formation.blur_sigma_px) + 2
     pieces: list[tuple[tuple[int, int, int, int], np.ndarray]] = []
     for led in leds:
         box = _bounding_box(camera, led, pose_at, margin)

@@ -142,6 +142,10 @@ class SolverSettings:
     closed_form_timing: str = "image"  # closed form: odometry at the image stamp (paper) | pixel
     closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
     fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
+    gate_distance_m: float = 0.5  # graph: reject LEDs whose footprint is this far from the seed
+    calibration_rounds: int = 4  # graph: solve/refit rounds of the odometry calibration (0 = off)
+    lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
+    online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
 
 
 @dataclass(frozen=True)

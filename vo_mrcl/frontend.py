@@ -1,0 +1,739 @@
+"""The LED front end: rolling-shutter images to LED observations (paper Section II-B1).
+
+Stages, each a function of its own so that it can be tested on small synthetic images:
+
+1. **ROI** (:func:`find_candidates`): the grey image is subsampled (area average), binarized
+   with a threshold above the background level, and the dark stripes are closed with a
+   vertical kernel as long as the longest half period the scenario's LEDs can draw; each
+   connected blob whose fill matches a disk template is a candidate, mapped back to a padded
+   ROI at full resolution.
+2. **Geometry** (:func:`measure_disk`): the stripes cut the disk, so the intensity centroid is
+   biased. Each fully lit row gives a sub-pixel chord (left and right half-level crossings of
+   that row's own plateau); the chord midpoints give ``u`` and the chord half-widths
+   ``w(y)^2 = r^2 - (y - v)^2`` give ``v`` and ``r`` by linear least squares. Disks that reach
+   the image border are rejected (contract rule 8).
+3. **ID** (:func:`decode_stripes`): the row profile inside the disk, normalised by its running
+   envelope, is split into lit and dark runs; the sub-row transitions between runs are fitted
+   by a line whose slope is half the stripe period ``1 / (f * row_time)`` rows, and the period
+   is matched to the scenario's LED frequencies with a tolerance and a confidence.
+4. **Position** (:func:`position_camera`): eqs. (1)-(5) in the contract's optical frame (x right,
+   y down, z along the optical axis): the ray through the undistorted centre is scaled so that
+   the point lies at the LED's known height above the camera (eq. 4 with the camera height from
+   the extrinsic); eq. (3) ``H = f R / r`` is kept as a consistency check.
+
+:func:`detect_leds` runs the stages on one image; :func:`detect_log` runs them on every image of
+a log and writes one ``/<robot>/led`` message per detected LED.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vo_mrcl.errors import FrontEndError, LogError, ScenarioError
+from vo_mrcl.geometry import FloatArray, quat_to_rotation
+from vo_mrcl.logio import LogReader, LogWriter, parse_topic
+from vo_mrcl.records import Image, LedObservation
+from vo_mrcl.scenario import Camera, Led, Scenario, parse_scenario
+
+NAN = float("nan")
+
+
+# --- settings and results ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrontEndSettings:
+    """Tuning of the LED front end; the defaults are what the benchmark measures."""
+
+    subsample: int = 0  # ROI search subsampling factor; 0 = from the smallest expected LED
+    max_subsample: int = 8
+    min_contrast_dn: float = 20.0  # LED plateau above background, grey levels
+    threshold_sigma: float = 8.0  # binarization threshold in background noise sigmas
+    min_radius_px: float = 3.0  # smaller blobs are not LEDs
+    min_fill: float = 0.35  # closed blob area / area of its bounding ellipse (disk template)
+    border_margin_px: float = 1.0  # a disk closer than this to the border is cut (rule 8)
+    lit_level: float = 0.75  # rows at least this lit (of the envelope) give chords
+    period_tolerance: float = 0.06  # relative period error accepted for an ID
+    period_sigma_floor: float = 0.01  # relative period sigma never believed below this
+    min_id_confidence: float = 0.9  # below this the LED is reported with led_id = 0
+    radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
+    pixel_sigma_floor_px: float = 0.05  # model error floor added to the fit's sigma
+
+    def __post_init__(self) -> None:
+        checks = {
+            "subsample": self.subsample >= 0,
+            "max_subsample": self.max_subsample >= 1,
+            "min_contrast_dn": self.min_contrast_dn > 0,
+            "threshold_sigma": self.threshold_sigma > 0,
+            "min_radius_px": self.min_radius_px > 0,
+            "min_fill": 0 < self.min_fill <= 1,
+            "border_margin_px": self.border_margin_px >= 0,
+            "lit_level": 0.5 < self.lit_level < 1,
+            "period_tolerance": 0 < self.period_tolerance < 0.5,
+            "period_sigma_floor": self.period_sigma_floor > 0,
+            "min_id_confidence": 0 <= self.min_id_confidence <= 1,
+            "radius_height_tolerance": self.radius_height_tolerance > 0,
+            "pixel_sigma_floor_px": self.pixel_sigma_floor_px >= 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise FrontEndError(f"FrontEndSettings.{name} = {getattr(self, name)!r} is out "
+                                    "of range; see the field's comment for valid values")
+
+
+@dataclass(frozen=True)
+class DiskFit:
+    """Sub-pixel LED disk in full-image pixels."""
+
+    u: float
+    v: float
+    radius_px: float
+    covariance: FloatArray  # (2, 2) of (u, v), px^2
+    rows_used: int
+
+
+@dataclass(frozen=True)
+class StripeDecode:
+    """Stripe period and the LED it identifies."""
+
+    period_rows: float  # NaN if fewer than two stripe transitions are inside the disk
+    led_id: int  # 0 = ambiguous or unknown
+    confidence: float  # posterior of the best candidate, 0..1
+    best_id: int  # the nearest candidate even when ambiguous (0 if none)
+    transitions: int
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One LED found in one image.
+
+    ``position_camera_m`` (3,) is in the optical frame; ``pixel_covariance`` (2, 2) in px^2.
+    ``height_from_radius_m`` is eq. (3) ``f R / r``; ``height_from_map_m`` is the LED height
+    above the camera from the map and the extrinsic (eq. 4). ``radius_consistent`` is False when
+    they disagree by more than the settings' tolerance: a wrong ID or a reflection.
+    """
+
+    u: float
+    v: float
+    radius_px: float
+    led_id: int
+    id_confidence: float
+    stripe_period_rows: float
+    position_camera_m: FloatArray
+    pixel_covariance: FloatArray
+    height_from_radius_m: float
+    height_from_map_m: float
+    radius_consistent: bool
+    contrast_dn: float
+    transitions: int
+
+    def to_observation(self, robot: str, stamp_ns: int, leds: Mapping[int, Led]) -> LedObservation:
+        """The contract message (``position_world`` from the map, NaN when not decoded)."""
+        led = leds.get(self.led_id) if self.led_id else None
+        world = tuple(float(c) for c in led.position_world_m) if led else (NAN, NAN, NAN)
+        return LedObservation(
+            robot=robot,
+            stamp_ns=stamp_ns,
+            led_id=self.led_id,
+            position_world_m=world,  # type: ignore[arg-type]
+            position_camera_m=tuple(float(c) for c in self.position_camera_m),  # type: ignore[arg-type]
+            u=self.u,
+            v=self.v,
+            radius_px=self.radius_px,
+            pixel_covariance=tuple(float(c) for c in self.pixel_covariance.ravel()),
+            frame_id=f"{robot}/camera_optical",
+        )
+
+
+# --- stage 1: candidates -------------------------------------------------------------------------
+
+
+def stripe_periods_rows(camera: Camera, leds: Mapping[int, Led]) -> dict[int, float]:
+    """Stripe period in rows of every LED: ``1 / (f * row_time)`` (the contract's model)."""
+    return {i: 1.0 / (led.frequency_hz * camera.row_time_s) for i, led in leds.items()}
+
+
+def expected_radius_px(camera: Camera, led: Led) -> float:
+    """Eq. (3) inverted: ``r = f R / H`` with H from the map and the camera height; NaN if unknown."""
+    height = led.position_world_m[2] - camera.translation_base_camera_m[2]
+    if height <= 0:
+        return NAN
+    return math.sqrt(camera.fx * camera.fy) * led.radius_m / height
+
+
+def subsample_factor(camera: Camera, leds: Mapping[int, Led], settings: FrontEndSettings) -> int:
+    """ROI search factor: explicit, or a quarter of half the smallest expected LED radius."""
+    if settings.subsample:
+        return settings.subsample
+    radii = [r for r in (expected_radius_px(camera, led) for led in leds.values())
+             if math.isfinite(r)]
+    if not radii:
+        return 1
+    # Half the expected radius allows for tilt and a poorly known LED size; 4 subsampled
+    # pixels across that still make a blob the threshold cannot miss.
+    return int(max(1, min(settings.max_subsample, (0.5 * min(radii)) // 4)))
+
+
+@dataclass(frozen=True)
+class _Background:
+    level: float
+    sigma: float
+
+
+def _background(small: np.ndarray) -> _Background:
+    """Median and robust sigma of the (mostly LED-free) subsampled image, from its histogram."""
+    hist = np.bincount(small.ravel(), minlength=256).astype(np.float64)
+    cdf = np.cumsum(hist)
+    half = 0.5 * cdf[-1]
+    median = float(np.searchsorted(cdf, half))
+    dev = np.abs(np.arange(256) - median)
+    order = np.argsort(dev, kind="stable")
+    mad_idx = np.searchsorted(np.cumsum(hist[order]), half)
+    mad = float(dev[order[min(mad_idx, 255)]])
+    return _Background(median, max(1.4826 * mad, 0.5))
+
+
+def find_candidates(
+    grey: np.ndarray,
+    camera: Camera,
+    leds: Mapping[int, Led],
+    settings: FrontEndSettings,
+) -> tuple[list[tuple[int, int, int, int]], _Background]:
+    """Stage 1: padded full-resolution ROIs ``(x0, y0, x1, y1)`` (exclusive ends) of LED blobs."""
+    H, W = grey.shape
+    k = subsample_factor(camera, leds, settings)
+    if k > 1:
+        small = cv2.resize(grey, (max(1, W // k), max(1, H // k)), interpolation=cv2.INTER_AREA)
+    else:
+        small = grey
+    sh, sw = small.shape
+    sx, sy = W / sw, H / sh
+    bg = _background(small)
+    thr = bg.level + max(0.5 * settings.min_contrast_dn, settings.threshold_sigma * bg.sigma)
+    mask = (small > thr).astype(np.uint8)
+    if not mask.any():
+        return [], bg
+    periods = stripe_periods_rows(camera, leds)
+    half_period = 0.5 * max(periods.values()) if periods else 0.0
+    kh = int(math.ceil(half_period / sy)) + 2
+    kh = max(3, min(kh, sh))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((kh, 1), np.uint8))
+    mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    min_diam_small = 2.0 * settings.min_radius_px / max(sx, sy)
+    rois = []
+    for x, y, w, h, area in stats[1:]:
+        # Disk template: a blob no smaller than the smallest LED, round, and filling its ellipse
+        # (the dilation adds a ring of one small pixel, so compare with the grown template).
+        if max(w, h) < min_diam_small or area < 2:
+            continue
+        if area < settings.min_fill * math.pi / 4 * w * h:
+            continue
+        pad_x = 0.25 * w * sx + 2 * sx + 3
+        pad_y = 0.25 * h * sy + 2 * sy + 3
+        x0 = max(0, int(x * sx - pad_x))
+        y0 = max(0, int(y * sy - pad_y))
+        x1 = min(W, int(math.ceil((x + w) * sx + pad_x)))
+        y1 = min(H, int(math.ceil((y + h) * sy + pad_y)))
+        rois.append((x0, y0, x1, y1))
+    return rois, bg
+
+
+# --- stage 2: geometry ---------------------------------------------------------------------------
+
+
+def _running_max(profile: np.ndarray, window: int) -> np.ndarray:
+    """Max over ``window`` rows centred on each row (the lit-stripe envelope)."""
+    window = max(1, window | 1)
+    col = profile.astype(np.float32).reshape(-1, 1)
+    return cv2.dilate(col, np.ones((window, 1), np.uint8),
+                      borderType=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+
+
+def _chords(
+    A: np.ndarray, rows: np.ndarray, levels: np.ndarray, centre_col: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel left/right half-level crossings of ``rows`` around ``centre_col``.
+
+    Each row has its own threshold ``levels`` because rows at a stripe edge are only partly
+    exposed. Returns (left, right, ok) in ROI columns; ``ok`` is False where the run of bright
+    pixels reaches the ROI side or does not contain the centre column.
+    """
+    block = A[rows]
+    n, w = block.shape
+    c = np.clip(np.round(centre_col).astype(int), 1, w - 2)
+    above = block >= levels[:, None]
+    cols = np.arange(w)[None, :]
+    # Largest dark column left of the centre, smallest dark column right of it.
+    dark_left = np.where(~above & (cols < c[:, None]), cols, -1).max(axis=1)
+    dark_right = np.where(~above & (cols > c[:, None]), cols, w).min(axis=1)
+    ok = (dark_left >= 0) & (dark_right <= w - 1) & above[np.arange(n), c]
+    jl = np.clip(dark_left, 0, w - 2)
+    jr = np.clip(dark_right, 1, w - 1)
+    idx = np.arange(n)
+    a0, a1 = block[idx, jl], block[idx, jl + 1]
+    b0, b1 = block[idx, jr - 1], block[idx, jr]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        left = jl + (levels - a0) / (a1 - a0)
+        right = jr - 1 + (b0 - levels) / (b0 - b1)
+    ok &= np.isfinite(left) & np.isfinite(right) & (right > left)
+    return left, right, ok
+
+
+def _fit_circle_rows(
+    y: np.ndarray, left: np.ndarray, right: np.ndarray, v0: float, r0: float
+) -> tuple[float, float, float, FloatArray] | None:
+    """(u, v, r, cov(u, v)) from chords: midpoints give u, ``w^2 + t^2 = c + 2 dv t`` gives v, r."""
+    mid = 0.5 * (left + right)
+    half = 0.5 * (right - left)
+    if len(y) < 3:
+        return None
+    # Near the top and bottom a chord end is nearly horizontal: its crossing along the row is
+    # ill-conditioned, so those rows are left out of the v, r fit (but kept for u).
+    t = y - v0
+    use = half >= 0.3 * r0
+    if use.sum() < 3 or np.ptp(t[use]) < 0.2 * r0:
+        return None
+    tw, hw = t[use], half[use]
+    wgt = 1.0 / hw  # residual in w^2 is 2 w dw: weight to make it a residual in w
+    M = np.stack([np.ones_like(tw), 2.0 * tw], axis=1) * wgt[:, None]
+    b = (hw * hw + tw * tw) * wgt
+    sol, *_ = np.linalg.lstsq(M, b, rcond=None)
+    c, dv = float(sol[0]), float(sol[1])
+    r2 = c + dv * dv
+    if r2 <= 0:
+        return None
+    r = math.sqrt(r2)
+    v = v0 + dv
+    # Uncertainties from the scatter of the residuals (in px of chord half-width).
+    res_w = (b - M @ sol) / 2.0
+    dof = max(1, len(tw) - 2)
+    s2_w = float(res_w @ res_w) / dof
+    try:
+        cov_sol = np.linalg.inv(M.T @ M) * (4.0 * s2_w)
+        var_v = float(cov_sol[1, 1])
+    except np.linalg.LinAlgError:
+        var_v = NAN
+    var_u = float(np.var(mid)) / max(1, len(mid) - 1) if len(mid) > 1 else NAN
+    u = float(np.mean(mid))
+    return u, v, r, np.diag([var_u, var_v])
+
+
+def measure_disk(
+    A: np.ndarray,
+    background: float,
+    plateau: float,
+    periods_rows: list[float],
+    settings: FrontEndSettings,
+) -> tuple[DiskFit, np.ndarray, np.ndarray] | None:
+    """Stage 2 on one ROI ``A`` (h, w) float: the disk, and the row profile for stage 3.
+
+    Returns (fit in ROI pixels, rows (n,), lit fraction of each row (n,)) or None when no disk
+    can be fitted. The lit fraction is the row's mean inside the disk's central chord, relative
+    to the running envelope of lit rows, so a non-uniform LED still gives 0..1 stripes.
+    """
+    h, w = A.shape
+    contrast = plateau - background
+    on = A > background + 0.5 * contrast
+    row_any = on.any(axis=1)
+    rows = np.flatnonzero(row_any)
+    if len(rows) < 3:
+        return None
+    # Pass 1: integer chords of the binary mask give a rough circle.
+    first = np.argmax(on[rows], axis=1)
+    last = w - 1 - np.argmax(on[rows, ::-1], axis=1)
+    mid0 = 0.5 * (first + last)
+    u0 = float(np.median(mid0))
+    half0 = 0.5 * (last - first + 1)
+    rough = _fit_circle_rows(rows.astype(float), first - 0.5, last + 0.5,
+                             float(np.mean(rows)), float(half0.max()))
+    if rough is None or not (0.5 * half0.max() <= rough[2] <= 2.0 * half0.max() + 2):
+        u, v, r = u0, 0.5 * (rows[0] + rows[-1]), max(float(half0.max()),
+                                                       0.5 * (rows[-1] - rows[0] + 1))
+    else:
+        u, v, r = rough[0], rough[1], rough[2]
+    window = int(math.ceil(max(periods_rows))) + 3 if periods_rows else int(2 * r)
+    fit: DiskFit | None = None
+    ys = prof_s = np.zeros(0)
+    for _ in range(2):  # pass 2 twice: the second uses the refined circle for the masks
+        y_lo = max(0, int(math.ceil(v - r)))
+        y_hi = min(h - 1, int(math.floor(v + r)))
+        if y_hi - y_lo < 2:
+            return None
+        ys = np.arange(y_lo, y_hi + 1)
+        hw = np.sqrt(np.maximum(r * r - (ys - v) ** 2, 0.0))
+        cols = np.arange(w)
+        central = np.abs(cols[None, :] - u) <= np.maximum(0.6 * hw, 1.0)[:, None]
+        block = A[ys]
+        npx = central.sum(axis=1)
+        prof = np.where(npx > 0, (block * central).sum(axis=1) / np.maximum(npx, 1), background)
+        env = _running_max(prof, window)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            prof_s = np.clip((prof - background) / np.maximum(env - background, 1e-6), -1, 2)
+        lit = (prof_s >= settings.lit_level) & (prof - background >= 0.5 * settings.min_contrast_dn)
+        lit_rows = ys[lit]
+        if len(lit_rows) < 3:
+            return None
+        levels = background + 0.5 * (prof[lit] - background)
+        left, right, ok = _chords(A, lit_rows, levels, np.full(len(lit_rows), u))
+        if ok.sum() < 3:
+            return None
+        res = _fit_circle_rows(lit_rows[ok].astype(float), left[ok], right[ok], v, r)
+        if res is None:
+            return None
+        u, v, r, cov = res
+        fit = DiskFit(u, v, r, cov, int(ok.sum()))
+    assert fit is not None
+    return fit, ys, prof_s
+
+
+# --- stage 3: ID ---------------------------------------------------------------------------------
+
+
+def _transitions(ys: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Sub-row positions where the lit fraction crosses 0.5, with hysteresis against noise."""
+    state = s[0] >= 0.5
+    out = []
+    last_cross = 0
+    for i in range(1, len(s)):
+        if state and s[i] < 0.35 or (not state and s[i] > 0.65):
+            # Find the 0.5 crossing between the last row of the old state and this one.
+            j = i
+            while j > last_cross + 1 and (s[j - 1] >= 0.5) != state:
+                j -= 1
+            a, b = s[j - 1], s[j]
+            frac = (0.5 - a) / (b - a) if b != a else 0.5
+            out.append(ys[j - 1] + float(np.clip(frac, 0.0, 1.0)))
+            state = not state
+            last_cross = i
+    return np.asarray(out)
+
+
+def decode_stripes(
+    ys: np.ndarray,
+    lit_fraction: np.ndarray,
+    v: float,
+    radius_px: float,
+    periods_rows: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> StripeDecode:
+    """Stage 3: stripe period from the transitions inside the disk, matched to the LED periods.
+
+    Rows within 1.5 px of the disk's top and bottom are left out, so every run boundary left is a
+    stripe edge and not the disk's edge. Transition k sits at ``a + k h (+ d for odd k)``: h is
+    half the period, d absorbs a duty cycle that is not 50 %.
+    """
+    inside = np.abs(ys - v) <= radius_px - 1.5
+    e = _transitions(ys[inside], lit_fraction[inside]) if inside.sum() >= 3 else np.zeros(0)
+    n = len(e)
+    if n < 2 or not periods_rows:
+        return StripeDecode(NAN, 0, 0.0, 0, n)
+    k = np.arange(n, dtype=float)
+    keep = np.ones(n, bool)
+    period = NAN
+    sigma = NAN
+    for _ in range(n):
+        kk, ee = k[keep], e[keep]
+        cols = [np.ones_like(kk), kk]
+        if keep.sum() >= 5:
+            cols.append((kk % 2).astype(float))
+        M = np.stack(cols, axis=1)
+        sol, *_ = np.linalg.lstsq(M, ee, rcond=None)
+        res = ee - M @ sol
+        h = float(sol[1])
+        dof = len(ee) - M.shape[1]
+        s2 = max(float(res @ res) / dof, 0.05**2) if dof > 0 else 0.3**2
+        try:
+            sigma = 2.0 * math.sqrt(s2 * float(np.linalg.inv(M.T @ M)[1, 1]))
+        except np.linalg.LinAlgError:
+            sigma = NAN
+        period = 2.0 * h
+        worst = int(np.argmax(np.abs(res)))
+        # A transition off the line by more than a fifth of the half period is not a stripe
+        # edge (a blemish, a reflection): drop it and refit while enough are left.
+        if abs(res[worst]) > max(1.0, 0.2 * abs(h)) and keep.sum() > 3:
+            keep[np.flatnonzero(keep)[worst]] = False
+            continue
+        break
+    if not (period > 0 and math.isfinite(sigma)):
+        return StripeDecode(NAN, 0, 0.0, 0, n)
+    return match_period(period, sigma, periods_rows, settings, n)
+
+
+def match_period(
+    period: float,
+    sigma: float,
+    periods_rows: Mapping[int, float],
+    settings: FrontEndSettings,
+    transitions: int = 0,
+) -> StripeDecode:
+    """Posterior over the scenario's LEDs of a measured period (Gaussian in relative error).
+
+    An 'unknown LED' hypothesis at the tolerance keeps a lone candidate from getting full
+    confidence when it only just fits.
+    """
+    rel_sigma = max(sigma / period, settings.period_sigma_floor)
+    tol = settings.period_tolerance
+    errors = {i: period / p - 1.0 for i, p in periods_rows.items()}
+    like = {i: math.exp(-0.5 * (err / rel_sigma) ** 2)
+            for i, err in errors.items() if abs(err) <= tol}
+    best = min(errors, key=lambda i: abs(errors[i]))
+    if not like:
+        return StripeDecode(period, 0, 0.0, 0, transitions)
+    outlier = math.exp(-0.5 * (tol / rel_sigma) ** 2)
+    total = sum(like.values()) + outlier
+    conf = like[best] / total
+    led_id = best if conf >= settings.min_id_confidence else 0
+    return StripeDecode(period, led_id, conf, best, transitions)
+
+
+# --- stage 4: camera-frame position --------------------------------------------------------------
+
+
+def position_camera(
+    camera: Camera, u: float, v: float, height_m: float
+) -> FloatArray:
+    """Eqs. (1)-(5) in the contract's frame: the LED centre at ``height_m`` above the camera.
+
+    Eqs. (1)-(2) become the undistorted normalized coordinates (x/z, y/z) of the pixel; eq. (5)
+    scales the ray so that its vertical component is the height (z = H for an upward camera).
+    With a tilted mount, 'vertical' is the floor's normal seen in the optical frame.
+    """
+    xn, yn = camera.normalized(np.array([u, v], dtype=float))
+    ray = np.array([xn, yn, 1.0])
+    up = quat_to_rotation(camera.quat_base_camera_xyzw).T @ np.array([0.0, 0.0, 1.0])
+    along = float(up @ ray)
+    if along <= 1e-9 or not math.isfinite(height_m):
+        return np.full(3, NAN)
+    return ray * (height_m / along)
+
+
+# --- the whole front end on one image ------------------------------------------------------------
+
+
+def detect_leds(
+    grey: np.ndarray,
+    camera: Camera,
+    leds: Mapping[int, Led],
+    settings: FrontEndSettings | None = None,
+) -> list[Detection]:
+    """Every fully visible LED in one (H, W) uint8 image, in order of ``v`` then ``u``."""
+    settings = settings or FrontEndSettings()
+    if not isinstance(grey, np.ndarray) or grey.ndim != 2 or grey.dtype != np.uint8:
+        what = (f"{grey.dtype} array of shape {grey.shape}" if isinstance(grey, np.ndarray)
+                else type(grey).__name__)
+        raise FrontEndError(f"image: got a {what}; pass a (height, width) uint8 grey image")
+    H, W = grey.shape
+    if (W, H) != (camera.width, camera.height):
+        raise FrontEndError(f"image is {W}x{H} but the scenario camera is "
+                            f"{camera.width}x{camera.height}; fix [camera] width/height or "
+                            "give this robot's own [robots.camera]")
+    periods = stripe_periods_rows(camera, leds)
+    rois, bg = find_candidates(grey, camera, leds, settings)
+    found: list[Detection] = []
+    for roi in rois:
+        det = _detect_in_roi(grey, roi, bg, camera, leds, periods, settings)
+        if det is None:
+            continue
+        # Two blobs of one LED (stripes the closing did not bridge) give one detection.
+        dup = next((i for i, d in enumerate(found)
+                    if math.hypot(d.u - det.u, d.v - det.v) < max(d.radius_px, det.radius_px)),
+                   None)
+        if dup is None:
+            found.append(det)
+        elif det.transitions > found[dup].transitions:
+            found[dup] = det
+    found.sort(key=lambda d: (d.v, d.u))
+    return found
+
+
+def _detect_in_roi(
+    grey: np.ndarray,
+    roi: tuple[int, int, int, int],
+    bg: _Background,
+    camera: Camera,
+    leds: Mapping[int, Led],
+    periods: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> Detection | None:
+    H, W = grey.shape
+    x0, y0, x1, y1 = roi
+    for _ in range(3):  # grow the ROI while the LED reaches one of its inner sides
+        A = grey[y0:y1, x0:x1].astype(np.float32)
+        border = np.concatenate([A[0], A[-1], A[:, 0], A[:, -1]])
+        background = float(np.median(border))
+        peak = float(A.max())
+        if peak - background < settings.min_contrast_dn:
+            return None
+        bright = A[A > background + 0.5 * (peak - background)]
+        plateau = float(np.median(bright))
+        on = A > background + 0.5 * (plateau - background)
+        grow = [on[:, 0].any() and x0 > 0, on[0].any() and y0 > 0,
+                on[:, -1].any() and x1 < W, on[-1].any() and y1 < H]
+        if not any(grow):
+            break
+        dx, dy = (x1 - x0) // 2 + 2, (y1 - y0) // 2 + 2
+        x0 = max(0, x0 - dx) if grow[0] else x0
+        y0 = max(0, y0 - dy) if grow[1] else y0
+        x1 = min(W, x1 + dx) if grow[2] else x1
+        y1 = min(H, y1 + dy) if grow[3] else y1
+    else:
+        return None
+    # A lit pixel on the image border means the disk is cut (contract rule 8).
+    if (x0 == 0 and on[:, 0].any()) or (y0 == 0 and on[0].any()) or \
+            (x1 == W and on[:, -1].any()) or (y1 == H and on[-1].any()):
+        return None
+    measured = measure_disk(A, background, plateau, list(periods.values()), settings)
+    if measured is None:
+        return None
+    fit, ys, lit_fraction = measured
+    u, v, r = fit.u + x0, fit.v + y0, fit.radius_px
+    m = settings.border_margin_px
+    if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
+            or v + r > H - 1 - m:
+        return None
+    ident = decode_stripes(ys, lit_fraction, fit.v, r, periods, settings)
+    f = math.sqrt(camera.fx * camera.fy)
+    led = leds.get(ident.led_id) if ident.led_id else None
+    radii = {led_.radius_m for led_ in leds.values()}
+    if led is not None:
+        height_map = led.position_world_m[2] - camera.translation_base_camera_m[2]
+        height_radius = f * led.radius_m / r  # eq. (3)
+        consistent = abs(height_radius / height_map - 1.0) <= settings.radius_height_tolerance
+        pos = position_camera(camera, u, v, height_map)
+    else:
+        height_map = NAN
+        # Undecoded: eq. (3) still gives a height if every LED has the same radius.
+        height_radius = f * radii.pop() / r if len(radii) == 1 else NAN
+        consistent = True
+        pos = position_camera(camera, u, v, height_radius)
+    floor2 = settings.pixel_sigma_floor_px ** 2
+    cov = np.nan_to_num(fit.covariance, nan=1.0) + np.eye(2) * floor2
+    return Detection(
+        u=u, v=v, radius_px=r, led_id=ident.led_id, id_confidence=ident.confidence,
+        stripe_period_rows=ident.period_rows, position_camera_m=pos, pixel_covariance=cov,
+        height_from_radius_m=height_radius, height_from_map_m=height_map,
+        radius_consistent=consistent, contrast_dn=plateau - background,
+        transitions=ident.transitions,
+    )
+
+
+# --- log to log ----------------------------------------------------------------------------------
+
+
+@dataclass
+class DetectSummary:
+    """What :func:`detect_log` did."""
+
+    images: int = 0
+    detections: int = 0
+    decoded: int = 0  # detections with led_id != 0
+    inconsistent: int = 0  # decoded detections whose eq. (3) height disagrees with the map
+    copied_messages: int = 0
+    replaced_led_messages: int = 0  # input /<robot>/led messages of robots whose images we read
+    per_robot: dict[str, int] = field(default_factory=dict)  # detections per robot
+    skipped_robots: list[str] = field(default_factory=list)  # images of robots not in scenario
+    detect_s: float = 0.0  # time in detect_leds
+    elapsed_s: float = 0.0
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.images / self.elapsed_s if self.elapsed_s > 0 else NAN
+
+
+def detect_log(
+    in_path: str | Path,
+    out_path: str | Path,
+    scenario: Scenario,
+    *,
+    settings: FrontEndSettings | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    overwrite: bool = False,
+) -> DetectSummary:
+    """Copy a log, adding one ``/<robot>/led`` message per LED found in each image.
+
+    Every message is copied through unchanged except the input's ``/<robot>/led`` messages of
+    robots whose images are processed (the new ones replace them). The input's embedded
+    scenario is carried over (else ``scenario`` is embedded). ``progress(done, total)`` is
+    called per message (total is 0 for an unindexed log).
+    """
+    settings = settings or FrontEndSettings()
+    in_path, out_path = Path(in_path), Path(out_path)
+    if in_path.resolve() == out_path.resolve():
+        raise FrontEndError(f"{out_path}: is the input log; give another output path")
+    summary = DetectSummary()
+    start = time.perf_counter()
+    with LogReader(in_path) as reader:
+        topics = reader.topics()
+        total = sum(t.message_count for t in topics)
+        imaged = {t.robot for t in topics if t.kind is Image}
+        known = set(scenario.names)
+        summary.skipped_robots = sorted(imaged - known)
+        embedded = reader.scenario_text()
+        text = embedded if embedded is not None else (scenario.text or None)
+        done = 0
+        with LogWriter(out_path, scenario_text=text, overwrite=overwrite) as writer:
+            for schema, channel, message in reader.raw_messages():
+                robot, kind, _ = parse_topic(channel.topic)
+                if kind is LedObservation and robot in imaged and robot in known:
+                    summary.replaced_led_messages += 1
+                elif kind is Image and robot in known:
+                    writer.copy_raw(schema, channel, message)
+                    summary.copied_messages += 1
+                    for record in reader.decode(schema, channel, message):
+                        assert isinstance(record, Image)
+                        _detect_image(record, channel.topic, scenario, settings, writer, summary,
+                                      in_path)
+                else:
+                    writer.copy_raw(schema, channel, message)
+                    summary.copied_messages += 1
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+    summary.elapsed_s = time.perf_counter() - start
+    return summary
+
+
+def _detect_image(
+    image: Image,
+    topic: str,
+    scenario: Scenario,
+    settings: FrontEndSettings,
+    writer: LogWriter,
+    summary: DetectSummary,
+    path: Path,
+) -> None:
+    camera = scenario.robot(image.robot).camera
+    grey = image.grey()
+    t0 = time.perf_counter()
+    try:
+        found = detect_leds(grey, camera, scenario.leds, settings)
+    except FrontEndError as err:
+        raise FrontEndError(f"{path}: {topic} at {image.stamp_ns} ns: {err}") from err
+    summary.detect_s += time.perf_counter() - t0
+    summary.images += 1
+    for det in found:
+        writer.write(det.to_observation(image.robot, image.stamp_ns, scenario.leds))
+    summary.detections += len(found)
+    summary.decoded += sum(1 for d in found if d.led_id)
+    summary.inconsistent += sum(1 for d in found if d.led_id and not d.radius_consistent)
+    summary.per_robot[image.robot] = summary.per_robot.get(image.robot, 0) + len(found)
+
+
+def scenario_from_log(path: str | Path) -> Scenario:
+    """The scenario embedded in a log (for ``detect`` without ``--scenario``)."""
+    with LogReader(path) as reader:
+        text = reader.scenario_text()
+    if text is None:
+        raise LogError(f"{path}: has no embedded scenario.toml; pass a scenario file")
+    try:
+        return parse_scenario(text, source=f"{path}:scenario.toml")
+    except ScenarioError:
+        raise

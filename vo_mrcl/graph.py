@@ -1,0 +1,545 @@
+"""The factor graph of VO-MRCL: nodes, factors, seeds, gating and odometry calibration.
+
+Variables: one ``Pose2`` T_world_base per robot per node time. Node times are the LED
+observation times (image stamp + row ``v`` * row time + half the exposure, the paper's
+rolling-shutter camera), the middle of every camera frame without an LED, and a steady
+``node_rate_hz`` fill wherever frames are missing, so every frame of every robot has an estimate.
+
+Factors (all C++, so linearization never calls Python):
+- odometry: ``BetweenFactorPose2`` of the odometry's relative motion (eqs. 6-8) between
+  consecutive nodes, interpolated at node times and corrected by the robot's odometry
+  calibration; sigmas grow with distance and turn (:func:`vo_mrcl.factors.odometry_sigmas`);
+- LED: ``PlanarProjectionFactor1`` on pixels, or on ``position_camera`` via normalized
+  coordinates (:mod:`vo_mrcl.factors`), with a Huber or Cauchy kernel;
+- initial relative pose (the paper's T21/Q21, eq. 9): a ``BetweenFactorPose2`` between the first
+  poses of a robot and its reference robot, with the scenario's sigmas.
+
+Systematic odometry error (wheel radius errors: distance scale, yaw-rate scale and a yaw drift
+per metre) is estimated per robot by alternation: solve the C++ graph with the current
+calibration, fit the calibration to the solved increments by linear least squares (the exact
+minimiser of the odometry cost for fixed poses), correct the increments and re-solve.
+
+Seeding: closed-form where :mod:`vo_mrcl.closed_form` gives a pose, elsewhere odometry mapped
+into the world by a robust 2-D alignment (Procrustes) of LED footprints in sliding windows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from vo_mrcl import factors
+from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, se2_inverse, wrap_angle
+from vo_mrcl.observations import Observations, RobotObservations
+from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
+
+Progress = Callable[[float], None]
+
+ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
+SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
+CALIB_PRIOR_SIGMA = (0.05, 0.05, 0.05)  # ridge prior: distance scale, yaw scale, yaw rad per m
+
+
+def pose_key(robot_index: int, node: int) -> int:
+    """GTSAM key of node ``node`` of robot ``robot_index``."""
+    return ((robot_index + 1) << ROBOT_KEY_SHIFT) | node
+
+
+@dataclass
+class LedMeasurements:
+    """One robot's LED measurements in arrays (M rows): ``node`` (M,) node index, ``led_world``
+    (M, 3), ``kind`` (M,) 0 = pixel (u, v), 1 = normalized (x/z, y/z) from position_camera,
+    ``value`` (M, 2), ``cov`` (M, 2, 2), ``footprint_base`` (M, 2) the LED's horizontal offset
+    in the base frame (for seeding and gating), ``led_id`` (M,)."""
+
+    node: NDArray[np.int64]
+    led_world: FloatArray
+    kind: NDArray[np.int64]
+    value: FloatArray
+    cov: FloatArray
+    footprint_base: FloatArray
+    led_id: NDArray[np.int64]
+    active: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+
+    def __post_init__(self) -> None:
+        if self.active.shape != self.node.shape:
+            self.active = np.ones(len(self.node), bool)
+
+    def __len__(self) -> int:
+        return len(self.node)
+
+
+@dataclass
+class RobotNodes:
+    """One robot in the graph: node ``stamps_ns`` (N,), raw odometry ``odom`` (N, 3) =
+    T_odom_base at the nodes, and its LED measurements."""
+
+    name: str
+    index: int
+    stamps_ns: NDArray[np.int64]
+    odom: FloatArray
+    leds: LedMeasurements
+    root: str
+    T_root_odom: FloatArray
+    calibration: FloatArray = field(default_factory=lambda: np.array([1.0, 1.0, 0.0]))
+    observable: bool = True
+    reason: str = ""
+    rejected: int = 0
+
+    def key(self, node: int) -> int:
+        return pose_key(self.index, node)
+
+    @property
+    def keys(self) -> list[int]:
+        return [pose_key(self.index, i) for i in range(len(self.stamps_ns))]
+
+    def no_led_intervals(self, min_gap_ns: int) -> NDArray[np.int64]:
+        """(K, 2) start/end of the stretches longer than ``min_gap_ns`` with no LED measurement."""
+        t = np.unique(self.stamps_ns[self.leds.node[self.leds.active]])
+        edges = np.concatenate([[self.stamps_ns[0]], t, [self.stamps_ns[-1]]])
+        gaps = np.diff(edges)
+        idx = np.flatnonzero(gaps > min_gap_ns)
+        return np.stack([edges[idx], edges[idx + 1]], axis=-1).astype(np.int64).reshape(-1, 2)
+
+
+# --- nodes and measurements -----------------------------------------------------------------
+
+
+def node_stamps(ro: RobotObservations, node_rate_hz: float) -> NDArray[np.int64]:
+    """Node times of one robot (see the module docstring), sorted and unique."""
+    cam = ro.camera
+    led_t = np.array([ro.pixel_stamp_ns(o) for o in ro.leds], np.int64)
+    led_frames = {o.stamp_ns for o in ro.leds}
+    middle = int(round((0.5 * cam.readout_s + 0.5 * cam.exposure_s) * 1e9))
+    frames = np.array([s + middle for s in ro.frame_stamps_ns if int(s) not in led_frames],
+                      np.int64)
+    t = np.unique(np.concatenate([led_t, frames]))
+    step = int(round(1e9 / node_rate_hz))
+    lo, hi = ro.odometry.start_ns, ro.odometry.end_ns
+    if len(t) == 0:
+        return np.arange(lo, hi + 1, step, dtype=np.int64)
+    # Fill gaps in the frames (and the log's ends) with a steady rate: no hole in the output.
+    edges = np.concatenate([[min(lo, t[0])], t, [max(hi, t[-1])]])
+    fills = [np.arange(a + step, b - step // 2, step, dtype=np.int64)
+             for a, b in zip(edges[:-1], edges[1:], strict=True) if b - a > 1.5 * step]
+    return np.unique(np.concatenate([t, *fills])) if fills else t
+
+
+def footprint_in_base(camera, kind: int, value: FloatArray, led_z_m: float) -> FloatArray:
+    """Horizontal offset (2,) of the LED from the base, from a pixel or normalized measurement
+    and the LED's known height (eqs. 3-5 with the camera's real extrinsic)."""
+    T = camera.T_base_camera
+    xy = camera.normalized(value) if kind == 0 else np.asarray(value, float)
+    ray = T[:3, :3] @ np.array([xy[0], xy[1], 1.0])
+    if ray[2] <= 1e-6:
+        return np.array([np.nan, np.nan])
+    s = (led_z_m - T[2, 3]) / ray[2]
+    return (T[:3, 3] + s * ray)[:2]
+
+
+def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenario,
+                     noise: NoiseSettings) -> LedMeasurements:
+    """LED measurements of one robot, attached to their nodes."""
+    rows: list[tuple] = []
+    for obs in ro.leds:
+        led = scenario.leds[obs.led_id]
+        world = np.asarray(led.position_world_m, float)
+        t = ro.pixel_stamp_ns(obs)
+        node = int(np.searchsorted(stamps_ns, t))
+        if obs.has_pixels:
+            cov = obs.pixel_cov
+            if not np.any(cov):
+                cov = np.eye(2) * noise.pixel_sigma ** 2
+            kind, value = 0, np.array([obs.u, obs.v])
+        else:
+            p = np.asarray(obs.position_camera_m, float)
+            pcov = obs.position_cov
+            if not np.any(pcov):
+                pcov = np.eye(3) * noise.position_camera_sigma ** 2
+            if p[2] <= factors.MIN_DEPTH_M:
+                continue
+            value, cov = factors.position_camera_measurement(p, pcov)
+            kind = 1
+        foot = footprint_in_base(ro.camera, kind, value, world[2])
+        if not np.all(np.isfinite(foot)):
+            continue
+        rows.append((node, world, kind, value, cov, foot, obs.led_id))
+    if not rows:
+        z2 = np.zeros((0, 2))
+        return LedMeasurements(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64),
+                               z2, np.zeros((0, 2, 2)), z2, np.zeros(0, np.int64))
+    cols = list(zip(*rows, strict=True))
+    return LedMeasurements(np.array(cols[0], np.int64), np.array(cols[1]),
+                           np.array(cols[2], np.int64), np.array(cols[3]), np.array(cols[4]),
+                           np.array(cols[5]), np.array(cols[6], np.int64))
+
+
+# --- odometry increments and calibration ------------------------------------------------------
+
+
+def odometry_increments(odom: FloatArray) -> FloatArray:
+    """Relative motions (N-1, 3) between consecutive odometry poses (N, 3)."""
+    return se2_between(odom[:-1], odom[1:])
+
+
+def correct_increments(inc: FloatArray, calib: FloatArray) -> FloatArray:
+    """Apply a calibration (distance scale, yaw scale, yaw per metre) to increments (K, 3).
+
+    For a differential drive with wheel radius errors e_l, e_r and separation b, the reported
+    distance is d (1 + (e_l + e_r) / 2) and the reported turn is dtheta (1 + (e_l + e_r) / 2) +
+    d (e_r - e_l) / b: a scale on distance, a scale on turn and a turn per distance.
+    """
+    s_d, s_a, c = calib
+    d = np.sign(inc[:, 0]) * np.hypot(inc[:, 0], inc[:, 1])
+    dth = s_a * inc[:, 2] + c * d
+    rot = 0.5 * (dth - inc[:, 2])  # the chord direction turns by half the change in turn
+    cr, sr = np.cos(rot), np.sin(rot)
+    x = s_d * (cr * inc[:, 0] - sr * inc[:, 1])
+    y = s_d * (sr * inc[:, 0] + cr * inc[:, 1])
+    return np.stack([x, y, dth], axis=-1)
+
+
+def fit_calibration(raw_inc: FloatArray, solved_inc: FloatArray, sigmas: FloatArray
+                    ) -> FloatArray:
+    """Least-squares calibration mapping raw increments (K, 3) to solved ones (K, 3).
+
+    Weighted by the odometry sigmas (K, 3), with a weak ridge prior towards no correction, so it
+    is the minimiser of the graph's odometry cost for the solved poses (one block of a
+    coordinate descent on poses and calibration).
+    """
+    w_xy = 1.0 / sigmas[:, 0] ** 2
+    w_a = 1.0 / sigmas[:, 2] ** 2
+    p = np.array(CALIB_PRIOR_SIGMA) ** -2.0
+    num = np.sum(w_xy * (solved_inc[:, 0] * raw_inc[:, 0] + solved_inc[:, 1] * raw_inc[:, 1]))
+    den = np.sum(w_xy * (raw_inc[:, 0] ** 2 + raw_inc[:, 1] ** 2))
+    s_d = (num + p[0]) / (den + p[0])
+    d = np.sign(raw_inc[:, 0]) * np.hypot(raw_inc[:, 0], raw_inc[:, 1])
+    A = np.stack([raw_inc[:, 2], d], axis=-1)
+    turn = raw_inc[:, 2] + wrap_angle(solved_inc[:, 2] - raw_inc[:, 2])
+    N = A.T @ (A * w_a[:, None]) + np.diag(p[1:])
+    b = A.T @ (w_a * turn) + np.array([p[1], 0.0])
+    s_a, c = np.linalg.solve(N, b)
+    return np.array([s_d, s_a, c])
+
+
+# --- seeding ------------------------------------------------------------------------------------
+
+
+def _procrustes(src: FloatArray, dst: FloatArray) -> FloatArray:
+    """Planar rigid transform (x, y, yaw) minimizing |T(src) - dst| (K >= 2 points)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    yaw = math.atan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]),
+                     np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    c, s = math.cos(yaw), math.sin(yaw)
+    t = md - np.array([c * ms[0] - s * ms[1], s * ms[0] + c * ms[1]])
+    return np.array([t[0], t[1], yaw])
+
+
+def _robust_alignment(src: FloatArray, dst: FloatArray, prev: FloatArray | None
+                      ) -> FloatArray | None:
+    """Alignment of footprints to LEDs, trimming outliers (wrong IDs). ``None`` if the points
+    do not fix a rotation and there is no previous alignment to keep it from."""
+    keep = np.ones(len(src), bool)
+    T = None
+    for _ in range(4):
+        spread = np.ptp(dst[keep], axis=0).max() if keep.sum() else 0.0
+        if keep.sum() >= 2 and spread > 0.2:
+            T = _procrustes(src[keep], dst[keep])
+        elif prev is not None and keep.sum() >= 1:
+            # One LED only: keep the previous rotation, fit the translation.
+            moved = se2_compose(np.array([0.0, 0.0, prev[2]]),
+                                np.c_[src[keep], np.zeros(keep.sum())])[:, :2]
+            t = np.median(dst[keep] - moved, axis=0)
+            T = np.array([t[0], t[1], prev[2]])
+        else:
+            return None
+        fitted = se2_compose(T, np.c_[src, np.zeros(len(src))])[:, :2]
+        res = np.hypot(*(fitted - dst).T)
+        new_keep = res < max(0.15, 3.0 * np.median(res[keep]))
+        if np.array_equal(new_keep, keep) or new_keep.sum() < 1:
+            break
+        keep = new_keep
+    return T
+
+
+def seed_tree(robots: list[RobotNodes]) -> dict[str, FloatArray]:
+    """Seed poses (N, 3) for the robots of one relative-pose tree.
+
+    Each LED footprint, mapped through the odometry and the scenario's relative poses into the
+    root robot's odom frame, must land on its LED in the world: a robust Procrustes per window
+    of ``SEED_WINDOW_S`` gives T_world_rootodom piecewise, so odometry drift stays local.
+    """
+    src, dst, times = [], [], []
+    for r in robots:
+        m = r.leds
+        if not len(m):
+            continue
+        inc_poses = r.odom[m.node]
+        base_in_root = se2_compose(r.T_root_odom, inc_poses)
+        q = se2_compose(base_in_root, np.c_[m.footprint_base, np.zeros(len(m))])[:, :2]
+        src.append(q)
+        dst.append(m.led_world[:, :2])
+        times.append(r.stamps_ns[m.node])
+    out: dict[str, FloatArray] = {}
+    if not src:
+        return out
+    S, D, Tm = np.concatenate(src), np.concatenate(dst), np.concatenate(times)
+    t0 = int(Tm.min())
+    win = ((Tm - t0) // int(SEED_WINDOW_S * 1e9)).astype(np.int64)
+    global_T = _robust_alignment(S, D, None)
+    aligned: dict[int, FloatArray] = {}
+    prev = global_T
+    for w in np.unique(win):
+        sel = win == w
+        T = _robust_alignment(S[sel], D[sel], prev)
+        if T is not None:
+            aligned[int(w)] = T
+            prev = T
+    if not aligned:
+        return out
+    wins = np.array(sorted(aligned))
+    for r in robots:
+        w_node = ((r.stamps_ns - t0) // int(SEED_WINDOW_S * 1e9)).astype(np.int64)
+        nearest = wins[np.clip(np.searchsorted(wins, w_node), 0, len(wins) - 1)]
+        Tw = np.stack([aligned[int(w)] for w in nearest])
+        out[r.name] = se2_compose(se2_compose(Tw, r.T_root_odom), r.odom)
+    return out
+
+
+def footprint_residuals(r: RobotNodes, poses: FloatArray) -> FloatArray:
+    """Horizontal distance (M,) between each LED and its footprint seen from ``poses``."""
+    m = r.leds
+    q = se2_compose(poses[m.node], np.c_[m.footprint_base, np.zeros(len(m))])[:, :2]
+    return np.hypot(*(q - m.led_world[:, :2]).T)
+
+
+# --- the problem --------------------------------------------------------------------------------
+
+
+@dataclass
+class Problem:
+    """Everything the batch and online estimators need, built once from Observations."""
+
+    robots: dict[str, RobotNodes]
+    noise: NoiseSettings
+    solver: SolverSettings
+    cameras: dict[str, object]
+    seeds: dict[str, FloatArray]
+    links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def active(self) -> list[RobotNodes]:
+        return [r for r in self.robots.values() if r.observable]
+
+    # -- factors --
+
+    def led_noise(self, cov: FloatArray, robust: bool = True) -> gtsam.noiseModel.Base:
+        base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
+        kernel = self.solver.robust_kernel.lower()
+        if not robust or kernel == "none":
+            return base
+        if kernel == "cauchy":
+            est = gtsam.noiseModel.mEstimator.Cauchy.Create(self.solver.robust_k)
+        else:
+            est = gtsam.noiseModel.mEstimator.Huber.Create(self.solver.robust_k)
+        return gtsam.noiseModel.Robust.Create(est, base)
+
+    def led_factors(self, r: RobotNodes, rows: NDArray[np.int64] | None = None,
+                    robust: bool = True) -> list[gtsam.NonlinearFactor]:
+        """C++ LED factors of robot ``r`` (active measurements, or the given ``rows``)."""
+        cam = self.cameras[r.name]
+        offset, cal = factors.camera_offset(cam), factors.calibration(cam)
+        m = r.leds
+        idx = np.flatnonzero(m.active) if rows is None else rows
+        cache: dict[bytes, gtsam.noiseModel.Base] = {}
+        out = []
+        for i in idx:
+            ck = m.cov[i].tobytes()
+            model = cache.get(ck)
+            if model is None:
+                model = cache[ck] = self.led_noise(m.cov[i], robust)
+            key = r.key(int(m.node[i]))
+            if m.kind[i] == 0:
+                out.append(factors.pixel_factor(key, m.led_world[i], m.value[i], offset, cal,
+                                                model))
+            else:
+                out.append(factors.position_camera_factor(key, m.led_world[i], m.value[i],
+                                                          offset, model))
+        return out
+
+    def odometry(self, r: RobotNodes) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(raw increments, corrected increments, sigmas), each (N-1, 3)."""
+        raw = odometry_increments(r.odom)
+        corr = correct_increments(raw, r.calibration)
+        sig = factors.odometry_sigmas(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], self.noise)
+        return raw, corr, sig
+
+    def odometry_factors(self, r: RobotNodes, start: int = 0, stop: int | None = None
+                         ) -> list[gtsam.NonlinearFactor]:
+        """Between factors of nodes start..stop (increment i joins nodes i and i + 1)."""
+        _, corr, sig = self.odometry(r)
+        stop = len(corr) if stop is None else stop
+        out = []
+        for i in range(start, stop):
+            model = gtsam.noiseModel.Diagonal.Sigmas(sig[i])
+            out.append(gtsam.BetweenFactorPose2(r.key(i), r.key(i + 1), gtsam.Pose2(*corr[i]),
+                                                model))
+        return out
+
+    def link_factors(self) -> list[gtsam.NonlinearFactor]:
+        """Initial relative poses (T21/Q21, eq. 9) as between factors of the first poses."""
+        out = []
+        for ref, child, T21, sigma in self.links:
+            a, b = self.robots[ref], self.robots[child]
+            if not (a.observable and b.observable):
+                continue
+            A, B = se2_inverse(a.odom[0]), b.odom[0]
+            Z = se2_compose(se2_compose(A, T21), B)
+            # Propagate the sigmas of T21 (x, y, yaw in the reference's odom frame) to the
+            # tangent of the between measurement (linear in the perturbation).
+            J = np.zeros((3, 3))
+            eps = 1e-6
+            Zi = gtsam.Pose2(*Z).inverse()
+            for k in range(3):
+                d = np.zeros(3)
+                d[k] = eps
+                Zk = se2_compose(se2_compose(A, T21 + d), B)
+                J[:, k] = gtsam.Pose2.Logmap(Zi.compose(gtsam.Pose2(*Zk))) / eps
+            cov = J @ np.diag(np.square(sigma)) @ J.T
+            out.append(gtsam.BetweenFactorPose2(a.key(0), b.key(0), gtsam.Pose2(*Z),
+                                                gtsam.noiseModel.Gaussian.Covariance(cov)))
+        return out
+
+    def graph(self, robust: bool = True) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        for r in self.active:
+            for f in self.odometry_factors(r):
+                g.add(f)
+            for f in self.led_factors(r, robust=robust):
+                g.add(f)
+        for f in self.link_factors():
+            g.add(f)
+        return g
+
+    def values(self, poses: dict[str, FloatArray]) -> gtsam.Values:
+        v = gtsam.Values()
+        for r in self.active:
+            P = poses[r.name]
+            for i in range(len(P)):
+                v.insert(r.key(i), gtsam.Pose2(P[i, 0], P[i, 1], P[i, 2]))
+        return v
+
+    # -- reading results, gating, calibration --
+
+    def poses_from(self, values: gtsam.Values, r: RobotNodes) -> FloatArray:
+        """Poses (N, 3) of robot ``r`` in ``values`` (vectorized read of all Pose2)."""
+        allp = gtsam.utilities.extractPose2(values)
+        keys = np.asarray(gtsam.KeyVector(values.keys()), dtype=np.int64) \
+            if hasattr(gtsam, "KeyVector") else np.asarray(list(values.keys()), np.int64)
+        sel = (keys >> ROBOT_KEY_SHIFT) == r.index + 1
+        idx = keys[sel] & ((1 << ROBOT_KEY_SHIFT) - 1)
+        P = np.zeros((len(r.stamps_ns), 3))
+        P[idx] = allp[sel]
+        return P
+
+    def whitened_residuals(self, r: RobotNodes, poses: FloatArray) -> FloatArray:
+        """Mahalanobis norm (M,) of every LED measurement's error at ``poses`` (vectorized)."""
+        m = r.leds
+        if not len(m):
+            return np.zeros(0)
+        cam = self.cameras[r.name]
+        T = cam.T_base_camera
+        P = poses[m.node]
+        c, s = np.cos(P[:, 2]), np.sin(P[:, 2])
+        d = m.led_world - np.c_[P[:, :2], np.zeros(len(m))]
+        pb = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+        pc = (pb - T[:3, 3]) @ T[:3, :3]
+        pred = np.where((m.kind == 0)[:, None], cam.project(pc), pc[:, :2] / pc[:, 2:3])
+        e = pred - m.value
+        sol = np.linalg.solve(m.cov, e[..., None])[..., 0]
+        return np.sqrt(np.maximum(np.sum(e * sol, axis=1), 0.0))
+
+    def gate(self, poses: dict[str, FloatArray]) -> int:
+        """Deactivate LED measurements whose whitened residual exceeds ``gate_sigma`` at the
+        solved poses (implausible IDs or blunders); returns how many changed state."""
+        changed = 0
+        for r in self.active:
+            if not len(r.leds):
+                continue
+            res = self.whitened_residuals(r, poses[r.name])
+            new = res <= self.solver.gate_sigma
+            changed += int(np.sum(new != r.leds.active))
+            r.leds.active = new
+            r.rejected = int(np.sum(~new))
+        return changed
+
+    def calibrate(self, poses: dict[str, FloatArray]) -> None:
+        """Refit every robot's odometry calibration to the solved poses."""
+        if not self.solver.estimate_odometry_calibration:
+            return
+        for r in self.active:
+            if len(r.stamps_ns) < 3:
+                continue
+            raw, _, sig = self.odometry(r)
+            solved = odometry_increments(poses[r.name])
+            r.calibration = fit_calibration(raw, solved, sig)
+
+
+def build_problem(observations: Observations, progress: Progress | None = None,
+                  seeds: dict[str, FloatArray] | None = None) -> Problem:
+    """Nodes, measurements, seeds and observability of every robot (no GTSAM solve)."""
+    sc = observations.scenario
+    roots = odom_frames_in_root(sc)
+    robots: dict[str, RobotNodes] = {}
+    cameras = {}
+    for index, robot in enumerate(sc.robots):
+        ro = observations.robots[robot.name]
+        stamps = node_stamps(ro, sc.solver.node_rate_hz)
+        odom = ro.odometry.pose_at(stamps)
+        leds = led_measurements(ro, stamps, sc, sc.noise)
+        root, T_root_odom, _ = roots[robot.name]
+        robots[robot.name] = RobotNodes(robot.name, index, stamps, odom, leds, root, T_root_odom)
+        cameras[robot.name] = ro.camera
+    links = [(r.initial_relative_pose.reference, r.name, r.initial_relative_pose.T_ref_odom,
+              np.asarray(r.initial_relative_pose.sigma, float))
+             for r in sc.robots if r.initial_relative_pose is not None]
+    # Observability per tree: the relative poses join robots; a tree needs LEDs at two
+    # distinct places to fix position and yaw (one LED leaves the yaw about it free).
+    trees: dict[str, list[RobotNodes]] = {}
+    for r in robots.values():
+        trees.setdefault(r.root, []).append(r)
+    all_seeds: dict[str, FloatArray] = {}
+    for tree in trees.values():
+        places = {tuple(np.round(w[:2], 3)) for r in tree for w in r.leds.led_world}
+        if len(places) < 2:
+            why = ("no LED observation" if not places else
+                   "only one LED position seen (yaw about it is unobservable)")
+            for r in tree:
+                r.observable = False
+                r.reason = f"{why} in robots {', '.join(t.name for t in tree)}"
+            continue
+        all_seeds.update(seed_tree(tree))
+        for r in tree:
+            if r.name not in all_seeds:
+                r.observable = False
+                r.reason = "LED footprints do not fix the odometry frame"
+    if seeds:
+        for name, P in seeds.items():
+            if name in all_seeds and P.shape == all_seeds[name].shape:
+                ok = np.all(np.isfinite(P), axis=1)
+                all_seeds[name][ok] = P[ok]
+    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links)
+    # Gate implausible IDs on the seed: a footprint far from its LED is a wrong ID.
+    for r in problem.active:
+        if len(r.leds):
+            res = footprint_residuals(r, all_seeds[r.name])
+            r.leds.active = res <= sc.solver.gate_distance_m
+            r.rejected = int(np.sum(~r.leds.active))
+    return problem
