@@ -27,6 +27,7 @@ a log and writes one ``/<robot>/led`` message per detected LED.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -60,6 +61,7 @@ class FrontEndSettings:
     min_fill: float = 0.35  # closed blob area / area of its bounding ellipse (disk template)
     border_margin_px: float = 1.0  # a disk closer than this to the border is cut (rule 8)
     lit_level: float = 0.75  # rows at least this lit (of the envelope) give chords
+    stripe_floor: float = 0.03  # lit/dark split of the row profile, fraction of the contrast
     period_tolerance: float = 0.06  # relative period error accepted for an ID
     period_sigma_floor: float = 0.01  # relative period sigma never believed below this
     min_id_confidence: float = 0.9  # below this the LED is reported with led_id = 0
@@ -76,6 +78,7 @@ class FrontEndSettings:
             "min_fill": 0 < self.min_fill <= 1,
             "border_margin_px": self.border_margin_px >= 0,
             "lit_level": 0.5 < self.lit_level < 1,
+            "stripe_floor": 0 < self.stripe_floor < 0.5,
             "period_tolerance": 0 < self.period_tolerance < 0.5,
             "period_sigma_floor": self.period_sigma_floor > 0,
             "min_id_confidence": 0 <= self.min_id_confidence <= 1,
@@ -161,7 +164,7 @@ def stripe_periods_rows(camera: Camera, leds: Mapping[int, Led]) -> dict[int, fl
 
 
 def expected_radius_px(camera: Camera, led: Led) -> float:
-    """Eq. (3) inverted: ``r = f R / H`` with H from the map and the camera height; NaN if unknown."""
+    """Eq. (3) inverted, ``r = f R / H``, H from the map and the camera height (NaN if <= 0)."""
     height = led.position_world_m[2] - camera.translation_base_camera_m[2]
     if height <= 0:
         return NAN
@@ -222,11 +225,11 @@ def find_candidates(
         return [], bg
     periods = stripe_periods_rows(camera, leds)
     half_period = 0.5 * max(periods.values()) if periods else 0.0
-    kh = int(math.ceil(half_period / sy)) + 2
+    kh = math.ceil(half_period / sy) + 2
     kh = max(3, min(kh, sh))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((kh, 1), np.uint8))
     mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    _, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     min_diam_small = 2.0 * settings.min_radius_px / max(sx, sy)
     rois = []
     for x, y, w, h, area in stats[1:]:
@@ -240,8 +243,8 @@ def find_candidates(
         pad_y = 0.25 * h * sy + 2 * sy + 3
         x0 = max(0, int(x * sx - pad_x))
         y0 = max(0, int(y * sy - pad_y))
-        x1 = min(W, int(math.ceil((x + w) * sx + pad_x)))
-        y1 = min(H, int(math.ceil((y + h) * sy + pad_y)))
+        x1 = min(W, math.ceil((x + w) * sx + pad_x))
+        y1 = min(H, math.ceil((y + h) * sy + pad_y))
         rois.append((x0, y0, x1, y1))
     return rois, bg
 
@@ -332,16 +335,15 @@ def measure_disk(
     plateau: float,
     periods_rows: list[float],
     settings: FrontEndSettings,
-) -> tuple[DiskFit, np.ndarray, np.ndarray] | None:
-    """Stage 2 on one ROI ``A`` (h, w) float: the disk, and the row profile for stage 3.
+) -> DiskFit | None:
+    """Stage 2 on one ROI ``A`` (h, w) float: the disk in ROI pixels, or None.
 
-    Returns (fit in ROI pixels, rows (n,), lit fraction of each row (n,)) or None when no disk
-    can be fitted. The lit fraction is the row's mean inside the disk's central chord, relative
-    to the running envelope of lit rows, so a non-uniform LED still gives 0..1 stripes.
+    ``plateau`` is the lit level, ``periods_rows`` the scenario's stripe periods (they set the
+    window of the lit-row envelope, so a row at a stripe edge is not taken for a lit row).
     """
     h, w = A.shape
     contrast = plateau - background
-    on = A > background + 0.5 * contrast
+    on = background + 0.5 * contrast < A
     row_any = on.any(axis=1)
     rows = np.flatnonzero(row_any)
     if len(rows) < 3:
@@ -359,12 +361,11 @@ def measure_disk(
                                                        0.5 * (rows[-1] - rows[0] + 1))
     else:
         u, v, r = rough[0], rough[1], rough[2]
-    window = int(math.ceil(max(periods_rows))) + 3 if periods_rows else int(2 * r)
+    window = math.ceil(max(periods_rows)) + 3 if periods_rows else int(2 * r)
     fit: DiskFit | None = None
-    ys = prof_s = np.zeros(0)
     for _ in range(2):  # pass 2 twice: the second uses the refined circle for the masks
-        y_lo = max(0, int(math.ceil(v - r)))
-        y_hi = min(h - 1, int(math.floor(v + r)))
+        y_lo = max(0, math.ceil(v - r))
+        y_hi = min(h - 1, math.floor(v + r))
         if y_hi - y_lo < 2:
             return None
         ys = np.arange(y_lo, y_hi + 1)
@@ -390,48 +391,120 @@ def measure_disk(
             return None
         u, v, r, cov = res
         fit = DiskFit(u, v, r, cov, int(ok.sum()))
-    assert fit is not None
-    return fit, ys, prof_s
+    return fit
 
 
 # --- stage 3: ID ---------------------------------------------------------------------------------
 
 
-def _transitions(ys: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Sub-row positions where the lit fraction crosses 0.5, with hysteresis against noise."""
-    state = s[0] >= 0.5
-    out = []
-    last_cross = 0
-    for i in range(1, len(s)):
-        if state and s[i] < 0.35 or (not state and s[i] > 0.65):
-            # Find the 0.5 crossing between the last row of the old state and this one.
-            j = i
-            while j > last_cross + 1 and (s[j - 1] >= 0.5) != state:
-                j -= 1
-            a, b = s[j - 1], s[j]
-            frac = (0.5 - a) / (b - a) if b != a else 0.5
-            out.append(ys[j - 1] + float(np.clip(frac, 0.0, 1.0)))
-            state = not state
-            last_cross = i
-    return np.asarray(out)
+def row_profile(A: np.ndarray, u: float, v: float, radius_px: float) -> np.ndarray:
+    """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px).
+
+    Rows outside the fitted disk use a band of 0.6 r, so an LED whose lit area is larger than
+    the disk that was fitted (a bloomed real LED) still shows all its stripes.
+    """
+    h, w = A.shape
+    ys = np.arange(h)
+    dy2 = (ys - v) ** 2
+    band = np.where(dy2 < radius_px**2, 0.6 * np.sqrt(np.maximum(radius_px**2 - dy2, 0.0)),
+                    0.6 * radius_px)
+    band = np.maximum(band, 1.0)
+    central = np.abs(np.arange(w)[None, :] - u) <= band[:, None]
+    npx = np.maximum(central.sum(axis=1), 1)
+    return (A * central).sum(axis=1) / npx
+
+
+def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
+    """(start, end exclusive, lit) runs of a boolean array."""
+    if lit.size == 0:
+        return []
+    change = np.flatnonzero(np.diff(lit.astype(np.int8))) + 1
+    bounds = [0, *change.tolist(), lit.size]
+    return [(a, b, bool(lit[a])) for a, b in itertools.pairwise(bounds)]
+
+
+def stripe_transitions(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods_rows: list[float],
+    settings: FrontEndSettings,
+) -> np.ndarray:
+    """Sub-row positions (ROI rows) of the stripe edges of one LED, in order.
+
+    Rows are split into lit and dark with a low threshold (a dim stripe of a bloomed LED next to
+    a bright one still counts); each edge is then placed where the profile crosses the mean of
+    the two runs it separates, which is unbiased for a symmetric exposure ramp. Only edges
+    strictly inside the LED count: inside the fitted disk (1.5 rows from its top and bottom)
+    or between two lit runs, so the disk's own top and bottom are never taken for an edge.
+    """
+    h = profile.size
+    contrast = float(profile.max()) - background
+    if contrast <= 0 or not periods_rows:
+        return np.zeros(0)
+    seg = background + max(settings.stripe_floor * contrast, 3.0 * noise_dn)
+    lit = profile > seg
+    half_min = 0.5 * min(periods_rows)
+    half_max = 0.5 * max(periods_rows)
+    min_run = max(1, round(0.3 * half_min))
+    runs = _runs(lit)
+    # Chatter at a threshold crossing: merge runs shorter than a third of the shortest stripe.
+    merged: list[list] = []
+    for a, b, state in runs:
+        if merged and (b - a < min_run or merged[-1][2] == state):
+            merged[-1][1] = b
+            continue
+        merged.append([a, b, state])
+    runs = [(a, b, s) for a, b, s in merged]
+    # The LED's lit extent: lit runs joined across dark gaps no longer than a half period.
+    centre = min(max(round(v), 0), h - 1)
+    idx = next((i for i, (a, b, s) in enumerate(runs) if s and a - half_max <= centre < b
+                + half_max), None)
+    if idx is None:
+        return np.zeros(0)
+    lo = hi = idx
+    gap = 1.5 * half_max + 2
+    while lo - 2 >= 0 and runs[lo - 1][1] - runs[lo - 1][0] <= gap and runs[lo - 2][2]:
+        lo -= 2
+    while hi + 2 < len(runs) and runs[hi + 1][1] - runs[hi + 1][0] <= gap and runs[hi + 2][2]:
+        hi += 2
+    top = min(runs[lo][0], math.ceil(v - radius_px + 1.5))
+    bottom = max(runs[hi][1], math.floor(v + radius_px - 1.5) + 1)
+    top, bottom = max(top, 0), min(bottom, h)
+    inner = [r for r in runs if r[1] > top and r[0] < bottom]
+    edges = []
+    for (a0, b0, _), (a1, b1, _) in itertools.pairwise(inner):
+        if b0 <= top or a1 >= bottom:
+            continue
+        lvl0 = float(np.median(profile[a0 + (b0 - a0 > 2): b0 - (b0 - a0 > 2)]))
+        lvl1 = float(np.median(profile[a1 + (b1 - a1 > 2): b1 - (b1 - a1 > 2)]))
+        level = 0.5 * (lvl0 + lvl1)
+        best = None
+        for j in range(max(a0, b0 - 4), min(b1 - 1, b0 + 3)):
+            p0, p1 = profile[j], profile[j + 1]
+            if (p0 - level) * (p1 - level) <= 0 and p0 != p1:
+                x = j + (level - p0) / (p1 - p0)
+                if best is None or abs(x - (b0 - 0.5)) < abs(best - (b0 - 0.5)):
+                    best = x
+        if best is not None:
+            edges.append(best)
+    return np.asarray(edges)
 
 
 def decode_stripes(
-    ys: np.ndarray,
-    lit_fraction: np.ndarray,
-    v: float,
-    radius_px: float,
+    edges: np.ndarray,
     periods_rows: Mapping[int, float],
     settings: FrontEndSettings,
 ) -> StripeDecode:
-    """Stage 3: stripe period from the transitions inside the disk, matched to the LED periods.
+    """Stage 3: stripe period from consecutive edges, matched to the scenario's LED periods.
 
-    Rows within 1.5 px of the disk's top and bottom are left out, so every run boundary left is a
-    stripe edge and not the disk's edge. Transition k sits at ``a + k h (+ d for odd k)``: h is
-    half the period, d absorbs a duty cycle that is not 50 %.
+    Edge k sits at ``a + k h (+ d for odd k)``: h is half the period, d (fitted from five edges
+    on) absorbs a duty cycle that is not 50 %. Edges off the line by more than a fifth of h are
+    dropped (a blemish or a reflection) while three are left.
     """
-    inside = np.abs(ys - v) <= radius_px - 1.5
-    e = _transitions(ys[inside], lit_fraction[inside]) if inside.sum() >= 3 else np.zeros(0)
+    e = np.asarray(edges, dtype=float)
     n = len(e)
     if n < 2 or not periods_rows:
         return StripeDecode(NAN, 0, 0.0, 0, n)
@@ -456,8 +529,6 @@ def decode_stripes(
             sigma = NAN
         period = 2.0 * h
         worst = int(np.argmax(np.abs(res)))
-        # A transition off the line by more than a fifth of the half period is not a stripe
-        # edge (a blemish, a reflection): drop it and refit while enough are left.
         if abs(res[worst]) > max(1.0, 0.2 * abs(h)) and keep.sum() > 3:
             keep[np.flatnonzero(keep)[worst]] = False
             continue
@@ -531,7 +602,7 @@ def detect_leds(
                 else type(grey).__name__)
         raise FrontEndError(f"image: got a {what}; pass a (height, width) uint8 grey image")
     H, W = grey.shape
-    if (W, H) != (camera.width, camera.height):
+    if (camera.width, camera.height) != (W, H):
         raise FrontEndError(f"image is {W}x{H} but the scenario camera is "
                             f"{camera.width}x{camera.height}; fix [camera] width/height or "
                             "give this robot's own [robots.camera]")
@@ -572,9 +643,9 @@ def _detect_in_roi(
         peak = float(A.max())
         if peak - background < settings.min_contrast_dn:
             return None
-        bright = A[A > background + 0.5 * (peak - background)]
+        bright = A[background + 0.5 * (peak - background) < A]
         plateau = float(np.median(bright))
-        on = A > background + 0.5 * (plateau - background)
+        on = background + 0.5 * (plateau - background) < A
         grow = [on[:, 0].any() and x0 > 0, on[0].any() and y0 > 0,
                 on[:, -1].any() and x1 < W, on[-1].any() and y1 < H]
         if not any(grow):
@@ -590,16 +661,19 @@ def _detect_in_roi(
     if (x0 == 0 and on[:, 0].any()) or (y0 == 0 and on[0].any()) or \
             (x1 == W and on[:, -1].any()) or (y1 == H and on[-1].any()):
         return None
-    measured = measure_disk(A, background, plateau, list(periods.values()), settings)
-    if measured is None:
+    fit = measure_disk(A, background, plateau, list(periods.values()), settings)
+    if fit is None:
         return None
-    fit, ys, lit_fraction = measured
     u, v, r = fit.u + x0, fit.v + y0, fit.radius_px
     m = settings.border_margin_px
     if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
             or v + r > H - 1 - m:
         return None
-    ident = decode_stripes(ys, lit_fraction, fit.v, r, periods, settings)
+    noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
+    profile = row_profile(A, fit.u, fit.v, r)
+    edges = stripe_transitions(profile, background, noise, fit.v, r, list(periods.values()),
+                               settings)
+    ident = decode_stripes(edges, periods, settings)
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
     radii = {led_.radius_m for led_ in leds.values()}

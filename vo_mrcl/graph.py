@@ -441,8 +441,7 @@ class Problem:
     def poses_from(self, values: gtsam.Values, r: RobotNodes) -> FloatArray:
         """Poses (N, 3) of robot ``r`` in ``values`` (vectorized read of all Pose2)."""
         allp = gtsam.utilities.extractPose2(values)
-        keys = np.asarray(gtsam.KeyVector(values.keys()), dtype=np.int64) \
-            if hasattr(gtsam, "KeyVector") else np.asarray(list(values.keys()), np.int64)
+        keys = np.asarray(values.keys(), dtype=np.int64)
         sel = (keys >> ROBOT_KEY_SHIFT) == r.index + 1
         idx = keys[sel] & ((1 << ROBOT_KEY_SHIFT) - 1)
         P = np.zeros((len(r.stamps_ns), 3))
@@ -482,8 +481,6 @@ class Problem:
 
     def calibrate(self, poses: dict[str, FloatArray]) -> None:
         """Refit every robot's odometry calibration to the solved poses."""
-        if not self.solver.estimate_odometry_calibration:
-            return
         for r in self.active:
             if len(r.stamps_ns) < 3:
                 continue

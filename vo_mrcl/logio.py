@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader, make_reader
-from mcap.records import Channel, Message, Schema
+from mcap.reader import NonSeekingReader, SeekingReader, breakup_chunk
+from mcap.records import Channel, Chunk, Message, Schema
 from mcap.writer import CompressionType
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
@@ -101,14 +102,15 @@ class LogReader:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._file = _open_log(self.path)
+        self.size_bytes = self.path.stat().st_size
+        self.warnings: list[str] = []  # damage found while reading, for the caller to show
+        self._reader = SeekingReader(self._file, validate_crcs=True)
         try:
-            self._reader = make_reader(self._file, decoder_factories=[])
-            self._summary = self._reader.get_summary() if isinstance(
-                self._reader, SeekingReader) else None
-        except (McapError, struct.error, ValueError, EOFError) as err:
-            self._file.close()
-            raise LogError(f"{self.path}: cannot read the MCAP summary ({err}); "
-                           "the file may be truncated or corrupt") from err
+            self._summary = self._reader.get_summary()
+        except (McapError, struct.error, ValueError, EOFError):
+            # No usable footer or summary (a recorder that died): read front to back instead.
+            self._summary = None
+        self._topics: list[TopicInfo] | None = None
         self._decoders: dict[int, Any] = {}
         self._fast: dict[int, Any] = {}
         self._factory = DecoderFactory()
@@ -126,11 +128,18 @@ class LogReader:
 
     @property
     def has_index(self) -> bool:
-        return self._summary is not None and bool(self._summary.chunk_indexes)
+        # A summary without channels (repeat_channels off) cannot drive the merge: scan instead.
+        return (self._summary is not None and bool(self._summary.chunk_indexes)
+                and bool(self._summary.channels))
 
     def topics(self) -> list[TopicInfo]:
         """Every topic with its schema and message count (from the summary; 0 if unindexed)."""
-        if self._summary is None:
+        if self._topics is None:
+            self._topics = self._list_topics()
+        return self._topics
+
+    def _list_topics(self) -> list[TopicInfo]:
+        if not self.has_index:
             return self._scan_topics()
         counts = self._summary.statistics.channel_message_counts if (
             self._summary.statistics) else {}
@@ -147,7 +156,8 @@ class LogReader:
         seen: dict[str, TopicInfo] = {}
         counts: dict[str, int] = {}
         try:
-            for schema, channel, _ in NonSeekingReader(self._file).iter_messages():
+            for schema, channel, _ in NonSeekingReader(self._file).iter_messages(
+                    log_time_order=False):
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
                 if channel.topic not in seen:
                     robot, kind, _ = parse_topic(channel.topic)
@@ -197,18 +207,79 @@ class LogReader:
         self, topics: Iterable[str] | None = None
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """(schema, channel, message) in log-time order, undecoded (for copying a log through)."""
-        wanted = list(topics) if topics is not None else None
+        wanted = set(topics) if topics is not None else None
+        if self.has_index:
+            yield from self._merge_chunks(wanted)
+        else:
+            yield from _reorder(self._scan_messages(wanted))
+
+    def _merge_chunks(
+        self, wanted: set[str] | None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Merge chunks by log time via the chunk index: a chunk is loaded only once no message
+        before its start time is pending, so memory holds just the chunks that overlap."""
+        assert self._summary is not None
+        summary = self._summary
+        wanted_ids = None if wanted is None else {
+            cid for cid, ch in summary.channels.items() if ch.topic in wanted}
+        chunks = sorted(
+            (c for c in summary.chunk_indexes
+             if wanted_ids is None or not c.message_index_offsets
+             or wanted_ids & set(c.message_index_offsets)),
+            key=lambda c: (c.message_start_time, c.chunk_start_offset))
+        heap: list[tuple[int, int, int, Message]] = []
+        seq = 0
+        i = 0
+        while i < len(chunks) or heap:
+            while i < len(chunks) and (not heap or chunks[i].message_start_time <= heap[0][0]):
+                for message in self._chunk_messages(chunks[i]):
+                    if wanted_ids is None or message.channel_id in wanted_ids:
+                        heapq.heappush(heap, (message.log_time, i, seq, message))
+                        seq += 1
+                i += 1
+            if heap:
+                message = heapq.heappop(heap)[3]
+                channel = summary.channels[message.channel_id]
+                yield summary.schemas.get(channel.schema_id), channel, message
+
+    def _chunk_messages(self, index: Any) -> list[Message]:
+        """Messages of one chunk; a chunk that fails its CRC or cannot be read is skipped with a
+        warning naming what was lost."""
         try:
-            if self.has_index:
-                yield from self._reader.iter_messages(topics=wanted, log_time_order=True)
-            else:
-                self._file.seek(0)
-                stream = NonSeekingReader(self._file).iter_messages(topics=wanted,
-                                                                    log_time_order=False)
-                yield from _reorder(stream)
-        except (McapError, struct.error, EOFError) as err:
-            raise LogError(f"{self.path}: the log is corrupt or truncated ({err}); "
-                           "repair it with `mcap recover`") from err
+            self._file.seek(index.chunk_start_offset + 1 + 8)
+            chunk = Chunk.read(ReadDataStream(self._file))
+            records = breakup_chunk(chunk, validate_crc=True)
+        except (McapError, struct.error, ValueError, EOFError) as err:
+            self.warnings.append(
+                f"{self.path}: chunk at byte {index.chunk_start_offset} "
+                f"({index.message_start_time / 1e9:.3f}-{index.message_end_time / 1e9:.3f} s) "
+                f"is unreadable ({type(err).__name__}); its messages are skipped")
+            return []
+        return [r for r in records if isinstance(r, Message)]
+
+    def _scan_messages(
+        self, wanted: set[str] | None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Front-to-back read of a log without a usable index; stops at the first damage with a
+        warning that says how much was read."""
+        self._file.seek(0)
+        count = 0
+        last_ns = None
+        good_bytes = 0
+        stream = NonSeekingReader(self._file, validate_crcs=True).iter_messages(
+            topics=list(wanted) if wanted is not None else None, log_time_order=False)
+        try:
+            for item in stream:
+                count += 1
+                last_ns = item[2].log_time
+                good_bytes = self._file.tell()  # chunks are read whole: the end of this one
+                yield item
+        except (McapError, struct.error, ValueError, EOFError) as err:
+            upto = f", up to log time {last_ns / 1e9:.3f} s" if last_ns is not None else ""
+            self.warnings.append(
+                f"{self.path}: damaged or truncated ({type(err).__name__}); read {count} "
+                f"messages (the first {100.0 * good_bytes / max(1, self.size_bytes):.0f} % of "
+                f"the file{upto}), the rest is ignored")
 
     def records(
         self, kinds: Iterable[type] | None = None, robots: Iterable[str] | None = None

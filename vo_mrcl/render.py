@@ -10,9 +10,11 @@ exposure, so motion during the readout bends and shifts the disk (contract rule 
 Image formation per pixel: ``ambient + led_gain * coverage * duty(row)``, where ``coverage`` is the
 fraction of the pixel covered by the disk (sub-pixel supersampling of rays intersected with the
 LED's plane, so lens distortion and perspective are exact), then a Gaussian optical blur, shot
-noise (Poisson-like, variance ``signal / electrons_per_dn``), read noise, rounding and saturation
-at 255. Only the LEDs' bounding boxes are rendered; the rest of the frame is ambient plus noise,
-drawn by table lookup from raw random bits (a 2048 x 1536 frame takes a few ms).
+noise of the LED light (variance ``led_signal / electrons_per_dn``), read noise, rounding and
+saturation at 255. The ambient level is a dark room's offset: its own shot noise is taken as part
+of the read noise, so a dark background with little read noise compresses well. Only the LEDs'
+bounding boxes are rendered; the rest of the frame is ambient plus read noise, drawn by table
+lookup from raw random bits (about 10 ms for a 2048 x 1536 frame).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class ImageFormation:
     ambient_dn: float = 2.0  # dark background level
     read_noise_dn: float = 0.6  # std of the read noise
     blur_sigma_px: float = 0.7  # Gaussian optical blur; 0 = none
-    electrons_per_dn: float = 4.0  # shot noise variance = signal_dn / electrons_per_dn; 0 = none
+    electrons_per_dn: float = 4.0  # LED shot noise variance = led_dn / electrons_per_dn; 0 = none
     supersampling: int = 4  # sub-samples per pixel along each axis for the disk coverage
     pose_block_rows: int = 1  # rows sharing one pose evaluation (1 = a pose per row)
 
@@ -152,9 +154,7 @@ def _background_lut(mean_dn: float, sigma_dn: float) -> np.ndarray:
 
 def _background(height: int, width: int, formation: ImageFormation,
                 rng: np.random.Generator) -> np.ndarray:
-    sigma = math.sqrt(formation.read_noise_dn ** 2 + (
-        formation.ambient_dn / formation.electrons_per_dn if formation.electrons_per_dn > 0
-        else 0.0))
+    sigma = formation.read_noise_dn
     lut = _background_lut(round(formation.ambient_dn, 9), round(sigma, 9))
     if sigma <= 0.0:
         return np.full((height, width), lut[0], dtype=np.uint8)
@@ -336,7 +336,7 @@ def render_image(
                                                              b0 - box[2]:b1 - box[2]]
         variance = np.full_like(light, formation.read_noise_dn ** 2)
         if formation.electrons_per_dn > 0.0:
-            variance += light / formation.electrons_per_dn
+            variance += np.maximum(light - formation.ambient_dn, 0.0) / formation.electrons_per_dn
         noisy = light + np.sqrt(variance) * rng.standard_normal(light.shape, dtype=np.float32)
         frame[r0:r1, c0:c1] = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     return frame

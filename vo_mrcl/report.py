@@ -21,8 +21,8 @@ import numpy as np
 from vo_mrcl.estimates import Estimates, Trajectory
 from vo_mrcl.metrics import (
     CHI2_2DOF_95,
-    ErrorStats,
     Errors,
+    ErrorStats,
     RestPoint,
     coverage_fraction,
     fraction_at_rest,
@@ -96,7 +96,7 @@ class Report:
 
 def build_report(
     estimates: Estimates | Sequence[Estimates],
-    truth: Mapping[str, Trajectory] | None | Sequence[Mapping[str, Trajectory] | None],
+    truth: Mapping[str, Trajectory] | Sequence[Mapping[str, Trajectory] | None] | None,
     scenario: Scenario | None = None,
     *,
     labels: Sequence[str] | None = None,
@@ -391,35 +391,40 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
     n = max(1, len(report.methods))
     cols = min(n, 2)
     rows = (n + cols - 1) // cols
-    fig = _figure(6.4 * cols, 4.6 * rows)
-    axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True, sharey=True)).ravel()
     leds = list(report.scenario.leds.values()) if report.scenario is not None else []
+    limits = _floor_limits(report, leds)
+    aspect = (limits[3] - limits[1]) / max(limits[2] - limits[0], 1e-6)
+    panel_w = 6.4
+    fig = _figure(panel_w * cols, rows * (panel_w * min(max(aspect, 0.3), 1.5) + 0.9) + 0.4)
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
     for ax, m in zip(axes, report.methods, strict=False):
         for led in leds:
             x, y, _ = led.position_world_m
             ax.add_patch(_circle((x, y), max(led.radius_m, 0.05)))
-            ax.annotate(f"LED {led.id}", (x, y), xytext=(6, 6), textcoords="offset points",
-                        fontsize=8, color="#8a6d00")
+            ax.annotate(f"LED {led.id}", (x, y), xytext=(0, 9), textcoords="offset points",
+                        fontsize=8, color="#8a6d00", ha="center", va="bottom", zorder=5)
         for k, name in enumerate(report.robots):
             colour = _ROBOT_COLOURS[k % len(_ROBOT_COLOURS)]
             tr = (m.truth or {}).get(name)
             if tr is not None and len(tr):
-                ax.plot(tr.poses[:, 0], tr.poses[:, 1], color="0.15", linewidth=1.0,
-                        label=f"{name} ground truth" if k == 0 else None,
+                ax.plot(tr.poses[:, 0], tr.poses[:, 1], color="black", linewidth=1.1,
+                        label=f"{name} ground truth", zorder=4,
                         linestyle="-" if k % 2 == 0 else "--")
             result = m.estimates.robots.get(name) if m.estimates is not None else None
             if result is None or not len(result.trajectory):
                 continue
             traj = result.trajectory
             ax.plot(traj.poses[:, 0], traj.poses[:, 1], linestyle="none",
-                    marker=_MARKERS[k % len(_MARKERS)], markersize=2.5, color=colour,
-                    alpha=0.7, label=f"{name} estimate")
+                    marker=_MARKERS[k % len(_MARKERS)], markersize=2.0, color=colour,
+                    alpha=0.45, label=f"{name} estimate", zorder=2)
             if traj.covariances is not None:
                 for i in _ellipse_indices(traj.stamps_ns, ellipse_interval_s):
                     pts = _ellipse_points(traj.covariances[i, :2, :2], ellipse_sigma_scale)
                     ax.plot(traj.poses[i, 0] + pts[:, 0], traj.poses[i, 1] + pts[:, 1],
-                            color=colour, linewidth=0.9)
-        ax.set_aspect("equal", adjustable="datalim")
+                            color=colour, linewidth=0.9, zorder=3)
+        ax.set_xlim(limits[0], limits[2])
+        ax.set_ylim(limits[1], limits[3])
+        ax.set_aspect("equal", adjustable="box")
         ax.grid(True, alpha=0.3)
         ax.set(xlabel="x (m)", ylabel="y (m)", title=m.label)
         ax.legend(fontsize=7, loc="best")
@@ -428,6 +433,21 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
     fig.suptitle(f"Trajectories in world; ellipses: 95 % position covariance every "
                  f"{ellipse_interval_s:g} s", fontsize=10)
     return _save(fig, Path(path))
+
+
+def _floor_limits(report: Report, leds: list[Any], margin_m: float = 0.5) -> list[float]:
+    """(x_min, y_min, x_max, y_max) covering the LEDs, truths and estimates of all methods."""
+    xy = [np.array([led.position_world_m[:2] for led in leds]).reshape(-1, 2)]
+    for m in report.methods:
+        xy += [t.poses[:, :2] for t in (m.truth or {}).values()]
+        if m.estimates is not None:
+            xy += [r.trajectory.poses[:, :2] for r in m.estimates.robots.values()]
+    pts = np.concatenate(xy) if xy else np.zeros((0, 2))
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not len(pts):
+        return [-1.0, -1.0, 1.0, 1.0]
+    lo, hi = pts.min(axis=0) - margin_m, pts.max(axis=0) + margin_m
+    return [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])]
 
 
 def _circle(xy: tuple[float, float], radius: float) -> Any:

@@ -182,10 +182,10 @@ class SimulationSettings:
     dropout_fraction: float = 0.0
     dropout_period_s: float = 10.0
     # More image formation (vo_mrcl.render.ImageFormation).
-    electrons_per_dn: float = 4.0  # shot noise variance = signal_dn / electrons_per_dn; 0 = none
+    electrons_per_dn: float = 4.0  # LED shot noise variance = led_dn / electrons_per_dn; 0 = off
     supersampling: int = 4  # sub-samples per pixel and axis for the LED disk's coverage
     pose_block_rows: int = 1  # image rows sharing one pose (1 = rolling shutter per row)
-    png_compression: int = 3  # cv2 PNG level 0-9 of simulated compressed images
+    png_compression: int = 1  # cv2 PNG level 0-9 of simulated compressed images
     # Simulated robots, trajectories and timing (vo_mrcl.simulate).
     relative_pose_perturbation: bool = True  # true relative pose = nominal + N(0, sigma)
     encoder_ticks_per_rev: int = 0  # wheel encoder quantization (TurtleBot3: 4096); 0 = none

@@ -1,0 +1,188 @@
+"""Batch smoothing (method ``graph``): the full factor graph solved by Levenberg-Marquardt.
+
+Each relative-pose tree of robots is an independent graph (nothing joins trees), so a tree that
+cannot be localized is reported ``unlocalized`` without touching the others. Per tree:
+solve, gate LED residuals above ``gate_sigma`` and refit the odometry calibration, re-solve
+warm-started (``calibration_rounds`` times), then marginal covariances for every pose.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import gtsam
+import numpy as np
+
+from vo_mrcl.errors import EstimationError
+from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
+from vo_mrcl.geometry import FloatArray, interpolate_se2, wrap_angle
+from vo_mrcl.graph import Problem, RobotNodes, build_problem
+from vo_mrcl.observations import Observations
+
+Progress = Callable[[float], None]
+NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
+CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than this: not a seed
+CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
+
+
+def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
+    """Closed-form poses at the graph's node times where the paper's method has them (eqs.
+    9-15), NaN elsewhere; empty if :mod:`vo_mrcl.closed_form` is not available or fails."""
+    try:
+        from vo_mrcl.closed_form import solve_closed_form  # type: ignore[attr-defined]
+    except ImportError:
+        return {}
+    try:
+        est = solve_closed_form(observations)
+    except Exception:  # noqa: BLE001 - a seed is optional; the graph does not depend on it
+        return {}
+    return {name: _at_nodes(res.trajectory) for name, res in est.robots.items()
+            if res.status == "ok" and len(res.trajectory) >= 2}
+
+
+def _at_nodes(traj: Trajectory) -> Trajectory:
+    return traj
+
+
+def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
+    P = interpolate_se2(traj.stamps_ns, traj.poses, stamps_ns)
+    pos = np.searchsorted(traj.stamps_ns, stamps_ns).clip(1, len(traj) - 1)
+    gap = np.minimum(np.abs(traj.stamps_ns[pos] - stamps_ns),
+                     np.abs(stamps_ns - traj.stamps_ns[pos - 1]))
+    P[gap > CLOSED_FORM_MAX_GAP_NS] = np.nan
+    return P
+
+
+def world_covariances(poses: FloatArray, cov_body: FloatArray) -> FloatArray:
+    """Covariances (N, 3, 3) of (x, y, yaw) in world from GTSAM's body-tangent ones."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    R = np.zeros((len(poses), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R @ cov_body @ np.transpose(R, (0, 2, 1))
+
+
+def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                         robots: list[RobotNodes]) -> dict[str, FloatArray]:
+    """Body-frame marginal covariances (N, 3, 3) of every pose, from one Bayes tree."""
+    marginals = gtsam.Marginals(graph, values)
+    out = {}
+    for r in robots:
+        out[r.name] = np.stack([marginals.marginalCovariance(k) for k in r.keys])
+    return out
+
+
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int
+        ) -> tuple[gtsam.Values, int]:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-7)
+    params.setAbsoluteErrorTol(1e-9)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = opt.optimize()
+    return result, opt.iterations()
+
+
+def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = True
+               ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
+    """Solve one tree: LM, gate + calibrate, re-solve; poses and world covariances."""
+    names = {r.name for r in tree}
+    sub = Problem({r.name: r for r in tree}, problem.noise, problem.solver, problem.cameras,
+                  problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info)
+    values = sub.values({r.name: problem.seeds[r.name] for r in tree})
+    rounds = max(0, problem.solver.calibration_rounds)
+    iterations = 0
+    for k in range(rounds + 1):
+        graph = sub.graph()
+        values, it = _lm(graph, values, problem.solver.lm_max_iterations)
+        iterations += it
+        if k == rounds:
+            break
+        poses = {r.name: sub.poses_from(values, r) for r in tree}
+        sub.gate(poses)
+        sub.calibrate(poses)
+    problem.info.setdefault("lm_iterations", 0)
+    problem.info["lm_iterations"] += iterations
+    poses = {r.name: sub.poses_from(values, r) for r in tree}
+    covs: dict[str, FloatArray] = {}
+    if covariances:
+        t = time.perf_counter()
+        body = marginal_covariances(graph, values, tree)
+        covs = {name: world_covariances(poses[name], c) for name, c in body.items()}
+        problem.info.setdefault("marginals_s", 0.0)
+        problem.info["marginals_s"] += time.perf_counter() - t
+    return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
+
+
+def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArray | None]]
+                 ) -> dict[str, RobotResult]:
+    """RobotResults of every robot: solved ones with trajectories, the others unlocalized."""
+    out = {}
+    for name, r in problem.robots.items():
+        gaps = r.no_led_intervals(NO_LED_GAP_NS) if len(r.stamps_ns) else np.zeros((0, 2),
+                                                                                    np.int64)
+        if name not in solved:
+            out[name] = RobotResult(Trajectory.empty(name), status="unlocalized",
+                                    reason=r.reason or "not solved",
+                                    observation_times=len(r.stamps_ns),
+                                    unsolved_times=len(r.stamps_ns),
+                                    rejected_observations=r.rejected, no_led_intervals_ns=gaps)
+            continue
+        P, C = solved[name]
+        P = P.copy()
+        P[:, 2] = wrap_angle(P[:, 2])
+        out[name] = RobotResult(Trajectory(name, r.stamps_ns.copy(), P, C), status="ok",
+                                observation_times=len(r.stamps_ns), unsolved_times=0,
+                                rejected_observations=r.rejected, no_led_intervals_ns=gaps)
+    return out
+
+
+def trees_of(problem: Problem) -> list[list[RobotNodes]]:
+    trees: dict[str, list[RobotNodes]] = {}
+    for r in problem.active:
+        trees.setdefault(r.root, []).append(r)
+    return list(trees.values())
+
+
+def smooth_graph(observations: Observations, *, progress: Progress | None = None,
+                 covariances: bool = True) -> Estimates:
+    """Batch factor-graph estimate of every robot (method ``graph``).
+
+    Robots that nothing ties to the LED map get ``status='unlocalized'`` with the reason.
+    """
+    t0 = time.perf_counter()
+    cf = closed_form_seeds(observations)
+    problem = build_problem(observations)
+    for r in problem.active:
+        if r.name in cf:
+            P = _seed_at(cf[r.name], r.stamps_ns)
+            own = problem.seeds[r.name]
+            agree = np.all(np.isfinite(P), axis=1) & (
+                np.hypot(*(P[:, :2] - own[:, :2]).T) < CLOSED_FORM_AGREE_M)
+            own[agree] = P[agree]
+            problem.info["closed_form_seeded_nodes"] = \
+                problem.info.get("closed_form_seeded_nodes", 0) + int(agree.sum())
+    t_build = time.perf_counter()
+    solved: dict[str, tuple[FloatArray, FloatArray | None]] = {}
+    trees = trees_of(problem)
+    for i, tree in enumerate(trees):
+        try:
+            solved.update(solve_tree(problem, tree, covariances))
+        except RuntimeError as err:
+            if "ndeterminant" not in str(err):
+                raise EstimationError(f"graph: the optimizer failed ({err})") from err
+            for r in tree:
+                r.reason = ("the graph is underdetermined (indeterminant linear system); "
+                            "the LED observations do not fix this robot")
+        if progress is not None:
+            progress((i + 1) / len(trees))
+    t_end = time.perf_counter()
+    info = dict(problem.info)
+    info.update({
+        "build_s": t_build - t0, "solve_s": t_end - t_build, "total_s": t_end - t0,
+        "poses": int(sum(len(r.stamps_ns) for r in problem.active)),
+        "led_factors": int(sum(int(r.leds.active.sum()) for r in problem.active)),
+        "calibration": {r.name: [float(v) for v in r.calibration] for r in problem.active},
+        "seed": "closed_form+odometry" if cf else "odometry",
+    })
+    return Estimates("graph", results_from(problem, solved), info)
