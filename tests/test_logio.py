@@ -113,7 +113,7 @@ def test_rosbags_reads_every_message_we_write(tmp_path: Path) -> None:
     assert (raw.width, raw.height, raw.encoding) == (8, 6, "mono8")
     assert bytes(raw.data) == written[5].data
     info = messages["/robot1/camera/camera_info"][0]
-    assert list(info.k)[0] == 2500.0 and info.distortion_model == "plumb_bob"
+    assert next(iter(info.k)) == 2500.0 and info.distortion_model == "plumb_bob"
 
 
 def _odometry_dict(stamp_ns: int, x: float, yaw: float) -> dict:
@@ -160,7 +160,7 @@ def test_log_written_with_mcap_ros2_directly_is_read_in_time_order(tmp_path: Pat
 
 def test_log_written_by_rosbags_is_read(tmp_path: Path) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)
     typestore.register(get_types_from_msg(schema_text("vo_mrcl_msgs/LedObservation"),

@@ -37,12 +37,8 @@ def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
         est = solve_closed_form(observations)
     except Exception:  # noqa: BLE001 - a seed is optional; the graph does not depend on it
         return {}
-    return {name: _at_nodes(res.trajectory) for name, res in est.robots.items()
+    return {name: res.trajectory for name, res in est.robots.items()
             if res.status == "ok" and len(res.trajectory) >= 2}
-
-
-def _at_nodes(traj: Trajectory) -> Trajectory:
-    return traj
 
 
 def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
@@ -99,8 +95,11 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         if k == rounds:
             break
         poses = {r.name: sub.poses_from(values, r) for r in tree}
-        sub.gate(poses)
-        sub.calibrate(poses)
+        if sub.gate(poses):
+            graph = sub.graph()
+        step = sub.calibration_step(graph, values, tree)
+        for r, d in zip(tree, step, strict=True):
+            r.calibration = r.calibration + d
     problem.info.setdefault("lm_iterations", 0)
     problem.info["lm_iterations"] += iterations
     poses = {r.name: sub.poses_from(values, r) for r in tree}

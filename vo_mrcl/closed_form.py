@@ -370,7 +370,8 @@ def solve_closed_form(observations: Observations, tolerance_s: float | None = No
         robot = observations.robots[name]
         mine = prepared[name]
         root = links[name][0]
-        partners = [p for p in names if p != name and links[p][0] == root and upward[p]]
+        linked = [p for p in names if p != name and links[p][0] == root]
+        partners = [p for p in linked if upward[p]]
         frames = np.union1d(robot.frame_stamps_ns, mine.stamps_ns).astype(np.int64)
         lo = np.searchsorted(mine.stamps_ns, frames, "left")
         hi = np.searchsorted(mine.stamps_ns, frames, "right")
@@ -418,7 +419,7 @@ def solve_closed_form(observations: Observations, tolerance_s: float | None = No
         status, reason = "ok", ""
         if len(stamps) == 0:
             status = "unlocalized"
-            reason = _reason(name, upward[name], len(mine.stamps_ns), partners, tol)
+            reason = _reason(name, upward[name], len(mine.stamps_ns), bool(linked), tol)
         results[name] = RobotResult(
             trajectory=Trajectory(name, stamps, poses),
             status=status, reason=reason,
@@ -464,17 +465,17 @@ def _solve_pairs(name: str, pairs: list[tuple[int, int, str, int]], frames: NDAr
     return stamps, se2_compose(poses, delta)
 
 
-def _reason(name: str, upward: bool, n_leds: int, partners: list[str], tol: float) -> str:
+def _reason(name: str, upward: bool, n_leds: int, linked: bool, tol: float) -> str:
     if not upward:
         return (f"{name}: the camera's optical axis is more than 30 deg from vertical; the "
                 "closed form needs an upward camera")
     if n_leds == 0:
         return f"{name}: no decoded LED observations"
-    if not partners:
+    if not linked:
         return (f"{name}: not linked to another robot by an initial_relative_pose and never saw "
                 "two LEDs in one image")
-    return (f"{name}: no image with a second LED, of its own or from a linked robot within "
-            f"{tol:g} s")
+    return (f"{name}: no image with a second LED, of its own or from a linked robot with an "
+            f"upward camera within {tol:g} s")
 
 
 def closed_form_poses(observations: Observations, tolerance_s: float | None = None

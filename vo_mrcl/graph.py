@@ -42,7 +42,7 @@ Progress = Callable[[float], None]
 
 ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
 SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
-CALIB_PRIOR_SIGMA = (0.05, 0.05, 0.05)  # ridge prior: distance scale, yaw scale, yaw rad per m
+CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0)  # weak ridge prior: distance scale, yaw scale, yaw rad per m
 
 
 def pose_key(robot_index: int, node: int) -> int:
@@ -204,27 +204,23 @@ def correct_increments(inc: FloatArray, calib: FloatArray) -> FloatArray:
     return np.stack([x, y, dth], axis=-1)
 
 
-def fit_calibration(raw_inc: FloatArray, solved_inc: FloatArray, sigmas: FloatArray
-                    ) -> FloatArray:
-    """Least-squares calibration mapping raw increments (K, 3) to solved ones (K, 3).
-
-    Weighted by the odometry sigmas (K, 3), with a weak ridge prior towards no correction, so it
-    is the minimiser of the graph's odometry cost for the solved poses (one block of a
-    coordinate descent on poses and calibration).
-    """
-    w_xy = 1.0 / sigmas[:, 0] ** 2
-    w_a = 1.0 / sigmas[:, 2] ** 2
-    p = np.array(CALIB_PRIOR_SIGMA) ** -2.0
-    num = np.sum(w_xy * (solved_inc[:, 0] * raw_inc[:, 0] + solved_inc[:, 1] * raw_inc[:, 1]))
-    den = np.sum(w_xy * (raw_inc[:, 0] ** 2 + raw_inc[:, 1] ** 2))
-    s_d = (num + p[0]) / (den + p[0])
-    d = np.sign(raw_inc[:, 0]) * np.hypot(raw_inc[:, 0], raw_inc[:, 1])
-    A = np.stack([raw_inc[:, 2], d], axis=-1)
-    turn = raw_inc[:, 2] + wrap_angle(solved_inc[:, 2] - raw_inc[:, 2])
-    N = A.T @ (A * w_a[:, None]) + np.diag(p[1:])
-    b = A.T @ (w_a * turn) + np.array([p[1], 0.0])
-    s_a, c = np.linalg.solve(N, b)
-    return np.array([s_d, s_a, c])
+def increment_sensitivity(raw_inc: FloatArray, calib: FloatArray) -> FloatArray:
+    """d(tangent of the corrected increment)/d(calibration), (K, 3, 3), by central differences
+    (the correction is smooth and cheap, so this is exact to ~1e-10)."""
+    base = correct_increments(raw_inc, calib)
+    c, s = np.cos(base[:, 2]), np.sin(base[:, 2])
+    out = np.zeros((len(raw_inc), 3, 3))
+    for j, eps in enumerate((1e-6, 1e-6, 1e-6)):
+        d = np.zeros(3)
+        d[j] = eps
+        hi = correct_increments(raw_inc, calib + d)
+        lo = correct_increments(raw_inc, calib - d)
+        dt = (hi[:, :2] - lo[:, :2]) / (2 * eps)
+        # Right perturbation Z' = Z Exp(delta): the translation part is in Z's own frame.
+        out[:, 0, j] = c * dt[:, 0] + s * dt[:, 1]
+        out[:, 1, j] = -s * dt[:, 0] + c * dt[:, 1]
+        out[:, 2, j] = (hi[:, 2] - lo[:, 2]) / (2 * eps)
+    return out
 
 
 # --- seeding ------------------------------------------------------------------------------------
@@ -479,15 +475,58 @@ class Problem:
             r.rejected = int(np.sum(~new))
         return changed
 
-    def calibrate(self, poses: dict[str, FloatArray]) -> None:
-        """Refit every robot's odometry calibration to the solved poses."""
-        for r in self.active:
-            if len(r.stamps_ns) < 3:
-                continue
-            raw, _, sig = self.odometry(r)
-            solved = odometry_increments(poses[r.name])
-            r.calibration = fit_calibration(raw, solved, sig)
+    def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                         tree: list[RobotNodes]) -> FloatArray:
+        """Gauss-Newton step of every robot's odometry calibration, jointly with the poses.
 
+        The graph (built by :meth:`graph` for ``tree``) is linearized in C++ and exported as a
+        sparse Jacobian; the calibration columns are added for the odometry rows and the poses
+        are eliminated by a sparse Cholesky-like factorization (Schur complement), so the step
+        accounts for how the poses move with the calibration. Cost: one sparse factorization,
+        linear in the number of poses for chains. Returns the (R, 3) steps.
+        """
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        lin = graph.linearize(values)
+        S = lin.sparseJacobian_()
+        rows, cols, vals = S[0].astype(np.int64) - 1, S[1].astype(np.int64) - 1, S[2]
+        n = values.dim()
+        m = int(rows.max()) + 1
+        is_b = cols == n
+        b = np.zeros(m)
+        b[rows[is_b]] = vals[is_b]
+        A = sp.csc_matrix((vals[~is_b], (rows[~is_b], cols[~is_b])), shape=(m, n))
+        # Calibration columns: odometry rows of robot k come first in its block of factors.
+        R = len(tree)
+        At_rows, At_cols, At_vals = [], [], []
+        row = 0
+        for k, r in enumerate(tree):
+            raw, _, sig = self.odometry(r)
+            D = increment_sensitivity(raw, r.calibration)  # (K, 3, 3)
+            # Whitened error of a between factor moves by -delta / sigma.
+            W = -D / sig[:, :, None]
+            K = len(raw)
+            rr = row + 3 * np.arange(K)[:, None, None] + np.arange(3)[None, :, None]
+            cc = 3 * k + np.arange(3)[None, None, :]
+            At_rows.append(np.broadcast_to(rr, W.shape).ravel())
+            At_cols.append(np.broadcast_to(cc, W.shape).ravel())
+            At_vals.append(W.ravel())
+            row += 3 * K + 2 * int(r.leds.active.sum())
+        At = sp.csc_matrix((np.concatenate(At_vals),
+                            (np.concatenate(At_rows), np.concatenate(At_cols))),
+                           shape=(m, 3 * R))
+        H = (A.T @ A).tocsc()
+        lu = spla.splu(H, permc_spec="COLAMD")
+        AtA = (A.T @ At).toarray()
+        Atb = A.T @ b
+        Y = lu.solve(np.column_stack([AtA, Atb]))
+        prior = np.tile(np.asarray(CALIB_PRIOR_SIGMA) ** -2.0, R)
+        theta = np.concatenate([r.calibration for r in tree])
+        theta0 = np.tile([1.0, 1.0, 0.0], R)
+        Sch = (At.T @ At).toarray() - AtA.T @ Y[:, :-1] + np.diag(prior)
+        rhs = At.T @ b - AtA.T @ Y[:, -1] - prior * (theta - theta0)
+        return np.linalg.solve(Sch, rhs).reshape(R, 3)
 
 def build_problem(observations: Observations, progress: Progress | None = None,
                   seeds: dict[str, FloatArray] | None = None) -> Problem:

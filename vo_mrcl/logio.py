@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import heapq
+import io
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -24,6 +25,7 @@ from mcap.records import Channel, Chunk, Message, Schema
 from mcap.writer import CompressionType
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
+from zstandard import ZstdError
 
 from vo_mrcl.cdr import FAST_DECODERS, same_fields
 from vo_mrcl.errors import LogError, LogWriteError
@@ -40,6 +42,11 @@ from vo_mrcl.records import (
 from vo_mrcl.schemas import ros2_name, schema_text
 
 SCENARIO_ATTACHMENT = "scenario.toml"
+# What a damaged file makes the mcap library and its decompressors raise: lengths, CRCs and
+# compressed frames all come from the bytes, and zstd/lz4 have their own error types. Only the
+# library's parsing runs inside these handlers.
+_DAMAGE = (McapError, struct.error, ValueError, EOFError, MemoryError, OverflowError,
+           UnicodeDecodeError, KeyError, IndexError, RuntimeError, ZstdError)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # Topic suffix after /<robot>/ -> (record type, ROS 2 type). Longest suffixes first.
@@ -107,7 +114,7 @@ class LogReader:
         self._reader = SeekingReader(self._file, validate_crcs=True)
         try:
             self._summary = self._reader.get_summary()
-        except (McapError, struct.error, ValueError, EOFError):
+        except (*_DAMAGE, OSError):  # OSError: a file too short to hold a footer
             # No usable footer or summary (a recorder that died): read front to back instead.
             self._summary = None
         self._topics: list[TopicInfo] | None = None
@@ -156,14 +163,15 @@ class LogReader:
         seen: dict[str, TopicInfo] = {}
         counts: dict[str, int] = {}
         try:
-            for schema, channel, _ in NonSeekingReader(self._file).iter_messages(
+            for schema, channel, _ in NonSeekingReader(
+                    _Bounded(self._file, self.size_bytes)).iter_messages(
                     log_time_order=False):
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
                 if channel.topic not in seen:
                     robot, kind, _ = parse_topic(channel.topic)
                     seen[channel.topic] = TopicInfo(channel.topic, robot, kind,
                                                     schema.name if schema else "", 0)
-        except (McapError, struct.error, ValueError, EOFError):
+        except _DAMAGE:
             pass  # a truncated log: report what was readable
         return [TopicInfo(t.topic, t.robot, t.kind, t.schema_name, counts[t.topic])
                 for t in seen.values()]
@@ -184,21 +192,22 @@ class LogReader:
 
     def scenario_text(self) -> str | None:
         """The embedded ``scenario.toml`` attachment, or None."""
-        if self._summary is not None and self._summary.attachment_indexes:
-            for index in self._summary.attachment_indexes:
-                if index.name == SCENARIO_ATTACHMENT:
-                    break
-            else:
+        if self._summary is not None:
+            if not any(i.name == SCENARIO_ATTACHMENT for i in self._summary.attachment_indexes):
                 return None
+            reader: Any = self._reader
+        else:
+            self._file.seek(0)
+            reader = NonSeekingReader(_Bounded(self._file, self.size_bytes))
         try:
-            for attachment in self._reader.iter_attachments():
+            for attachment in reader.iter_attachments():
                 if attachment.name == SCENARIO_ATTACHMENT:
                     return attachment.data.decode("utf-8")
         except UnicodeDecodeError as err:
             raise LogError(f"{self.path}: attachment {SCENARIO_ATTACHMENT} is not UTF-8 text; "
                            "re-embed the scenario") from err
-        except (McapError, struct.error, ValueError, EOFError):
-            return None
+        except (*_DAMAGE, OSError):
+            return None  # damaged before the attachment: treated as absent
         return None
 
     # -- messages --
@@ -246,10 +255,14 @@ class LogReader:
         """Messages of one chunk; a chunk that fails its CRC or cannot be read is skipped with a
         warning naming what was lost."""
         try:
+            end = index.chunk_start_offset + index.chunk_length
+            if index.chunk_start_offset < 0 or end > self.size_bytes:
+                raise ValueError("chunk index points past the end of the file")
             self._file.seek(index.chunk_start_offset + 1 + 8)
-            chunk = Chunk.read(ReadDataStream(self._file))
+            body = io.BytesIO(self._file.read(index.chunk_length - 9))
+            chunk = Chunk.read(ReadDataStream(body))
             records = breakup_chunk(chunk, validate_crc=True)
-        except (McapError, struct.error, ValueError, EOFError) as err:
+        except _DAMAGE as err:
             self.warnings.append(
                 f"{self.path}: chunk at byte {index.chunk_start_offset} "
                 f"({index.message_start_time / 1e9:.3f}-{index.message_end_time / 1e9:.3f} s) "
@@ -266,7 +279,8 @@ class LogReader:
         count = 0
         last_ns = None
         good_bytes = 0
-        stream = NonSeekingReader(self._file, validate_crcs=True).iter_messages(
+        stream = NonSeekingReader(_Bounded(self._file, self.size_bytes),
+                                  validate_crcs=True).iter_messages(
             topics=list(wanted) if wanted is not None else None, log_time_order=False)
         try:
             for item in stream:
@@ -274,7 +288,7 @@ class LogReader:
                 last_ns = item[2].log_time
                 good_bytes = self._file.tell()  # chunks are read whole: the end of this one
                 yield item
-        except (McapError, struct.error, ValueError, EOFError) as err:
+        except _DAMAGE as err:
             upto = f", up to log time {last_ns / 1e9:.3f} s" if last_ns is not None else ""
             self.warnings.append(
                 f"{self.path}: damaged or truncated ({type(err).__name__}); read {count} "
@@ -345,6 +359,28 @@ class LogReader:
                                                      ros_type):
             self._fast[channel.id] = FAST_DECODERS[ros_type]
         return decoder
+
+
+class _Bounded:
+    """A file view whose reads never ask for more than the file holds (a corrupt length field
+    must not make the reader allocate gigabytes)."""
+
+    def __init__(self, handle: IO[bytes], size: int) -> None:
+        self._handle = handle
+        self._size = size
+
+    def read(self, n: int = -1) -> bytes:
+        remaining = max(0, self._size - self._handle.tell())
+        return self._handle.read(remaining if n < 0 else min(n, remaining))
+
+    def tell(self) -> int:
+        return self._handle.tell()
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._handle.seek(offset, whence)
+
+    def seekable(self) -> bool:
+        return False
 
 
 def _open_log(path: Path) -> IO[bytes]:

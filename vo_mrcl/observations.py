@@ -49,7 +49,7 @@ class OdometryTrack:
         """T_odom_base (M, 3) interpolated at ``stamps_ns`` (clamped outside the track)."""
         q = np.asarray(stamps_ns, dtype=np.int64)
         if len(self.stamps_ns) == 1:
-            return np.repeat(self.poses[:1], q.size, axis=0).reshape(q.shape + (3,))
+            return np.repeat(self.poses[:1], q.size, axis=0).reshape((*q.shape, 3))
         return interpolate_se2(self.stamps_ns, self.poses, q)
 
     @property
@@ -76,9 +76,9 @@ class RobotObservations:
     def pixel_stamp_ns(self, obs: LedObservation) -> int:
         """When the LED centre was exposed (contract rule 5): row ``v`` plus half the exposure."""
         if not np.isfinite(obs.v):
-            return obs.stamp_ns + int(round(0.5 * self.camera.exposure_s * 1e9))
+            return obs.stamp_ns + round(0.5 * self.camera.exposure_s * 1e9)
         offset_s = obs.v * self.camera.row_time_s + 0.5 * self.camera.exposure_s
-        return obs.stamp_ns + int(round(offset_s * 1e9))
+        return obs.stamp_ns + round(offset_s * 1e9)
 
 
 @dataclass

@@ -148,7 +148,8 @@ class GroundTruth:
     @property
     def pose(self) -> FloatArray:
         """T_world_base as (x, y, yaw)."""
-        return np.array([self.position_m[0], self.position_m[1], float(quat_to_yaw(self.quat_xyzw))])
+        yaw = float(quat_to_yaw(self.quat_xyzw))
+        return np.array([self.position_m[0], self.position_m[1], yaw])
 
 
 @dataclass(frozen=True, slots=True)

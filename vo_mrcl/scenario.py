@@ -263,7 +263,8 @@ class _Parser:
 
     def table(self, data: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
         if key not in data:
-            raise self.fail(_join(where, key), "missing table", f"add a [{_join(where, key)}] table")
+            full = _join(where, key)
+            raise self.fail(full, "missing table", f"add a [{full}] table")
         value = data[key]
         if not isinstance(value, dict):
             raise self.fail(_join(where, key), "must be a table", "write it as [section]")

@@ -1,0 +1,105 @@
+"""Fuzzing: mutated logs and scenarios end in a result or one of our errors, never a crash.
+
+The number of cases is set by ``VO_MRCL_FUZZ_CASES`` (default 1,000 per target, 2,000 in all);
+a long run: ``VO_MRCL_FUZZ_CASES=50000 pytest tests/test_fuzz.py``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from vo_mrcl.errors import VoMrclError
+from vo_mrcl.logio import LogReader, LogWriter
+from vo_mrcl.observations import collect
+from vo_mrcl.records import GroundTruth, LedObservation, Odometry
+from vo_mrcl.scenario import parse_scenario
+
+CASES = int(os.environ.get("VO_MRCL_FUZZ_CASES", "1000"))
+SCENARIO = (Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml").read_text()
+FUZZ = settings(max_examples=CASES, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def _valid_log() -> bytes:
+    path = Path(os.environ.get("TMPDIR", "/tmp")) / f"vo_mrcl_fuzz_{os.getpid()}.mcap"
+    with LogWriter(path, scenario_text=SCENARIO, overwrite=True, chunk_size=2000) as log:
+        for i in range(40):
+            t = 10**9 + i * 50_000_000
+            for robot in ("robot1", "robot2"):
+                log.write(Odometry(robot, t, 0.01 * i, 0.0, 0.001 * i, 0.2, 0.02))
+                log.write(GroundTruth(robot, t, (0.3 + 0.01 * i, 1.6, 0.0), (0, 0, 0, 1.0)))
+                if i % 2 == 0:
+                    led = 3 if robot == "robot1" else 2
+                    log.write(LedObservation(robot, t, led, (0.0, 1.75, 2.7), (0.1, 0.2, 2.5),
+                                             1000.0 + i, 700.0, 90.0))
+    data = path.read_bytes()
+    path.unlink()
+    return data
+
+
+VALID_LOG = _valid_log()
+
+
+def _consume(path: Path) -> None:
+    """What every command does first: open, list topics, read the scenario, collect."""
+    with LogReader(path) as log:
+        log.topics()
+        text = log.scenario_text()
+        scenario = parse_scenario(text if text is not None else SCENARIO, source="fuzz")
+        collect(log, scenario)
+
+
+mutation = st.lists(
+    st.tuples(st.integers(0, len(VALID_LOG) - 1), st.integers(0, 255)), min_size=1, max_size=8)
+
+
+@FUZZ
+@given(edits=mutation, cut=st.one_of(st.none(), st.integers(0, len(VALID_LOG))))
+def test_mutated_logs_end_in_a_result_or_our_error(tmp_path_factory, edits, cut) -> None:
+    data = bytearray(VALID_LOG)
+    for pos, value in edits:
+        data[pos] = value
+    if cut is not None:
+        data = data[:cut]
+    path = tmp_path_factory.getbasetemp() / "fuzz.mcap"
+    path.write_bytes(bytes(data))
+    try:
+        _consume(path)
+    except VoMrclError as err:
+        assert "\n" not in str(err)
+
+
+LINES = SCENARIO.splitlines()
+
+
+@FUZZ
+@given(
+    drop=st.sets(st.integers(0, len(LINES) - 1), max_size=4),
+    replace=st.lists(st.tuples(st.integers(0, len(LINES) - 1),
+                               st.sampled_from(["", "x = 1", "[camera]", "id = -1", "id = 1",
+                                                "radius = -0.1", 'name = "robot1"', "fx = nan",
+                                                "translation = [1, 2]", "quaternion = [0, 0, 0, 0]",
+                                                "sigma = [0.1, 0.1, -1]", "[[robots]]",
+                                                "reference = \"robot2\"", "width = 1.5"])),
+                     max_size=4),
+    noise=st.text(max_size=20),
+)
+def test_mutated_scenarios_end_in_a_scenario_or_our_error(drop, replace, noise) -> None:
+    lines = list(LINES)
+    for i, text in replace:
+        lines[i] = text
+    text = "\n".join(line for i, line in enumerate(lines) if i not in drop) + "\n" + noise
+    try:
+        scenario = parse_scenario(text, source="fuzz.toml")
+    except VoMrclError as err:
+        assert "\n" not in str(err) and str(err).startswith("fuzz.toml: ")
+        return
+    assert scenario.robots and scenario.leds
+    for robot in scenario.robots:
+        q = np.asarray(robot.camera.quat_base_camera_xyzw)
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-9

@@ -1,0 +1,525 @@
+"""The output folder of a run, written atomically, and read back for ``vo-mrcl report DIR...``.
+
+Layout of ``DIR`` (every file is written into ``DIR.partial-<pid>``, which is renamed to ``DIR``
+only when complete)::
+
+    <robot>.tum                        primary method's estimate (TUM: t x y z qx qy qz qw)
+    ground_truth/<robot>.tum           truth at the primary's scored stamps (for evo_ape)
+    ground_truth/full/<robot>.tum      truth as logged (used to rebuild reports)
+    methods/<method>/<robot>.tum       every method (the primary too, and the online filter)
+    methods/<method>/<robot>.truth.tum truth at that method's scored stamps
+    methods/<method>/covariances.npz   (N, 3, 3) (x, y, yaw) covariances per robot
+    estimates.json                     per method: status, counts, no-LED intervals, info
+    estimates.mcap                     ROS 2 messages for Foxglove / rosbags (see below)
+    report.json, *.png                 the report (vo_mrcl.report)
+    scenario.toml, settings.json       the scenario text and the settings used
+
+``estimates.mcap``: ``/<robot>/estimate`` (``geometry_msgs/msg/PoseWithCovarianceStamped``, one
+per pose), ``/<robot>/estimate_online`` (the online filter's estimate, when given),
+``/<robot>/path`` and ``/<robot>/path_online`` (``nav_msgs/msg/Path``, once, at the end),
+``/<robot>/truth_path`` (the ground truth as a Path), other methods under
+``/<method>/<robot>/...``, and ``/led_map`` (``visualization_msgs/msg/MarkerArray``), all in
+frame ``world``. The truth TUM files are written with the estimate's z so that evo's 3-D APE
+equals the horizontal error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vo_mrcl.errors import LogError, LogWriteError
+from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, read_tum, write_tum
+from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
+from vo_mrcl.logio import LogWriter
+from vo_mrcl.metrics import pose_errors
+from vo_mrcl.report import Report, build_report, report_to_json, write_figures
+from vo_mrcl.scenario import Scenario, parse_scenario
+
+OUTPUT_VERSION = 1
+ESTIMATES_JSON = "estimates.json"
+REPORT_JSON = "report.json"
+ESTIMATES_MCAP = "estimates.mcap"
+# Variance given to the pose components a planar estimate does not estimate (z, roll, pitch).
+UNESTIMATED_VARIANCE = 1e6
+MAX_TRUTH_PATH_POSES = 5000  # the truth Path is decimated to at most this many poses
+
+
+@dataclass
+class OutputSummary:
+    """What :func:`write_output_dir` wrote."""
+
+    path: Path
+    files: list[str]
+    report: Report
+
+
+@dataclass
+class OutputDir:
+    """An output folder read back: every method, the truth and scenario if saved."""
+
+    path: Path
+    estimates: list[Estimates]
+    primary: str
+    online: str | None
+    truth: dict[str, Trajectory] | None
+    scenario: Scenario | None
+    settings: dict[str, Any] = field(default_factory=dict)
+    report_json: dict[str, Any] | None = None
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+
+def safe_name(name: str) -> str:
+    """A file/folder-safe form of a method name."""
+    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._")
+    return cleaned or "estimate"
+
+
+def _topic_name(name: str) -> str:
+    """A ROS-topic-safe token (letters, digits, underscores, not starting with a digit)."""
+    token = re.sub(r"[^A-Za-z0-9_]+", "_", name).strip("_") or "estimate"
+    return token if not token[0].isdigit() else f"m_{token}"
+
+
+def _check_destination(out: Path, inputs: Sequence[str | Path], overwrite: bool) -> None:
+    resolved = out.resolve()
+    for item in inputs:
+        src = Path(item).resolve()
+        if src == resolved:
+            raise LogWriteError(f"{out}: is the input log; give another output folder")
+        if resolved in src.parents:
+            raise LogWriteError(f"{out}: contains the input {item}; give another output folder")
+    if out.exists() and not out.is_dir():
+        raise LogWriteError(f"{out}: exists and is not a folder; give another output folder")
+    if out.exists() and not overwrite:
+        raise LogWriteError(f"{out}: already exists; remove it or pass --force")
+    if not out.parent.exists():
+        raise LogWriteError(f"{out.parent}: no such folder; create it first")
+
+
+def write_output_dir(
+    out_dir: str | Path,
+    estimates: Estimates | Sequence[Estimates],
+    *,
+    truth: Mapping[str, Trajectory] | None = None,
+    scenario: Scenario | None = None,
+    settings: Mapping[str, Any] | None = None,
+    online: Estimates | None = None,
+    report: Report | None = None,
+    inputs: Sequence[str | Path] = (),
+    overwrite: bool = False,
+    figures: bool = True,
+) -> OutputSummary:
+    """Write the output folder ``out_dir`` atomically (layout in the module docstring).
+
+    ``estimates``: the primary method first, then any others; ``online``: the online mode's
+    filtered estimate (written as ``/<robot>/estimate_online`` and scored as a method);
+    ``report``: built with :func:`vo_mrcl.report.build_report` when None; ``inputs``: the input
+    log(s), never overwritten. Refuses an existing ``out_dir`` unless ``overwrite``, which
+    replaces it only once the new folder is complete. Raises :class:`LogWriteError`.
+    """
+    out = Path(out_dir)
+    methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
+    if not methods:
+        raise ValueError("write_output_dir needs at least one Estimates")
+    everything = methods + ([online] if online is not None else [])
+    folders = _method_folders(everything)
+    _check_destination(out, inputs, overwrite)
+    if report is None:
+        report = build_report(everything, truth, scenario)
+
+    tmp = out.with_name(f"{out.name}.partial-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        tmp.mkdir()
+        _write_contents(tmp, methods, online, folders, truth, scenario, settings, report,
+                        figures)
+        files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file())
+        _commit(tmp, out, overwrite)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise LogWriteError(f"{out}: cannot write the output folder ({err.strerror or err}); "
+                            "check space and permissions") from err
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return OutputSummary(out, files, report)
+
+
+def _method_folders(methods: list[Estimates]) -> list[str]:
+    out: list[str] = []
+    for est in methods:
+        name, k = safe_name(est.method), 2
+        while name in out:
+            name, k = f"{safe_name(est.method)}-{k}", k + 1
+        out.append(name)
+    return out
+
+
+def _commit(tmp: Path, out: Path, overwrite: bool) -> None:
+    """Rename the finished ``tmp`` to ``out``; an old ``out`` is moved aside first and removed
+    after, so ``out`` is always either the old or the new complete folder."""
+    if out.exists():
+        if not overwrite:
+            raise LogWriteError(f"{out}: already exists; remove it or pass --force")
+        old = out.with_name(f"{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+        try:
+            os.replace(tmp, out)
+        except OSError:
+            os.replace(old, out)
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | None,
+                    folders: list[str], truth: Mapping[str, Trajectory] | None,
+                    scenario: Scenario | None, settings: Mapping[str, Any] | None,
+                    report: Report, figures: bool) -> None:
+    everything = methods + ([online] if online is not None else [])
+    primary = methods[0]
+    # TUM files
+    for name, result in primary.robots.items():
+        write_tum(tmp / f"{name}.tum", result.trajectory)
+    for est, folder in zip(everything, folders, strict=True):
+        d = tmp / "methods" / folder
+        d.mkdir(parents=True)
+        covs = {}
+        for name, result in est.robots.items():
+            write_tum(d / f"{name}.tum", result.trajectory)
+            if result.trajectory.covariances is not None:
+                covs[name] = result.trajectory.covariances
+            if truth and name in truth:
+                write_tum(d / f"{name}.truth.tum", truth_at_estimates(result.trajectory,
+                                                                      truth[name]))
+        if covs:
+            np.savez_compressed(d / "covariances.npz", **covs)
+    if truth:
+        (tmp / "ground_truth" / "full").mkdir(parents=True)
+        for name, tr in truth.items():
+            write_tum(tmp / "ground_truth" / "full" / f"{name}.tum", tr)
+            if name in primary.robots:
+                write_tum(tmp / "ground_truth" / f"{name}.tum",
+                          truth_at_estimates(primary.robots[name].trajectory, tr))
+    # metadata
+    meta = {
+        "version": OUTPUT_VERSION,
+        "primary": folders[0],
+        "online": folders[-1] if online is not None else None,
+        "methods": [_method_json(est, folder) for est, folder in
+                    zip(everything, folders, strict=True)],
+    }
+    _write_json(tmp / ESTIMATES_JSON, meta)
+    report_data = report_to_json(report)
+    if figures:
+        report_data["figures"] = [p.name for p in write_figures(report, tmp)]
+    _write_json(tmp / REPORT_JSON, report_data)
+    if scenario is not None and scenario.text:
+        (tmp / "scenario.toml").write_text(scenario.text, encoding="utf-8")
+    _write_json(tmp / "settings.json", _settings_json(scenario, settings))
+    write_estimates_mcap(tmp / ESTIMATES_MCAP, methods, online=online, truth=truth,
+                         scenario=scenario, method_topics=folders)
+
+
+def truth_at_estimates(estimate: Trajectory, truth: Trajectory) -> Trajectory:
+    """The truth interpolated at the estimate's scored stamps (those :func:`pose_errors` keeps),
+    with the estimate's z: evo associates it one to one with the estimate."""
+    err = pose_errors(estimate, truth)
+    poses = (interpolate_se2(truth.stamps_ns, truth.poses, err.stamps_ns) if len(err.stamps_ns)
+             else np.zeros((0, 3)))
+    return Trajectory(truth.robot, err.stamps_ns, poses, z_m=estimate.z_m)
+
+
+def _method_json(est: Estimates, folder: str) -> dict[str, Any]:
+    return {
+        "method": est.method, "folder": folder, "info": _jsonable(est.info),
+        "robots": {name: {
+            "status": r.status, "reason": r.reason, "observation_times": r.observation_times,
+            "unsolved_times": r.unsolved_times, "rejected_observations": r.rejected_observations,
+            "no_led_intervals_ns": np.asarray(r.no_led_intervals_ns).reshape(-1, 2).tolist(),
+            "z_m": r.trajectory.z_m, "poses": len(r.trajectory),
+        } for name, r in est.robots.items()},
+    }
+
+
+def _settings_json(scenario: Scenario | None, settings: Mapping[str, Any] | None) -> Any:
+    data: dict[str, Any] = {"settings": _jsonable(dict(settings or {}))}
+    if scenario is not None:
+        data["scenario_source"] = scenario.source
+        data["noise"] = _jsonable(dataclasses.asdict(scenario.noise))
+        data["solver"] = _jsonable(dataclasses.asdict(scenario.solver))
+        data["simulation"] = _jsonable(dataclasses.asdict(scenario.simulation))
+    return data
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON data of settings/info values (numpy, paths, dataclasses); NaN -> None."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return _jsonable(value.item())
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _jsonable(dataclasses.asdict(value))
+    return str(value)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+
+
+# --- estimates.mcap --------------------------------------------------------------------------
+
+
+def _stamp(stamp_ns: int) -> dict[str, int]:
+    return {"sec": int(stamp_ns) // 1_000_000_000, "nanosec": int(stamp_ns) % 1_000_000_000}
+
+
+def _pose_dict(x: float, y: float, z: float, q: np.ndarray) -> dict[str, Any]:
+    return {"position": {"x": float(x), "y": float(y), "z": float(z)},
+            "orientation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]),
+                            "w": float(q[3])}}
+
+
+def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
+    """Row-major 6x6 covariance of (x, y, z, roll, pitch, yaw) from the 3x3 of (x, y, yaw);
+    z, roll and pitch get :data:`UNESTIMATED_VARIANCE`. All zero when ``cov_xyyaw`` is None
+    (ROS: unknown)."""
+    full = np.zeros((6, 6))
+    if cov_xyyaw is not None:
+        idx = [0, 1, 5]
+        full[np.ix_(idx, idx)] = cov_xyyaw
+        for i in (2, 3, 4):
+            full[i, i] = UNESTIMATED_VARIANCE
+    return [float(v) for v in full.ravel()]
+
+
+def pose_messages(trajectory: Trajectory, frame_id: str = "world") -> list[dict[str, Any]]:
+    """``PoseWithCovarianceStamped`` dicts, one per pose."""
+    if not len(trajectory):
+        return []
+    quats = yaw_to_quat(trajectory.poses[:, 2])
+    out = []
+    for i, stamp in enumerate(trajectory.stamps_ns):
+        x, y, _ = trajectory.poses[i]
+        cov = trajectory.covariances[i] if trajectory.covariances is not None else None
+        out.append({"header": {"stamp": _stamp(stamp), "frame_id": frame_id},
+                    "pose": {"pose": _pose_dict(x, y, trajectory.z_m, quats[i]),
+                             "covariance": covariance_6x6(cov)}})
+    return out
+
+
+def path_message(trajectory: Trajectory, frame_id: str = "world",
+                 max_poses: int | None = None) -> dict[str, Any]:
+    """A ``nav_msgs/Path`` of the trajectory, stamped at its last pose."""
+    n = len(trajectory)
+    index = np.arange(n)
+    if max_poses is not None and n > max_poses:
+        index = np.unique(np.linspace(0, n - 1, max_poses).round().astype(int))
+    quats = yaw_to_quat(trajectory.poses[index, 2]) if n else np.zeros((0, 4))
+    poses = [{"header": {"stamp": _stamp(trajectory.stamps_ns[i]), "frame_id": frame_id},
+              "pose": _pose_dict(trajectory.poses[i, 0], trajectory.poses[i, 1], trajectory.z_m,
+                                 q)} for i, q in zip(index, quats, strict=True)]
+    end = int(trajectory.stamps_ns[-1]) if n else 0
+    return {"header": {"stamp": _stamp(end), "frame_id": frame_id}, "poses": poses}
+
+
+def led_map_message(scenario: Scenario, stamp_ns: int) -> dict[str, Any]:
+    """The LED map as a ``MarkerArray``: a yellow disk (thin cylinder) per LED, with its id."""
+    markers = []
+    for led in scenario.leds.values():
+        x, y, z = led.position_world_m
+        base = {"header": {"stamp": _stamp(stamp_ns), "frame_id": "world"},
+                "action": 0, "pose": _pose_dict(x, y, z, np.array([0.0, 0.0, 0.0, 1.0])),
+                "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "points": [],
+                "colors": [], "texture_resource": "",
+                "texture": {"header": {"stamp": _stamp(0), "frame_id": ""}, "format": "",
+                            "data": b""},
+                "uv_coordinates": [], "mesh_resource": "",
+                "mesh_file": {"filename": "", "data": b""}, "mesh_use_embedded_materials": False}
+        markers.append({**base, "ns": "leds", "id": led.id, "type": 3,  # CYLINDER
+                        "scale": {"x": 2 * led.radius_m, "y": 2 * led.radius_m, "z": 0.02},
+                        "color": {"r": 1.0, "g": 0.85, "b": 0.2, "a": 1.0}, "text": ""})
+        label = dict(base)
+        label["pose"] = _pose_dict(x, y, z + 0.15, np.array([0.0, 0.0, 0.0, 1.0]))
+        markers.append({**label, "ns": "led_ids", "id": led.id, "type": 9,  # TEXT_VIEW_FACING
+                        "scale": {"x": 0.0, "y": 0.0, "z": 0.15},
+                        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                        "text": f"LED {led.id}"})
+    return {"markers": markers}
+
+
+def write_estimates_mcap(
+    path: str | Path,
+    estimates: Estimates | Sequence[Estimates],
+    *,
+    online: Estimates | None = None,
+    truth: Mapping[str, Trajectory] | None = None,
+    scenario: Scenario | None = None,
+    method_topics: Sequence[str] | None = None,
+    overwrite: bool = False,
+) -> None:
+    """Write ``estimates.mcap`` (topics in the module docstring), in time order, atomically."""
+    methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
+    names = list(method_topics) if method_topics is not None else [e.method for e in methods]
+    items: list[tuple[int, int, str, str, dict[str, Any]]] = []  # (stamp, seq, topic, type, msg)
+
+    def add(stamp_ns: int, topic: str, short: str, message: dict[str, Any]) -> None:
+        items.append((int(stamp_ns), len(items), topic, short, message))
+
+    def add_method(est: Estimates, prefix: str, suffix: str) -> None:
+        for robot, result in est.robots.items():
+            traj = result.trajectory
+            for stamp, msg in zip(traj.stamps_ns, pose_messages(traj), strict=True):
+                add(stamp, f"{prefix}/{robot}/estimate{suffix}",
+                    "geometry_msgs/PoseWithCovarianceStamped", msg)
+            if len(traj):
+                add(traj.stamps_ns[-1], f"{prefix}/{robot}/path{suffix}", "nav_msgs/Path",
+                    path_message(traj))
+
+    add_method(methods[0], "", "")
+    for est, name in zip(methods[1:], names[1:], strict=False):
+        add_method(est, f"/{_topic_name(name)}", "")
+    if online is not None:
+        add_method(online, "", "_online")
+    for robot, tr in (truth or {}).items():
+        if len(tr):
+            add(tr.stamps_ns[-1], f"/{robot}/truth_path", "nav_msgs/Path",
+                path_message(tr, max_poses=MAX_TRUTH_PATH_POSES))
+    if scenario is not None:
+        start = min((s for s, *_ in items), default=0)
+        add(start, "/led_map", "visualization_msgs/MarkerArray",
+            led_map_message(scenario, start))
+    items.sort(key=lambda item: (item[0], item[1]))
+    with LogWriter(path, scenario_text=scenario.text if scenario is not None and scenario.text
+                   else None, overwrite=overwrite) as writer:
+        for stamp, _, topic, short, message in items:
+            writer.write_message(topic, short, message, stamp)
+
+
+# --- reading back ----------------------------------------------------------------------------
+
+
+def load_output_dir(path: str | Path) -> OutputDir:
+    """Read an output folder written by :func:`write_output_dir` (for ``report DIR...``).
+
+    Raises :class:`LogError` naming the missing or broken file.
+    """
+    d = Path(path)
+    meta_path = d / ESTIMATES_JSON
+    if not d.is_dir():
+        raise LogError(f"{d}: not an output folder; give a folder written by smooth/online")
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        raise LogError(f"{meta_path}: missing; {d} is not a complete vo-mrcl output "
+                       "folder (run smooth/online again)") from err
+    except (OSError, ValueError) as err:
+        raise LogError(f"{meta_path}: cannot read ({err}); run smooth/online again") from err
+    if not isinstance(meta, dict) or meta.get("version") != OUTPUT_VERSION:
+        raise LogError(f"{meta_path}: unknown version {meta.get('version')!r} "
+                       f"(expected {OUTPUT_VERSION}); rerun with this vo-mrcl")
+    estimates = [_load_method(d, entry) for entry in meta.get("methods", [])]
+    primary = meta.get("primary", "")
+    online = meta.get("online")
+    by_folder = {e["folder"]: e["method"] for e in meta.get("methods", [])}
+
+    truth: dict[str, Trajectory] | None = None
+    full = d / "ground_truth" / "full"
+    if full.is_dir():
+        truth = {p.stem: read_tum(p, p.stem) for p in sorted(full.glob("*.tum"))}
+    scenario = None
+    scenario_path = d / "scenario.toml"
+    if scenario_path.is_file():
+        scenario = parse_scenario(scenario_path.read_text(encoding="utf-8"),
+                                  str(scenario_path))
+    settings: dict[str, Any] = {}
+    if (d / "settings.json").is_file():
+        settings = _read_json(d / "settings.json")
+    report_json = _read_json(d / REPORT_JSON) if (d / REPORT_JSON).is_file() else None
+    return OutputDir(d, estimates, by_folder.get(primary, primary),
+                     by_folder.get(online, online) if online else None, truth, scenario,
+                     settings, report_json)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise LogError(f"{path}: cannot read ({err}); run smooth/online again") from err
+
+
+def _load_method(d: Path, entry: dict[str, Any]) -> Estimates:
+    folder = d / "methods" / str(entry.get("folder", ""))
+    covs: dict[str, np.ndarray] = {}
+    cov_path = folder / "covariances.npz"
+    if cov_path.is_file():
+        with np.load(cov_path, allow_pickle=False) as data:
+            covs = {k: data[k] for k in data.files}
+    robots: dict[str, RobotResult] = {}
+    for name, info in entry.get("robots", {}).items():
+        tum = folder / f"{name}.tum"
+        if not tum.is_file():
+            raise LogError(f"{tum}: missing; the output folder is incomplete (run again)")
+        t = read_tum(tum, name)
+        cov = covs.get(name)
+        if cov is not None and cov.shape != (len(t), 3, 3):
+            raise LogError(f"{cov_path}: {name} has covariances of shape {cov.shape} for "
+                           f"{len(t)} poses; the folder is inconsistent (run again)")
+        traj = Trajectory(name, t.stamps_ns, t.poses, cov, z_m=float(info.get("z_m", 0.0)))
+        robots[name] = RobotResult(
+            traj, status=info.get("status", "ok"), reason=info.get("reason", ""),
+            observation_times=int(info.get("observation_times", 0)),
+            unsolved_times=int(info.get("unsolved_times", 0)),
+            rejected_observations=int(info.get("rejected_observations", 0)),
+            no_led_intervals_ns=np.asarray(info.get("no_led_intervals_ns", []),
+                                           np.int64).reshape(-1, 2))
+    return Estimates(str(entry.get("method", folder.name)), robots, dict(entry.get("info", {})))
+
+
+def report_from_output_dirs(paths: Sequence[str | Path], static: bool | None = None) -> Report:
+    """One report of every method in the given output folders (``vo-mrcl report DIR1 DIR2``).
+
+    Each method is scored against its own folder's truth; methods are labelled
+    ``<folder>/<method>`` when several folders are given.
+    """
+    loaded = [load_output_dir(p) for p in paths]
+    estimates: list[Estimates] = []
+    truths: list[Mapping[str, Trajectory] | None] = []
+    labels: list[str] = []
+    for out in loaded:
+        for est in out.estimates:
+            estimates.append(est)
+            truths.append(out.truth)
+            labels.append(est.method if len(loaded) == 1 else f"{out.path.name}/{est.method}")
+    if not estimates:
+        raise LogError(f"{paths[0]}: no methods in {ESTIMATES_JSON}; run smooth/online again")
+    seen: set[str] = set()
+    for i, label in enumerate(labels):
+        base, k = label, 2
+        while labels[i] in seen:
+            labels[i], k = f"{base}#{k}", k + 1
+        seen.add(labels[i])
+    scenario = next((o.scenario for o in loaded if o.scenario is not None), None)
+    return build_report(estimates, truths, scenario, labels=labels, static=static)
