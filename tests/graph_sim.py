@@ -104,25 +104,39 @@ def robot_starts(n: int) -> np.ndarray:
     return np.array(out)
 
 
-def drive(waypoints: np.ndarray, start: np.ndarray, v: float = 0.2, w: float = 1.0,
+def drive(waypoints: np.ndarray, start: np.ndarray, v: float = 0.2, w: float = 1.5,
           stop_s: float = 0.0, duration_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """True (times_s, poses) at DT of a turn-then-drive path through ``waypoints`` (K, 2)."""
-    poses = [np.array(start, float)]
+    """True (times_s, poses) at DT of a unicycle steering through ``waypoints`` (K, 2) with
+    rate-limited speed and turn rate (smooth, as real motion), stopping ``stop_s`` at each."""
+    pose = np.array(start, float)
+    poses = [pose.copy()]
+    vel, om = 0.0, 0.0
+    t_max = duration_s if duration_s is not None else np.inf
     for wp in waypoints:
-        p = poses[-1]
-        d = wp - p[:2]
-        dist = float(np.hypot(*d))
-        turn = float(np.arctan2(d[1], d[0]) - p[2])
-        turn = (turn + np.pi) % (2 * np.pi) - np.pi
-        n_t = max(1, int(abs(turn) / (w * DT)))
-        for i in range(1, n_t + 1):
-            poses.append(np.array([p[0], p[1], p[2] + turn * i / n_t]))
-        q = poses[-1]
-        n_d = max(1, int(dist / (v * DT)))
-        for i in range(1, n_d + 1):
-            poses.append(np.array([q[0] + d[0] * i / n_d, q[1] + d[1] * i / n_d, q[2]]))
-        poses.extend([poses[-1].copy()] * int(stop_s / DT))
-        if duration_s is not None and len(poses) * DT > duration_s:
+        for _ in range(int(60 / DT)):
+            d = wp - pose[:2]
+            dist = float(np.hypot(*d))
+            if dist < 0.02:
+                break
+            err = (np.arctan2(d[1], d[0]) - pose[2] + np.pi) % (2 * np.pi) - np.pi
+            v_cmd = v * max(0.0, np.cos(err)) ** 2 * min(1.0, dist / 0.1)
+            w_cmd = float(np.clip(2.0 * err, -w, w))
+            vel += float(np.clip(v_cmd - vel, -0.5 * DT, 0.5 * DT))
+            om += float(np.clip(w_cmd - om, -4.0 * DT, 4.0 * DT))
+            pose = pose + np.array([vel * np.cos(pose[2] + 0.5 * om * DT) * DT,
+                                    vel * np.sin(pose[2] + 0.5 * om * DT) * DT, om * DT])
+            poses.append(pose.copy())
+            if len(poses) * DT > t_max:
+                break
+        if stop_s > 0:
+            while abs(vel) > 1e-4 or abs(om) > 1e-4:
+                vel -= float(np.clip(vel, -0.5 * DT, 0.5 * DT))
+                om -= float(np.clip(om, -4.0 * DT, 4.0 * DT))
+                pose = pose + np.array([vel * np.cos(pose[2]) * DT, vel * np.sin(pose[2]) * DT,
+                                        om * DT])
+                poses.append(pose.copy())
+            poses.extend([pose.copy()] * int(stop_s / DT))
+        if len(poses) * DT > t_max:
             break
     P = np.array(poses)
     if duration_s is not None:

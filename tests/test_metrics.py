@@ -1,4 +1,4 @@
-"""Metrics against hand-computed values (error statistics, Student t, NEES, binning, rest points)."""
+"""Metrics against hand-computed values: error statistics, Student t, NEES, bins, rest points."""
 
 from __future__ import annotations
 
@@ -6,13 +6,14 @@ import math
 
 import numpy as np
 import pytest
-import synth_estimates as S
+import synth_estimates as synth
 
 from vo_mrcl.estimates import Trajectory
+from vo_mrcl.geometry import interpolate_se2
 from vo_mrcl.metrics import (
     CHI2_2DOF_95,
-    ErrorStats,
     Errors,
+    ErrorStats,
     bin_errors,
     coverage_fraction,
     error_stats,
@@ -28,10 +29,10 @@ from vo_mrcl.metrics import (
 SEC = 1_000_000_000
 
 
-def _line(n: int = 11, y: float = 0.0, yaw: float = 0.0, robot: str = "r") -> Trajectory:
-    """1 m/s along x, one sample per second."""
-    stamps = np.arange(n, dtype=np.int64) * SEC
-    poses = np.column_stack([np.arange(n, dtype=float), np.full(n, y), np.full(n, yaw)])
+def _line(n: int = 101, y: float = 0.0, yaw: float = 0.0, robot: str = "r") -> Trajectory:
+    """1 m/s along x for 10 s, sampled at 10 Hz (denser than metrics.MAX_TRUTH_GAP_NS)."""
+    stamps = np.arange(n, dtype=np.int64) * (SEC // 10)
+    poses = np.column_stack([np.arange(n) / 10.0, np.full(n, y), np.full(n, yaw)])
     return Trajectory(robot, stamps, poses)
 
 
@@ -139,14 +140,14 @@ def test_nees_by_hand() -> None:
 
 
 def test_nees_of_consistent_estimates_is_chi2_2dof() -> None:
-    truth = S.moving_truth(60.0)
-    est = S.noisy_estimates(truth, "m", 0.03, seed=7, gap_s=None)
+    truth = synth.moving_truth(60.0)
+    est = synth.noisy_estimates(truth, "m", 0.03, seed=7, gap_s=None)
     values = np.concatenate([position_nees(r.trajectory, truth[name]).values
                              for name, r in est.robots.items()])
     assert len(values) > 1000
     assert values.mean() == pytest.approx(2.0, abs=0.15)
     assert np.mean(values <= CHI2_2DOF_95) == pytest.approx(0.95, abs=0.015)
-    assert CHI2_2DOF_95 == pytest.approx(5.991464547107979)
+    assert pytest.approx(5.991464547107979) == CHI2_2DOF_95  # -2 ln 0.05
 
 
 def test_bin_errors_by_hand() -> None:
@@ -167,14 +168,12 @@ def test_bin_errors_by_hand() -> None:
 
 def test_rest_intervals_and_points() -> None:
     points = np.array([[0.5, 1.0], [1.5, 1.2], [2.0, 0.5], [0.8, 2.0]])
-    truth = S.static_truth(points, captures=3, rest_s=3.0, move_s=2.0)
+    truth = synth.static_truth(points, captures=3, rest_s=3.0, move_s=2.0)
     spans = rest_intervals(truth)
     assert len(spans) == 12  # 4 points x 3 visits
     assert np.all(spans[:, 1] - spans[:, 0] >= 2.5 * SEC)
     # estimates at 2 Hz with a per-point bias of (k+1) cm in x
     stamps = np.arange(truth.stamps_ns[0], truth.stamps_ns[-1], SEC // 2, dtype=np.int64)
-    from vo_mrcl.geometry import interpolate_se2
-
     poses = interpolate_se2(truth.stamps_ns, truth.poses, stamps)
     nearest = np.argmin(np.linalg.norm(poses[:, None, :2] - points[None], axis=2), axis=1)
     poses[:, 0] += 0.01 * (nearest + 1)
@@ -185,11 +184,12 @@ def test_rest_intervals_and_points() -> None:
         assert len(p.intervals_ns) == 3
         assert p.stats.n >= 3 * 5  # 3 visits x >= 5 estimates at 2 Hz in 3 s
         assert p.stats.mean_m == pytest.approx(0.01 * (k + 1), abs=1e-3)
-    est = Trajectory("robot1", stamps, poses)
-    assert fraction_at_rest(pose_errors(est, truth), truth) == pytest.approx(
-        len(points) * 3 * 3.0 / ((truth.stamps_ns[-1] - truth.stamps_ns[0]) / SEC), abs=0.05)
+    # 12 rests of 3 s in 58 s; dense estimates so the share is the time share
+    dense = np.arange(truth.stamps_ns[0], truth.stamps_ns[-1], SEC // 50, dtype=np.int64)
+    est = Trajectory("robot1", dense, interpolate_se2(truth.stamps_ns, truth.poses, dense))
+    assert fraction_at_rest(pose_errors(est, truth), truth) == pytest.approx(36 / 58, abs=0.01)
 
 
 def test_moving_truth_has_no_rest() -> None:
-    truth = S.moving_truth(30.0)["robot1"]
+    truth = synth.moving_truth(30.0)["robot1"]
     assert len(rest_intervals(truth)) == 0

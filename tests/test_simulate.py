@@ -154,19 +154,18 @@ def test_relative_pose_perturbation(tmp_path, paper):
     expected = se2_compose(np.array(paper.simulation.start_pose_world), nominal)
     np.testing.assert_allclose(exact.start_poses_world["robot2"], expected, atol=1e-12)
     diffs = []
+    summaries = []
     for seed in range(8):
         s = simulate(paper, tmp_path / f"p{seed}.mcap", protocol="moving", duration_s=1.0,
                      detections_only=True, seed=seed)
+        summaries.append(s)
         diffs.append(np.array(s.true_relative_poses["robot2"]) - nominal)
     diffs = np.abs(np.array(diffs))
-    assert np.all(diffs.max(axis=0) > 0) and np.all(diffs.max(axis=0) < 5 * np.array(
-        [0.01, 0.01, 0.0175]))
+    assert np.all(diffs.max(axis=0) > 0)
+    assert np.all(diffs.max(axis=0) < 5 * np.array([0.01, 0.01, 0.0175]))
     # Ground truth starts where the summary says.
     gt = read(tmp_path / "p0.mcap", GroundTruth, "robot2")[0]
-    np.testing.assert_allclose(gt.pose[:2], s.start_poses_world["robot2"][:2] if False else
-                               simulate(paper, tmp_path / "q.mcap", protocol="moving",
-                                        duration_s=1.0, detections_only=True,
-                                        seed=0).start_poses_world["robot2"][:2], atol=1e-12)
+    np.testing.assert_allclose(gt.pose, summaries[0].start_poses_world["robot2"], atol=1e-12)
 
 
 # --- protocols and detections --------------------------------------------------------------------

@@ -59,7 +59,7 @@ class FrontEndSettings:
     threshold_sigma: float = 8.0  # binarization threshold in background noise sigmas
     min_radius_px: float = 3.0  # smaller blobs are not LEDs
     min_fill: float = 0.35  # closed blob area / area of its bounding ellipse (disk template)
-    border_margin_px: float = 1.0  # a disk closer than this to the border is cut (rule 8)
+    border_margin_px: float = 0.0  # fitted rim this far inside the outer pixel centres (rule 8)
     lit_level: float = 0.75  # rows at least this lit (of the envelope) give chords
     stripe_floor: float = 0.03  # lit/dark split of the row profile, fraction of the contrast
     period_tolerance: float = 0.06  # relative period error accepted for an ID
@@ -656,10 +656,6 @@ def _detect_in_roi(
         x1 = min(W, x1 + dx) if grow[2] else x1
         y1 = min(H, y1 + dy) if grow[3] else y1
     else:
-        return None
-    # A lit pixel on the image border means the disk is cut (contract rule 8).
-    if (x0 == 0 and on[:, 0].any()) or (y0 == 0 and on[0].any()) or \
-            (x1 == W and on[:, -1].any()) or (y1 == H and on[-1].any()):
         return None
     fit = measure_disk(A, background, plateau, list(periods.values()), settings)
     if fit is None:

@@ -17,9 +17,16 @@ from numpy.typing import NDArray
 
 from vo_mrcl.errors import LogError
 from vo_mrcl.estimates import Trajectory
-from vo_mrcl.geometry import FloatArray, interpolate_se2
+from vo_mrcl.geometry import FloatArray, interpolate_se2, quat_to_rotation
 from vo_mrcl.logio import LogReader
-from vo_mrcl.records import GroundTruth, Image, LedObservation, Odometry
+from vo_mrcl.records import (
+    CameraInfo,
+    GroundTruth,
+    Image,
+    LedObservation,
+    Odometry,
+    StaticTransform,
+)
 from vo_mrcl.scenario import Camera, Scenario
 
 # A front end: (robot, image record) -> LED observations of that image.
@@ -148,9 +155,12 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
 
     acc = {name: _Collector() for name in names}
     time_range = reader.time_range_ns()
-    kinds = {Odometry, LedObservation, GroundTruth, Image}
+    kinds = {Odometry, LedObservation, GroundTruth, Image, CameraInfo, StaticTransform}
     last_report = 0
     for count, record in enumerate(reader.records(kinds=kinds, robots=names)):
+        if isinstance(record, CameraInfo | StaticTransform):
+            _check_calibration(record, scenario, reader.path)
+            continue
         a = acc.get(record.robot)
         if a is None:
             continue
@@ -205,6 +215,43 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     if progress is not None:
         progress(1.0)
     return Observations(scenario, robots, truth, warnings, str(reader.path))
+
+
+def _check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
+                       path: object) -> None:
+    """CameraInfo and /tf_static, when present, must agree with the scenario (the contract)."""
+    names = scenario.names
+    if isinstance(record, CameraInfo):
+        if record.robot not in names:
+            return
+        cam = scenario.robot(record.robot).camera
+        topic = f"/{record.robot}/camera/camera_info"
+        if (record.width, record.height) != (cam.width, cam.height):
+            raise LogError(f"{path}: {topic}: size {record.width}x{record.height} disagrees "
+                           f"with the scenario's {cam.width}x{cam.height}; fix the scenario "
+                           "or pass --scenario")
+        k = np.asarray(record.k, float).reshape(3, 3)
+        if not np.allclose(k, cam.K, rtol=1e-6, atol=1e-6):
+            raise LogError(f"{path}: {topic}: k = {k.ravel().tolist()} disagrees with the "
+                           f"scenario's fx, fy, cx, cy; fix the scenario or pass --scenario")
+        d = np.zeros(5)
+        d[: min(5, len(record.d))] = np.asarray(record.d[:5], float)
+        if not np.allclose(d[:4], cam.distortion, atol=1e-9) or abs(d[4]) > 1e-12:
+            raise LogError(f"{path}: {topic}: d = {list(record.d)} disagrees with the scenario's "
+                           "distortion (k1 k2 p1 p2, k3 = 0); fix the scenario")
+        return
+    robot = record.child_frame.split("/")[0]
+    if robot not in names or record.child_frame != f"{robot}/camera_optical" \
+            or record.parent_frame != f"{robot}/base_footprint":
+        return
+    cam = scenario.robot(robot).camera
+    dt = np.linalg.norm(np.subtract(record.translation_m, cam.translation_base_camera_m))
+    R = quat_to_rotation(np.asarray(record.quat_xyzw) / np.linalg.norm(record.quat_xyzw))
+    angle = np.arccos(np.clip((np.trace(R.T @ cam.T_base_camera[:3, :3]) - 1) / 2, -1, 1))
+    if dt > 1e-3 or angle > 1e-3:
+        raise LogError(f"{path}: /tf_static: {record.parent_frame} -> {record.child_frame} is "
+                       f"{dt * 1000:.1f} mm / {np.degrees(angle):.2f} deg from the scenario's "
+                       "camera extrinsic; fix [camera.extrinsic] or the log")
 
 
 def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:

@@ -1,0 +1,122 @@
+"""The observations stage: what it keeps, what it counts, and what it refuses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vo_mrcl.errors import LogError
+from vo_mrcl.logio import LogReader, LogWriter
+from vo_mrcl.observations import collect
+from vo_mrcl.records import GroundTruth, LedObservation, Odometry
+from vo_mrcl.scenario import load_scenario
+
+PAPER = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
+
+
+def _led(robot: str, t: int, led_id: int, world=(3.0, 0.8, 2.7), u=1000.0) -> LedObservation:
+    return LedObservation(robot, t, led_id, world, (0.1, 0.2, 2.5), u, 700.0, 90.0)
+
+
+def _write(path: Path, records: list) -> None:
+    with LogWriter(path) as log:
+        for record in records:
+            log.write(record)
+
+
+def _collect(path: Path):
+    with LogReader(path) as log:
+        return collect(log, load_scenario(PAPER))
+
+
+def _odometry(robot: str, n: int = 5) -> list[Odometry]:
+    return [Odometry(robot, 10**9 + i * 10**8, 0.1 * i, 0.0, 0.01 * i) for i in range(n)]
+
+
+def test_keeps_valid_observations_and_counts_the_rest(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    records = [*_odometry("robot1"), *_odometry("robot2"),
+               _led("robot2", 1_100_000_000, 2),
+               _led("robot2", 1_200_000_000, 0, world=(np.nan,) * 3),  # not decoded
+               _led("robot2", 1_300_000_000, 9),  # not in the map
+               _led("robot2", 1_400_000_000, 2, world=(9.0, 9.0, 2.7)),  # disagrees with map
+               _led("robot1", 1_100_000_000, 3, world=(0.0, 1.75, 2.7), u=np.nan),
+               GroundTruth("robot1", 10**9, (0.3, 1.6, 0.0), (0.0, 0.0, 0.0, 1.0)),
+               GroundTruth("robot1", 2 * 10**9, (0.4, 1.6, 0.0), (0.0, 0.0, 0.0, 1.0))]
+    _write(path, records)
+    obs = _collect(path)
+    r2 = obs.robots["robot2"]
+    assert [o.stamp_ns for o in r2.leds] == [1_100_000_000, 1_400_000_000]
+    assert (r2.undecoded, r2.unknown_ids, r2.map_mismatch) == (1, 1, 1)
+    assert len(r2.frame_stamps_ns) == 4  # every LED message marks a camera frame
+    assert any("not in the scenario's map" in w for w in obs.warnings)
+    # Observation without pixels but with position_camera is kept (the graph uses it).
+    assert len(obs.robots["robot1"].leds) == 1
+    assert len(obs.ground_truth["robot1"]) == 2 and "robot2" not in obs.ground_truth
+    # Rolling shutter: the LED centre at row 700 was exposed 700 rows + half the exposure later.
+    o = r2.leds[0]
+    assert r2.pixel_stamp_ns(o) == o.stamp_ns + round((700 * 1e-5 + 1e-5) * 1e9)
+
+
+def test_odometry_interpolates_and_handles_duplicates_and_disorder(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    odom = _odometry("robot1", 4)
+    _write(path, [odom[2], odom[0], odom[1], odom[1], odom[3], *_odometry("robot2")])
+    track = _collect(path).robots["robot1"].odometry
+    assert list(track.stamps_ns) == [o.stamp_ns for o in odom]
+    np.testing.assert_allclose(track.pose_at([1_050_000_000])[0], [0.05, 0.0, 0.005])
+
+
+def test_missing_odometry_topic_names_it_and_lists_what_is_there(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    _write(path, [*_odometry("robot1"), _led("robot2", 10**9, 2)])
+    with pytest.raises(LogError) as info:
+        _collect(path)
+    message = str(info.value)
+    assert "/robot2/odom is missing" in message and "/robot2/led" in message
+    assert "\n" not in message
+
+
+def test_robot_in_log_but_not_in_scenario_is_a_warning(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    _write(path, [*_odometry("robot1"), *_odometry("robot2"), *_odometry("intruder")])
+    obs = _collect(path)
+    assert set(obs.robots) == {"robot1", "robot2"}
+    assert any("intruder" in w for w in obs.warnings)
+
+
+def test_non_finite_odometry_is_an_error_naming_topic_and_time(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    bad = Odometry("robot1", 1_250_000_000, np.nan, 0.0, 0.0)
+    _write(path, [*_odometry("robot1"), bad, *_odometry("robot2")])
+    with pytest.raises(LogError, match=r"/robot1/odom at 1250000000 ns: non-finite"):
+        _collect(path)
+
+
+def test_camera_info_and_tf_static_must_agree_with_the_scenario(tmp_path: Path) -> None:
+    from vo_mrcl.records import CameraInfo, StaticTransform
+
+    cam = load_scenario(PAPER).robots[0].camera
+    good_k = tuple(cam.K.ravel())
+    good = [CameraInfo("robot1", 10**9, 2048, 1536, good_k, (0.0,) * 5),
+            StaticTransform(10**9, "robot1/base_footprint", "robot1/camera_optical",
+                            cam.translation_base_camera_m, cam.quat_base_camera_xyzw)]
+    path = tmp_path / "good.mcap"
+    _write(path, [*_odometry("robot1"), *_odometry("robot2"), *good])
+    assert set(_collect(path).robots) == {"robot1", "robot2"}
+
+    bad_k = (2600.0, *good_k[1:])
+    path = tmp_path / "bad_k.mcap"
+    _write(path, [*_odometry("robot1"), *_odometry("robot2"),
+                  CameraInfo("robot1", 10**9, 2048, 1536, bad_k, (0.0,) * 5)])
+    with pytest.raises(LogError, match=r"/robot1/camera/camera_info: k = .* disagrees"):
+        _collect(path)
+
+    path = tmp_path / "bad_tf.mcap"
+    _write(path, [*_odometry("robot1"), *_odometry("robot2"),
+                  StaticTransform(10**9, "robot1/base_footprint", "robot1/camera_optical",
+                                  (0.0, 0.05, 0.2), cam.quat_base_camera_xyzw)])
+    with pytest.raises(LogError, match=r"/tf_static: .* 50.0 mm"):
+        _collect(path)
