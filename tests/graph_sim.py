@@ -175,6 +175,7 @@ def simulate(sc: Scenario, paths: list[tuple[np.ndarray, np.ndarray]], *, seed: 
              ) -> Observations:
     """Observations of robots driving ``paths`` (times_s, true poses) in scenario ``sc``."""
     rng = np.random.default_rng(seed)
+    rng_ids = np.random.default_rng(seed + 7919)  # own stream: outliers do not change the noise
     robots: dict[str, RobotObservations] = {}
     truth: dict[str, Trajectory] = {}
     ids = sorted(sc.leds)
@@ -211,8 +212,8 @@ def simulate(sc: Scenario, paths: list[tuple[np.ndarray, np.ndarray]], *, seed: 
             noisy = uv + rng.normal(size=uv.shape) * pixel_noise
             for i in np.flatnonzero(inside):
                 obs_id = led_id
-                if wrong_id_fraction and rng.random() < wrong_id_fraction:
-                    obs_id = int(rng.choice([j for j in ids if j != led_id]))
+                if wrong_id_fraction and rng_ids.random() < wrong_id_fraction:
+                    obs_id = int(rng_ids.choice([j for j in ids if j != led_id]))
                 leds.append(LedObservation(
                     robot.name, int(frames[i]), obs_id, u=float(noisy[i, 0]),
                     v=float(noisy[i, 1]),

@@ -82,7 +82,9 @@ def noisy_estimates(truth: dict[str, Trajectory], method: str, sigma_m: float, s
     robots = {}
     for name, tr in truth.items():
         step = round(1e9 / rate_hz)
-        stamps = np.arange(tr.stamps_ns[0] + step // 2, tr.stamps_ns[-1], step, dtype=np.int64)
+        # offset from the truth's sample times, so scoring must interpolate the truth
+        stamps = np.arange(tr.stamps_ns[0] + step // 2 + 3_141_593, tr.stamps_ns[-1], step,
+                           dtype=np.int64)
         observation_times = len(stamps)
         no_led = np.zeros((0, 2), np.int64)
         if gap_s is not None:

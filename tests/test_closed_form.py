@@ -510,3 +510,18 @@ def test_bad_settings_are_one_line_errors() -> None:
         solve_closed_form(with_solver(observations, closed_form_depth="stereo"))
     with pytest.raises(EstimationError, match="pairing_tolerance_s"):
         solve_closed_form(observations, tolerance_s=-1.0)
+
+
+def test_depth_modes_use_radius_or_height() -> None:
+    # A detector whose radius reads 2 % large: eq. 3 puts the LEDs 2 % closer (errors of
+    # millimetres), the camera-height mode ignores the radius and stays exact.
+    world = World(paper_scenario(), PAPER_MOTIONS, PAPER_SEES, offsets_ms={"robot2": 30})
+    observations = world.observations()
+    for robot in observations.robots.values():
+        robot.leds = [dataclasses.replace(o, radius_px=o.radius_px * 1.02) for o in robot.leds]
+    radius = max_errors(solve_closed_form(observations), observations)
+    height = max_errors(solve_closed_form(with_solver(observations, closed_form_depth="height")),
+                        observations)
+    for name in radius:
+        assert radius[name][0] > 2e-3, (name, radius[name])
+        assert height[name][0] < 1e-6, (name, height[name])

@@ -282,3 +282,24 @@ def test_fast_decoders_agree_with_the_generic_decoder(tmp_path: Path) -> None:
                 assert fast == generic
             checked.add(ros_type)
     assert checked == set(FAST_DECODERS)
+
+
+def test_fast_encoders_write_the_bytes_the_generic_encoder_writes() -> None:
+    from vo_mrcl import logio
+    from vo_mrcl.cdr import encode_led, encode_odometry, encode_pose_stamped
+    from vo_mrcl.geometry import yaw_to_quat
+    from vo_mrcl.schemas import ros2_name
+
+    records = [r for r in _sample_records() if isinstance(r, Odometry | LedObservation |
+                                                          GroundTruth)]
+    assert len(records) == 6
+    for record in records:
+        short, message = logio._to_message(record)
+        generic = serialize_dynamic(ros2_name(short), schema_text(short))[ros2_name(short)]
+        if isinstance(record, Odometry):
+            fast = encode_odometry(record, tuple(yaw_to_quat(record.yaw_rad)))
+        elif isinstance(record, LedObservation):
+            fast = encode_led(record)
+        else:
+            fast = encode_pose_stamped(record)
+        assert fast == generic(message), short

@@ -193,3 +193,59 @@ def test_rest_intervals_and_points() -> None:
 def test_moving_truth_has_no_rest() -> None:
     truth = synth.moving_truth(30.0)["robot1"]
     assert len(rest_intervals(truth)) == 0
+
+
+def _rest_and_move(stops: list[tuple[float, float, float]], rest_s: float = 2.0,
+                   move_s: float = 2.0) -> Trajectory:
+    """Rest at each (x, y, yaw) for ``rest_s``, with a 0.5 m detour of ``move_s`` between."""
+    rate = 100
+    t, poses = [], []
+    clock = 0.0
+    for k, stop in enumerate(stops):
+        if k:
+            prev = np.array(stops[k - 1])
+            s = np.arange(0.0, 1.0, 1.0 / (move_s * rate))
+            out = prev + np.array([0.0, 0.5, 0.0])
+            path = np.where(s[:, None] < 0.5, prev + (out - prev) * 2 * s[:, None],
+                            out + (np.array(stop) - out) * (2 * s[:, None] - 1))
+            t.extend(clock + s * move_s)
+            poses.extend(path)
+            clock += move_s
+        s = np.arange(0.0, rest_s, 1.0 / rate)
+        t.extend(clock + s)
+        poses.extend([stop] * len(s))
+        clock += rest_s
+    return Trajectory("r", np.round(np.asarray(t) * SEC).astype(np.int64), np.asarray(poses))
+
+
+def test_rest_points_split_by_heading_and_trim_log_ends() -> None:
+    stops = [(0.0, 0.0, 0.0),  # the log's start: no estimates, not a protocol point
+             (1.0, 1.0, 0.0), (1.01, 1.0, 1.0),  # 1 cm apart, other heading: two points
+             (1.0, 1.005, 0.02),  # back at the first point: a second visit
+             (2.0, 2.0, 0.0),  # missed: no estimate, kept
+             (3.0, 3.0, 0.0)]
+    truth = _rest_and_move(stops)
+    spans = rest_intervals(truth)
+    assert len(spans) == len(stops)
+    stamps = np.concatenate([np.linspace(a + SEC // 4, b - SEC // 4, 4).astype(np.int64)
+                             for k, (a, b) in enumerate(spans) if k not in (0, 4)])
+    est = Trajectory("r", stamps, interpolate_se2(truth.stamps_ns, truth.poses, stamps))
+    points = rest_points(est, truth)
+    assert [len(p.intervals_ns) for p in points] == [2, 1, 1, 1]
+    assert [p.stats.n for p in points] == [8, 4, 0, 4]
+    np.testing.assert_allclose(points[1].position_m, [1.01, 1.0], atol=1e-9)
+    assert [p.index for p in points] == [0, 1, 2, 3]
+    merged = rest_points(est, truth, merge_yaw_rad=2.0)
+    assert [len(p.intervals_ns) for p in merged] == [3, 1, 1]
+
+
+def test_metrics_and_report_never_import_an_estimator() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys, vo_mrcl.metrics, vo_mrcl.report, vo_mrcl.outputs\n"
+            "bad = [m for m in ('vo_mrcl.closed_form', 'vo_mrcl.graph', 'vo_mrcl.factors',\n"
+            "       'vo_mrcl.batch', 'vo_mrcl.online', 'vo_mrcl.pipeline', 'vo_mrcl.cli')\n"
+            "       if m in sys.modules]\n"
+            "assert not bad, bad\n")
+    subprocess.run([sys.executable, "-c", code], check=True)

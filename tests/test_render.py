@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vo_mrcl.errors import ScenarioError
 from vo_mrcl.render import (
     ImageFormation,
     project_led,
@@ -84,7 +85,7 @@ def test_stripe_period_matches_rolling_shutter_model(paper, frequency):
     img = render_image(cam, [led], still([0.0, 0.0, 0.0]), {1: 1.234e-4},
                        replace(CLEAN, supersampling=2), np.random.default_rng(0))
     p = project_led(cam, led, np.zeros(3))
-    col = int(round(p.u))
+    col = round(p.u)
     profile = img[:, col - 20:col + 21].astype(float).mean(axis=1)
     edges = rising_edges(profile, 100.0)
     edges = edges[(edges > p.v - 280) & (edges < p.v + 280)]
@@ -144,7 +145,7 @@ def test_rolling_shutter_renders_motion_during_readout(paper):
 
     img = render_image(cam, [led], pose_at, {}, CLEAN, np.random.default_rng(0))
     weight = img.astype(float)
-    rows, cols = np.indices(img.shape)
+    rows, _cols = np.indices(img.shape)
     v = (weight * rows).sum() / weight.sum()
     # The centre's row was exposed at v * row_time (+ half the exposure): solve the fixed point.
     t = 0.0
@@ -188,5 +189,7 @@ def test_formation_from_settings():
     f = ImageFormation.from_settings(settings)
     assert (f.led_gain, f.ambient_dn, f.read_noise_dn, f.blur_sigma_px, f.supersampling) == (
         111.0, 3.0, 0.2, 1.5, 2)
-    with pytest.raises(ValueError):
+    with pytest.raises(ScenarioError, match="supersampling"):
         ImageFormation(supersampling=0)
+    with pytest.raises(ScenarioError, match="read_noise_dn"):
+        ImageFormation(read_noise_dn=-1.0)

@@ -3,6 +3,7 @@ its logs read back by vo_mrcl's reader and by rosbags (an independent reader).""
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -68,7 +69,7 @@ def test_noise_free_odometry_reproduces_ground_truth(tmp_path, paper):
         # The twist of message k is the mean (v, w) since message k-1: integrating it as arcs
         # gives the same poses.
         integrated = [(0.0, 0.0, 0.0)]
-        for prev, cur in zip(odom, odom[1:], strict=False):
+        for prev, cur in itertools.pairwise(odom):
             dt = (cur.stamp_ns - prev.stamp_ns) * 1e-9
             integrated.append(integrate_arc(integrated[-1], cur.v_mps * dt, cur.w_radps * dt))
         assert np.max(np.abs(np.array(integrated)[:, :2] - rel[:, :2])) < 1e-9
@@ -261,7 +262,7 @@ def test_images_show_the_led_and_dropout_hides_it(tmp_path):
     summary = simulate(scenario, out, protocol="moving", duration_s=3.0, seed=1,
                        dropout_fraction=0.5)
     images = read(out, Image, "robot1")
-    assert len(images) == summary.capture_count["robot1"] == 29
+    assert len(images) == summary.capture_count["robot1"] == 30
     gt = read(out, GroundTruth, "robot1")
     stamps = np.array([g.stamp_ns for g in gt])
     start_ns = round(scenario.simulation.start_time_s * 1e9)
@@ -336,7 +337,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path, paper):
 
 
 def test_bad_arguments_raise_one_line_errors(tmp_path, paper):
-    with pytest.raises(ScenarioError, match="simulation.protocol"):
+    with pytest.raises(ScenarioError, match=r"simulation\.protocol"):
         simulate(paper, tmp_path / "x.mcap", protocol="dance")
     with pytest.raises(LogWriteError, match="compress"):
         simulate(paper, tmp_path / "x.mcap", compress="gif")
@@ -398,3 +399,30 @@ def test_large_room_scenario_runs(tmp_path):
     assert summary.protocol == "moving"
     for name in scenario.names:
         assert summary.counts.get(f"/{name}/led", 0) > 0.5 * summary.capture_count[name]
+
+
+def test_raw_and_jpeg_images_and_progress(tmp_path):
+    scenario = small_camera_scenario()
+    fractions: list[float] = []
+    summary = simulate(scenario, tmp_path / "raw.mcap", protocol="moving", duration_s=1.0,
+                       compress="", seed=0, progress=fractions.append)
+    assert summary.counts["/robot1/camera/image_raw"] == 10
+    assert fractions[-1] == 1.0 and fractions == sorted(fractions)
+    raw = read(tmp_path / "raw.mcap", Image)
+    assert raw[0].encoding == "mono8" and not raw[0].compressed
+    assert raw[0].grey().shape == (240, 320)
+    simulate(scenario, tmp_path / "jpg.mcap", protocol="moving", duration_s=1.0,
+             compress="jpeg", seed=0)
+    jpg = read(tmp_path / "jpg.mcap", Image)
+    assert jpg[0].encoding == "jpeg"
+    # Same seed, same pixels up to JPEG loss.
+    diff = np.abs(jpg[0].grey().astype(int) - raw[0].grey().astype(int))
+    assert diff.mean() < 2.0
+
+
+def test_static_duration_truncates(tmp_path, paper):
+    summary = simulate(paper, tmp_path / "short.mcap", protocol="static", duration_s=30.0,
+                       detections_only=True, seed=0)
+    assert summary.duration_s == pytest.approx(30.0, abs=0.05)
+    assert 0 < summary.capture_count["robot1"] < 210
+    assert summary.counts["/robot1/led"] == summary.capture_count["robot1"]

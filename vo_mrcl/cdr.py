@@ -102,3 +102,63 @@ FAST_DECODERS: dict[str, Callable[[str, bytes], Record]] = {
     "vo_mrcl_msgs/LedObservation": decode_led,
     "geometry_msgs/PoseStamped": decode_pose_stamped,
 }
+
+
+# --- encoders (the writer's hot path: simulated and converted logs are mostly these) ------------
+
+_ENCAPSULATION_LE = b"\x00\x01\x00\x00"
+
+
+def _put_header(parts: list[bytes], length: int, stamp_ns: int, frame_id: str) -> int:
+    """Append a std_msgs/Header; returns the new length of the body (after the 4-byte prefix)."""
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    name = frame_id.encode("utf-8") + b"\x00"
+    parts.append(struct.pack("<iII", sec, nanosec, len(name)))
+    parts.append(name)
+    return length + 12 + len(name)
+
+
+def _put_string(parts: list[bytes], length: int, text: str) -> int:
+    pad = -length % 4
+    data = text.encode("utf-8") + b"\x00"
+    parts.append(b"\x00" * pad + struct.pack("<I", len(data)) + data)
+    return length + pad + 4 + len(data)
+
+
+def _pad_to(parts: list[bytes], length: int, n: int) -> int:
+    pad = -length % n
+    parts.append(b"\x00" * pad)
+    return length + pad
+
+
+def encode_odometry(record: Odometry, quat_xyzw: tuple[float, ...]) -> bytes:
+    parts = [_ENCAPSULATION_LE]
+    n = _put_header(parts, 0, record.stamp_ns, f"{record.robot}/odom")
+    n = _put_string(parts, n, f"{record.robot}/base_footprint")
+    _pad_to(parts, n, 8)
+    parts.append(struct.pack("<7d", record.x_m, record.y_m, 0.0, *quat_xyzw))
+    parts.append(bytes(8 * 36))
+    parts.append(struct.pack("<6d", record.v_mps, 0.0, 0.0, 0.0, 0.0, record.w_radps))
+    parts.append(bytes(8 * 36))
+    return b"".join(parts)
+
+
+def encode_led(record: LedObservation) -> bytes:
+    parts = [_ENCAPSULATION_LE]
+    frame = record.frame_id or f"{record.robot}/camera_optical"
+    n = _put_header(parts, 0, record.stamp_ns, frame)
+    n = _pad_to(parts, n, 4)
+    parts.append(struct.pack("<I", record.led_id))
+    _pad_to(parts, n + 4, 8)
+    parts.append(struct.pack("<22d", *record.position_world_m, *record.position_camera_m,
+                             record.u, record.v, record.radius_px, *record.pixel_covariance,
+                             *record.position_covariance))
+    return b"".join(parts)
+
+
+def encode_pose_stamped(record: GroundTruth, frame_id: str = "world") -> bytes:
+    parts = [_ENCAPSULATION_LE]
+    n = _put_header(parts, 0, record.stamp_ns, frame_id)
+    _pad_to(parts, n, 8)
+    parts.append(struct.pack("<7d", *record.position_m, *record.quat_xyzw))
+    return b"".join(parts)

@@ -6,12 +6,14 @@ Exit codes: 0 success, 2 user error (one line on stderr, no traceback unless ``-
 
 from __future__ import annotations
 
+import json
+import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -23,14 +25,18 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
-from rich.table import Table
 
 from vo_mrcl.errors import VoMrclError
+from vo_mrcl.report import TableModel
+
+if TYPE_CHECKING:
+    from vo_mrcl.report import Report
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Multi-robot cooperative localization from visible light and odometry.")
 console = Console(stderr=True)
-out = Console()
+# Piped output gets a wide table rather than rich's 80-column default.
+out = Console(width=None if sys.stdout.isatty() else 200)
 _state = {"debug": False, "quiet": False}
 
 
@@ -68,20 +74,11 @@ def progress_bar(label: str, unit: str = "") -> Iterator[Callable[..., None]]:
         yield update
 
 
-def print_table(title: str, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
-    """The results table: first column left-aligned, numbers right-aligned."""
-    table = Table(title=title, title_justify="left")
-    for i, name in enumerate(columns):
-        table.add_column(name, justify="left" if i == 0 else "right")
-    for row in rows:
-        table.add_row(*[_cell(value) for value in row])
-    out.print(table)
+def print_table(model: TableModel) -> None:
+    """The results table (every command's tables go through here)."""
+    from vo_mrcl.report import rich_table
 
-
-def _cell(value: Any) -> str:
-    if isinstance(value, float):
-        return f"{value:.3f}" if abs(value) < 1000 else f"{value:.0f}"
-    return "" if value is None else str(value)
+    out.print(rich_table(model))
 
 
 def _run(job: Callable[[], None]) -> None:
@@ -163,8 +160,97 @@ def info(log: LogArg) -> None:
 
     def job() -> None:
         summary = pipeline.log_summary(log)
-        print_table(f"{log}", ["topic", "type", "messages"], summary.rows)
+        print_table(TableModel(str(log), ["topic", "type", "messages"],
+                               [[str(c) for c in row] for row in summary.rows],
+                               [False, False, True]))
         out.print(summary.line)
+
+    _run(job)
+
+
+@app.command()
+def detect(
+    log: LogArg,
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    scenario: ScenarioOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """Find the LEDs in every image and write /<robot>/led observations; copy the rest.
+
+    Example: vo-mrcl detect datasets/sample_paper.mcap --out detected.mcap
+    """
+    from vo_mrcl import pipeline
+
+    def job() -> None:
+        with progress_bar("detect", unit="msg") as update:
+            summary = pipeline.detect(log, out_path, scenario_path=scenario, overwrite=force,
+                                      progress=update)
+        _warn(summary.warnings)
+        out.print(summary.line)
+
+    _run(job)
+
+
+MethodOpt = Annotated[list[str] | None, typer.Option(
+    "--method", "-m", help="graph (default) or closed-form; repeat for several, the first is "
+    "the primary.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the report as JSON.")]
+NoFigOpt = Annotated[bool, typer.Option("--no-figures", help="Skip the PNG figures.")]
+
+
+def _show_report(report: Report, as_json: bool) -> None:
+    from vo_mrcl.report import report_table, report_to_json, rest_points_table
+
+    if as_json:
+        out.print_json(json.dumps(report_to_json(report)))
+        return
+    print_table(report_table(report))
+    rest = rest_points_table(report)
+    if rest is not None:
+        print_table(rest)
+
+
+@app.command()
+def smooth(
+    log: LogArg,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    method: MethodOpt = None,
+    scenario: ScenarioOpt = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    no_figures: NoFigOpt = False,
+) -> None:
+    """Estimate every robot's trajectory over the whole log (batch) and report its accuracy.
+
+    Example: vo-mrcl smooth run.mcap --out run_out --method graph --method closed-form
+    """
+    from vo_mrcl import pipeline
+
+    def job() -> None:
+        with progress_bar("read") as update:
+            result = pipeline.smooth(log, out_dir, methods=tuple(method or ["graph"]),
+                                     scenario_path=scenario, overwrite=force,
+                                     figures=not no_figures, progress=update)
+        _warn(result.warnings)
+        _show_report(result.output.report, as_json)
+        out.print(result.line)
+
+    _run(job)
+
+
+@app.command()
+def report(
+    dirs: Annotated[list[Path], typer.Argument(help="Output folders of smooth/online/demo.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Accuracy of one or more output folders, side by side.
+
+    Example: vo-mrcl report run_out other_out --json
+    """
+    from vo_mrcl import pipeline
+
+    def job() -> None:
+        _show_report(pipeline.report(dirs), as_json)
 
     _run(job)
 

@@ -166,6 +166,10 @@ def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: object)
     d = np.abs(np.asarray(distance_m, dtype=float))
     a = np.abs(np.asarray(turn_rad, dtype=float))
     sxy = np.sqrt(noise.odom_sigma_xy_floor ** 2 + noise.odom_sigma_xy_per_sqrt_m ** 2 * d)
+    # Sideways (body y) motion of a differential drive only comes from the heading change
+    # within the increment, so it is far more certain than the distance.
+    slat = np.sqrt(noise.odom_sigma_xy_floor ** 2
+                   + getattr(noise, "odom_sigma_lateral_per_sqrt_m", 0.001) ** 2 * d)
     syaw = np.sqrt(noise.odom_sigma_yaw_floor ** 2 + noise.odom_sigma_yaw_per_sqrt_m ** 2 * d
                    + noise.odom_sigma_yaw_per_sqrt_rad ** 2 * a)
-    return np.stack([sxy, sxy, syaw], axis=-1)
+    return np.stack([sxy, slat, syaw], axis=-1)

@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vo_mrcl.errors import FrontEndError, LogError, ScenarioError
+from vo_mrcl.errors import FrontEndError, LogError
 from vo_mrcl.geometry import FloatArray, quat_to_rotation
 from vo_mrcl.logio import LogReader, LogWriter, parse_topic
 from vo_mrcl.records import Image, LedObservation
@@ -66,7 +66,7 @@ class FrontEndSettings:
     period_sigma_floor: float = 0.01  # relative period sigma never believed below this
     min_id_confidence: float = 0.9  # below this the LED is reported with led_id = 0
     radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
-    pixel_sigma_floor_px: float = 0.05  # model error floor added to the fit's sigma
+    pixel_sigma_floor_px: float = 0.005  # added to the fit sigma (calibrated on simulated images)
 
     def __post_init__(self) -> None:
         checks = {
@@ -239,8 +239,9 @@ def find_candidates(
             continue
         if area < settings.min_fill * math.pi / 4 * w * h:
             continue
-        pad_x = 0.25 * w * sx + 2 * sx + 3
-        pad_y = 0.25 * h * sy + 2 * sy + 3
+        # The blob already holds the dilation's ring; a disk larger than it grows its ROI.
+        pad_x = 0.1 * w * sx + sx + 4
+        pad_y = 0.1 * h * sy + sy + 4
         x0 = max(0, int(x * sx - pad_x))
         y0 = max(0, int(y * sy - pad_y))
         x1 = min(W, math.ceil((x + w) * sx + pad_x))
@@ -260,34 +261,45 @@ def _running_max(profile: np.ndarray, window: int) -> np.ndarray:
                       borderType=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
 
 
-def _chords(
-    A: np.ndarray, rows: np.ndarray, levels: np.ndarray, centre_col: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sub-pixel left/right half-level crossings of ``rows`` around ``centre_col``.
+def _edge_crossings(
+    A: np.ndarray, rows: np.ndarray, levels: np.ndarray, predicted: np.ndarray, rising: bool,
+    half_window: int = 7,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel column where each row crosses its level, nearest to the predicted edge.
 
-    Each row has its own threshold ``levels`` because rows at a stripe edge are only partly
-    exposed. Returns (left, right, ok) in ROI columns; ``ok`` is False where the run of bright
-    pixels reaches the ROI side or does not contain the centre column.
+    Only a window of ``2 * half_window + 1`` columns around the prediction is read (speed).
+    ``rising``: dark to lit going right (a left edge). Returns (column, ok).
     """
-    block = A[rows]
-    n, w = block.shape
-    c = np.clip(np.round(centre_col).astype(int), 1, w - 2)
-    above = block >= levels[:, None]
-    cols = np.arange(w)[None, :]
-    # Largest dark column left of the centre, smallest dark column right of it.
-    dark_left = np.where(~above & (cols < c[:, None]), cols, -1).max(axis=1)
-    dark_right = np.where(~above & (cols > c[:, None]), cols, w).min(axis=1)
-    ok = (dark_left >= 0) & (dark_right <= w - 1) & above[np.arange(n), c]
-    jl = np.clip(dark_left, 0, w - 2)
-    jr = np.clip(dark_right, 1, w - 1)
-    idx = np.arange(n)
-    a0, a1 = block[idx, jl], block[idx, jl + 1]
-    b0, b1 = block[idx, jr - 1], block[idx, jr]
+    w = A.shape[1]
+    offs = np.arange(-half_window, half_window + 1)
+    cols = np.round(predicted).astype(int)[:, None] + offs[None, :]
+    inside = (cols[:, :-1] >= 0) & (cols[:, 1:] <= w - 1)
+    cols = np.clip(cols, 0, w - 1)
+    vals = A[rows[:, None], cols]
+    a, b = vals[:, :-1], vals[:, 1:]
+    lv = levels[:, None]
+    cross = ((a < lv) & (b >= lv)) if rising else ((a >= lv) & (b < lv))
+    cross &= inside & (a != b)
     with np.errstate(divide="ignore", invalid="ignore"):
-        left = jl + (levels - a0) / (a1 - a0)
-        right = jr - 1 + (b0 - levels) / (b0 - b1)
-    ok &= np.isfinite(left) & np.isfinite(right) & (right > left)
-    return left, right, ok
+        pos = cols[:, :-1] + (lv - a) / (b - a)
+    dist = np.where(cross, np.abs(pos - predicted[:, None]), np.inf)
+    j = np.argmin(dist, axis=1)
+    idx = np.arange(len(rows))
+    return pos[idx, j], np.isfinite(dist[idx, j])
+
+
+def _chords(
+    A: np.ndarray, rows: np.ndarray, levels: np.ndarray, u: float, half_width: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel left/right level crossings of ``rows`` near ``u -+ half_width`` (ROI columns).
+
+    Each row has its own level because rows at a stripe edge are only partly exposed.
+    Returns (left, right, ok); ``ok`` is False where an edge is not found near its prediction
+    (outside the ROI, or the row is not a clean chord).
+    """
+    left, okl = _edge_crossings(A, rows, levels, u - half_width, rising=True)
+    right, okr = _edge_crossings(A, rows, levels, u + half_width, rising=False)
+    return left, right, okl & okr & (right > left)
 
 
 def _fit_circle_rows(
@@ -362,6 +374,7 @@ def measure_disk(
     else:
         u, v, r = rough[0], rough[1], rough[2]
     window = math.ceil(max(periods_rows)) + 3 if periods_rows else int(2 * r)
+    csum = _row_cumsum(A)
     fit: DiskFit | None = None
     for _ in range(2):  # pass 2 twice: the second uses the refined circle for the masks
         y_lo = max(0, math.ceil(v - r))
@@ -370,23 +383,19 @@ def measure_disk(
             return None
         ys = np.arange(y_lo, y_hi + 1)
         hw = np.sqrt(np.maximum(r * r - (ys - v) ** 2, 0.0))
-        cols = np.arange(w)
-        central = np.abs(cols[None, :] - u) <= np.maximum(0.6 * hw, 1.0)[:, None]
-        block = A[ys]
-        npx = central.sum(axis=1)
-        prof = np.where(npx > 0, (block * central).sum(axis=1) / np.maximum(npx, 1), background)
+        prof = _band_mean(csum, ys, u, np.maximum(0.6 * hw, 1.0))
         env = _running_max(prof, window)
         with np.errstate(divide="ignore", invalid="ignore"):
-            prof_s = np.clip((prof - background) / np.maximum(env - background, 1e-6), -1, 2)
+            prof_s = (prof - background) / np.maximum(env - background, 1e-6)
         lit = (prof_s >= settings.lit_level) & (prof - background >= 0.5 * settings.min_contrast_dn)
-        lit_rows = ys[lit]
-        if len(lit_rows) < 3:
+        lit &= hw >= 2.0
+        if lit.sum() < 3:
             return None
         levels = background + 0.5 * (prof[lit] - background)
-        left, right, ok = _chords(A, lit_rows, levels, np.full(len(lit_rows), u))
+        left, right, ok = _chords(A, ys[lit], levels, u, hw[lit])
         if ok.sum() < 3:
             return None
-        res = _fit_circle_rows(lit_rows[ok].astype(float), left[ok], right[ok], v, r)
+        res = _fit_circle_rows(ys[lit][ok].astype(float), left[ok], right[ok], v, r)
         if res is None:
             return None
         u, v, r, cov = res
@@ -397,21 +406,33 @@ def measure_disk(
 # --- stage 3: ID ---------------------------------------------------------------------------------
 
 
+def _row_cumsum(A: np.ndarray) -> np.ndarray:
+    """(h, w + 1) running sums along each row, for O(1) band means."""
+    out = np.zeros((A.shape[0], A.shape[1] + 1))
+    np.cumsum(A, axis=1, out=out[:, 1:])
+    return out
+
+
+def _band_mean(csum: np.ndarray, rows: np.ndarray, u: float, half: np.ndarray) -> np.ndarray:
+    """Mean of each row over the columns within ``half`` of ``u`` (at least the nearest one)."""
+    w = csum.shape[1] - 1
+    lo = np.clip(np.ceil(u - half).astype(int), 0, w - 1)
+    hi = np.clip(np.floor(u + half).astype(int), 0, w - 1)
+    hi = np.maximum(hi, lo)
+    return (csum[rows, hi + 1] - csum[rows, lo]) / (hi - lo + 1)
+
+
 def row_profile(A: np.ndarray, u: float, v: float, radius_px: float) -> np.ndarray:
     """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px).
 
     Rows outside the fitted disk use a band of 0.6 r, so an LED whose lit area is larger than
     the disk that was fitted (a bloomed real LED) still shows all its stripes.
     """
-    h, w = A.shape
-    ys = np.arange(h)
+    ys = np.arange(A.shape[0])
     dy2 = (ys - v) ** 2
     band = np.where(dy2 < radius_px**2, 0.6 * np.sqrt(np.maximum(radius_px**2 - dy2, 0.0)),
                     0.6 * radius_px)
-    band = np.maximum(band, 1.0)
-    central = np.abs(np.arange(w)[None, :] - u) <= band[:, None]
-    npx = np.maximum(central.sum(axis=1), 1)
-    return (A * central).sum(axis=1) / npx
+    return _band_mean(_row_cumsum(A), ys, u, np.maximum(band, 1.0))
 
 
 def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
@@ -803,7 +824,4 @@ def scenario_from_log(path: str | Path) -> Scenario:
         text = reader.scenario_text()
     if text is None:
         raise LogError(f"{path}: has no embedded scenario.toml; pass a scenario file")
-    try:
-        return parse_scenario(text, source=f"{path}:scenario.toml")
-    except ScenarioError:
-        raise
+    return parse_scenario(text, source=f"{path}:scenario.toml")

@@ -42,7 +42,9 @@ Progress = Callable[[float], None]
 
 ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
 SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
-CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0)  # weak ridge prior: distance scale, yaw scale, yaw rad per m
+CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0, 0.05)  # weak ridge prior on the 4 calibration terms
+NC = 4  # calibration terms per robot
+NO_CALIBRATION = (1.0, 1.0, 0.0, 0.0)  # distance scale, turn scale, rad per m, m per rad
 
 
 def pose_key(robot_index: int, node: int) -> int:
@@ -86,7 +88,7 @@ class RobotNodes:
     leds: LedMeasurements
     root: str
     T_root_odom: FloatArray
-    calibration: FloatArray = field(default_factory=lambda: np.array([1.0, 1.0, 0.0]))
+    calibration: FloatArray = field(default_factory=lambda: np.array(NO_CALIBRATION))
     observable: bool = True
     reason: str = ""
     rejected: int = 0
@@ -188,30 +190,34 @@ def odometry_increments(odom: FloatArray) -> FloatArray:
 
 
 def correct_increments(inc: FloatArray, calib: FloatArray) -> FloatArray:
-    """Apply a calibration (distance scale, yaw scale, yaw per metre) to increments (K, 3).
+    """Apply a calibration (distance scale, turn scale, turn per metre, metres per turn) to
+    odometry increments (K, 3).
 
-    For a differential drive with wheel radius errors e_l, e_r and separation b, the reported
-    distance is d (1 + (e_l + e_r) / 2) and the reported turn is dtheta (1 + (e_l + e_r) / 2) +
-    d (e_r - e_l) / b: a scale on distance, a scale on turn and a turn per distance.
+    For a differential drive with wheel radius errors e_l, e_r and wheel separation b, the
+    reported distance is d (1 + (e_l + e_r) / 2) + dtheta b (e_r - e_l) / 4 and the reported turn
+    is dtheta (1 + (e_l + e_r) / 2) + d (e_r - e_l) / b: to first order, the true increment is a
+    scale of the distance plus a distance per turn, and a scale of the turn plus a turn per
+    distance.
     """
-    s_d, s_a, c = calib
+    s_d, s_a, c, k = calib
     d = np.sign(inc[:, 0]) * np.hypot(inc[:, 0], inc[:, 1])
     dth = s_a * inc[:, 2] + c * d
     rot = 0.5 * (dth - inc[:, 2])  # the chord direction turns by half the change in turn
     cr, sr = np.cos(rot), np.sin(rot)
-    x = s_d * (cr * inc[:, 0] - sr * inc[:, 1])
-    y = s_d * (sr * inc[:, 0] + cr * inc[:, 1])
-    return np.stack([x, y, dth], axis=-1)
+    half = 0.5 * inc[:, 2]
+    tx = s_d * inc[:, 0] + k * inc[:, 2] * np.cos(half)
+    ty = s_d * inc[:, 1] + k * inc[:, 2] * np.sin(half)
+    return np.stack([cr * tx - sr * ty, sr * tx + cr * ty, dth], axis=-1)
 
 
 def increment_sensitivity(raw_inc: FloatArray, calib: FloatArray) -> FloatArray:
-    """d(tangent of the corrected increment)/d(calibration), (K, 3, 3), by central differences
+    """d(tangent of the corrected increment)/d(calibration), (K, 3, 4), by central differences
     (the correction is smooth and cheap, so this is exact to ~1e-10)."""
     base = correct_increments(raw_inc, calib)
     c, s = np.cos(base[:, 2]), np.sin(base[:, 2])
-    out = np.zeros((len(raw_inc), 3, 3))
-    for j, eps in enumerate((1e-6, 1e-6, 1e-6)):
-        d = np.zeros(3)
+    out = np.zeros((len(raw_inc), 3, 4))
+    for j, eps in enumerate((1e-6, 1e-6, 1e-6, 1e-6)):
+        d = np.zeros(4)
         d[j] = eps
         hi = correct_increments(raw_inc, calib + d)
         lo = correct_increments(raw_inc, calib - d)
@@ -483,7 +489,7 @@ class Problem:
         sparse Jacobian; the calibration columns are added for the odometry rows and the poses
         are eliminated by a sparse Cholesky-like factorization (Schur complement), so the step
         accounts for how the poses move with the calibration. Cost: one sparse factorization,
-        linear in the number of poses for chains. Returns the (R, 3) steps.
+        linear in the number of poses for chains. Returns the (R, 4) steps.
         """
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
@@ -503,19 +509,19 @@ class Problem:
         row = 0
         for k, r in enumerate(tree):
             raw, _, sig = self.odometry(r)
-            D = increment_sensitivity(raw, r.calibration)  # (K, 3, 3)
+            D = increment_sensitivity(raw, r.calibration)  # (K, 3, 4)
             # Whitened error of a between factor moves by -delta / sigma.
             W = -D / sig[:, :, None]
             K = len(raw)
             rr = row + 3 * np.arange(K)[:, None, None] + np.arange(3)[None, :, None]
-            cc = 3 * k + np.arange(3)[None, None, :]
+            cc = NC * k + np.arange(NC)[None, None, :]
             At_rows.append(np.broadcast_to(rr, W.shape).ravel())
             At_cols.append(np.broadcast_to(cc, W.shape).ravel())
             At_vals.append(W.ravel())
             row += 3 * K + 2 * int(r.leds.active.sum())
         At = sp.csc_matrix((np.concatenate(At_vals),
                             (np.concatenate(At_rows), np.concatenate(At_cols))),
-                           shape=(m, 3 * R))
+                           shape=(m, NC * R))
         H = (A.T @ A).tocsc()
         lu = spla.splu(H, permc_spec="COLAMD")
         AtA = (A.T @ At).toarray()
@@ -523,10 +529,10 @@ class Problem:
         Y = lu.solve(np.column_stack([AtA, Atb]))
         prior = np.tile(np.asarray(CALIB_PRIOR_SIGMA) ** -2.0, R)
         theta = np.concatenate([r.calibration for r in tree])
-        theta0 = np.tile([1.0, 1.0, 0.0], R)
+        theta0 = np.tile(NO_CALIBRATION, R)
         Sch = (At.T @ At).toarray() - AtA.T @ Y[:, :-1] + np.diag(prior)
         rhs = At.T @ b - AtA.T @ Y[:, -1] - prior * (theta - theta0)
-        return np.linalg.solve(Sch, rhs).reshape(R, 3)
+        return np.linalg.solve(Sch, rhs).reshape(R, NC)
 
 def build_problem(observations: Observations, progress: Progress | None = None,
                   seeds: dict[str, FloatArray] | None = None) -> Problem:

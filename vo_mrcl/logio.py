@@ -27,7 +27,13 @@ from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 from zstandard import ZstdError
 
-from vo_mrcl.cdr import FAST_DECODERS, same_fields
+from vo_mrcl.cdr import (
+    FAST_DECODERS,
+    encode_led,
+    encode_odometry,
+    encode_pose_stamped,
+    same_fields,
+)
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.geometry import quat_to_yaw, yaw_to_quat
 from vo_mrcl.records import (
@@ -574,6 +580,7 @@ class LogWriter:
                                   compression=CompressionType.ZSTD)
         self._schemas: dict[str, Schema] = {}
         self._raw_schemas: dict[int, int] = {}
+        self._fast_channels: dict[str, int] = {}
         self._raw_channels: dict[int, int] = {}
         self._done = False
         if scenario_text is not None:
@@ -598,8 +605,33 @@ class LogWriter:
 
     def write(self, record: Record, topic: str | None = None) -> None:
         """Write one record on its contract topic (or ``topic``)."""
+        if isinstance(record, Odometry | LedObservation | GroundTruth):
+            self._write_fast(record, topic or topic_for(record))
+            return
         short, message = _to_message(record)
         self.write_message(topic or topic_for(record), short, message, record.stamp_ns)
+
+    def _write_fast(self, record: Odometry | LedObservation | GroundTruth, topic: str) -> None:
+        """The high-rate types through the struct-based encoders of :mod:`vo_mrcl.cdr`."""
+        if isinstance(record, Odometry):
+            short = "nav_msgs/Odometry"
+            data = encode_odometry(record, tuple(yaw_to_quat(record.yaw_rad)))
+        elif isinstance(record, LedObservation):
+            short, data = "vo_mrcl_msgs/LedObservation", encode_led(record)
+        else:
+            short, data = "geometry_msgs/PoseStamped", encode_pose_stamped(record)
+        channel = self._fast_channels.get(topic)
+        inner = self._writer._writer  # the underlying mcap.writer.Writer
+        try:
+            if channel is None:
+                schema = self._schema(short)
+                channel = inner.register_channel(topic, "cdr", schema.id)
+                self._fast_channels[topic] = channel
+            inner.add_message(channel, record.stamp_ns, data, record.stamp_ns)
+        except OSError as err:
+            self.abort()
+            raise LogWriteError(f"{self.path}: write failed ({err.strerror}); "
+                                "free disk space and run again") from err
 
     def write_static_transforms(self, transforms: list[StaticTransform]) -> None:
         """All static transforms in one ``/tf_static`` message, as tf2 publishes them."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,6 +75,7 @@ def _student_t_two_sided_prob(t: float, dof: int) -> float:
     return float(2.0 / np.pi * (theta + s * np.cos(theta) * (1.0 + coef.sum())))
 
 
+@functools.lru_cache(maxsize=1024)
 def student_t_quantile_975(dof: int) -> float:
     """The 0.975 quantile of Student's t (the half-width factor of a two-sided 95 % interval).
 
@@ -263,7 +265,7 @@ def bin_errors(errors: Errors, bin_s: float, start_ns: int | None = None,
 
 @dataclass(frozen=True)
 class RestPoint:
-    """A place where the robot stood still (possibly several visits): the truth's mean position
+    """A place where the robot stood still (possibly several visits): the truth's median position
     ``position_m`` (2,), the rest ``intervals_ns`` (K, 2), and the statistics of the estimates
     made there."""
 
@@ -299,13 +301,16 @@ def rest_intervals(truth: Trajectory, radius_m: float = 0.005, yaw_tol_rad: floa
 
 
 def rest_points(estimate: Trajectory, truth: Trajectory, *, merge_radius_m: float = 0.02,
-                radius_m: float = 0.005, min_duration_s: float = 0.5) -> list[RestPoint]:
+                merge_yaw_rad: float = 0.35, radius_m: float = 0.005,
+                min_duration_s: float = 0.5) -> list[RestPoint]:
     """Per-point statistics of a static-protocol run (the paper's 35 points x 6 measurements).
 
     Rest spans of the truth (:func:`rest_intervals`) whose mean positions lie within
-    ``merge_radius_m`` of each other are one point; each estimate scored by
+    ``merge_radius_m`` of each other, with headings within ``merge_yaw_rad``, are one point
+    (revisits); each estimate scored by
     :func:`pose_errors` during a span counts for its point. Points without estimates are kept
-    (``stats.n`` = 0) so a missed point shows.
+    (``stats.n`` = 0) so a missed point shows, except rests before the first or after the last
+    estimate (the log's start and end, not protocol points).
     """
     intervals = rest_intervals(truth, radius_m=radius_m, min_duration_s=min_duration_s)
     errors = pose_errors(estimate, truth)
@@ -313,16 +318,18 @@ def rest_points(estimate: Trajectory, truth: Trajectory, *, merge_radius_m: floa
     members: list[list[int]] = []
     for k, (a, b) in enumerate(intervals):
         sel = (truth.stamps_ns >= a) & (truth.stamps_ns <= b)
-        c = truth.poses[sel, :2].mean(axis=0)
+        c = np.r_[np.median(truth.poses[sel, :2], axis=0), truth.poses[sel, 2][0]]
         for m, centre in enumerate(centres):
-            if np.hypot(*(centre - c)) <= merge_radius_m:
+            if (np.hypot(*(centre[:2] - c[:2])) <= merge_radius_m
+                    and abs(float(wrap_angle(centre[2] - c[2]))) <= merge_yaw_rad):
                 members[m].append(k)
                 break
         else:
             centres.append(c)
             members.append([k])
     points = []
-    for m, ks in enumerate(members):
+    first, last = (errors.stamps_ns[0], errors.stamps_ns[-1]) if len(errors.stamps_ns) else (0, 0)
+    for ks in members:
         spans = intervals[ks]
         inside = np.zeros(len(errors.stamps_ns), bool)
         for a, b in spans:
@@ -330,8 +337,12 @@ def rest_points(estimate: Trajectory, truth: Trajectory, *, merge_radius_m: floa
         sel = np.zeros(len(truth), bool)
         for a, b in spans:
             sel |= (truth.stamps_ns >= a) & (truth.stamps_ns <= b)
-        points.append(RestPoint(truth.robot, m, truth.poses[sel, :2].mean(axis=0), spans,
-                                error_stats(errors.horizontal_m[inside], errors.yaw_rad[inside])))
+        if not inside.any() and len(errors.stamps_ns) and (
+                spans[:, 1].max() < first or spans[:, 0].min() > last):
+            continue
+        points.append(RestPoint(truth.robot, len(points), np.median(truth.poses[sel, :2], axis=0),
+                                spans, error_stats(errors.horizontal_m[inside],
+                                                   errors.yaw_rad[inside])))
     return points
 
 

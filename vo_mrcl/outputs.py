@@ -92,7 +92,7 @@ def _topic_name(name: str) -> str:
     return token if not token[0].isdigit() else f"m_{token}"
 
 
-def _check_destination(out: Path, inputs: Sequence[str | Path], overwrite: bool) -> None:
+def check_output_dir(out: Path, inputs: Sequence[str | Path], overwrite: bool) -> None:
     resolved = out.resolve()
     for item in inputs:
         src = Path(item).resolve()
@@ -129,13 +129,13 @@ def write_output_dir(
     log(s), never overwritten. Refuses an existing ``out_dir`` unless ``overwrite``, which
     replaces it only once the new folder is complete. Raises :class:`LogWriteError`.
     """
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()  # "." or "x/" have no name to derive the partial from
     methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
     if not methods:
         raise ValueError("write_output_dir needs at least one Estimates")
     everything = methods + ([online] if online is not None else [])
     folders = _method_folders(everything)
-    _check_destination(out, inputs, overwrite)
+    check_output_dir(out, inputs, overwrite)
     if report is None:
         report = build_report(everything, truth, scenario)
 

@@ -8,13 +8,22 @@ Every function here takes paths and settings and returns a result object; none p
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from vo_mrcl.errors import ScenarioError
+from vo_mrcl.errors import EstimationError, ScenarioError
+from vo_mrcl.estimates import Estimates
 from vo_mrcl.logio import LogReader
+from vo_mrcl.observations import Detector, Observations, collect
+from vo_mrcl.records import Image, LedObservation
 from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
+
+if TYPE_CHECKING:
+    from vo_mrcl.outputs import OutputSummary
+    from vo_mrcl.report import Report
 
 ProgressFn = Callable[..., None]
 
@@ -68,3 +77,132 @@ def log_summary(log_path: Path) -> JobSummary:
             f"{', '.join(robots) or 'none'}, embedded scenario: "
             f"{'yes' if has_scenario else 'no'}")
     return JobSummary(line, rows=rows)
+
+
+# --- front end ---------------------------------------------------------------------------------
+
+
+def image_detector(scenario: Scenario) -> Detector:
+    """The LED front end as an observations-stage detector: (robot, image) -> observations."""
+    from vo_mrcl.frontend import detect_leds
+
+    def detect(robot: str, image: Image) -> list[LedObservation]:
+        camera = scenario.robot(robot).camera
+        found = detect_leds(image.grey(), camera, scenario.leds)
+        return [d.to_observation(robot, image.stamp_ns, scenario.leds) for d in found]
+
+    return detect
+
+
+def detect(log_path: Path, out_path: Path, *, scenario_path: Path | None, overwrite: bool,
+           progress: ProgressFn | None) -> JobSummary:
+    from vo_mrcl.frontend import detect_log
+
+    scenario = resolve_scenario(log_path, scenario_path)
+
+    def step(done: int, total: int) -> None:
+        if progress is not None and total:
+            progress(done / total, done)
+
+    s = detect_log(log_path, out_path, scenario, progress=step, overwrite=overwrite)
+    per_frame = 1000.0 * s.detect_s / s.images if s.images else float("nan")
+    line = (f"wrote {out_path}: {s.images} images, {s.detections} LEDs ({s.decoded} decoded), "
+            f"{per_frame:.1f} ms/frame detection, {s.frames_per_s:.1f} frames/s log to log")
+    warnings = list(scenario.warnings)
+    if s.skipped_robots:
+        warnings.append(f"{log_path}: images of robots {', '.join(s.skipped_robots)} are not in "
+                        "the scenario; they were copied without detection")
+    if s.inconsistent:
+        warnings.append(f"{s.inconsistent} decoded LEDs have an image radius (eq. 3) that "
+                        "disagrees with the map height: wrong IDs or reflections?")
+    return JobSummary(line, warnings)
+
+
+# --- estimation --------------------------------------------------------------------------------
+
+METHODS = ("graph", "closed-form")
+
+
+def read_observations(log_path: Path, scenario: Scenario,
+                      progress: ProgressFn | None = None) -> tuple[Observations, list[str]]:
+    """One pass over the log; images are run through the front end where no LED topic exists."""
+    with LogReader(log_path) as log:
+        observations = collect(log, scenario, detector=image_detector(scenario),
+                               progress=progress)
+        warnings = [*scenario.warnings, *log.warnings, *observations.warnings]
+    return observations, warnings
+
+
+def estimate(observations: Observations, method: str,
+             progress: ProgressFn | None = None) -> Estimates:
+    """Run one batch method on the observations."""
+    if method == "graph":
+        from vo_mrcl.batch import smooth_graph
+
+        return smooth_graph(observations, progress=progress)
+    if method == "closed-form":
+        from vo_mrcl.closed_form import solve_closed_form
+
+        return solve_closed_form(observations)
+    raise EstimationError(f"--method: unknown method {method!r}; use one of "
+                          f"{', '.join(METHODS)}")
+
+
+@dataclass
+class RunResult:
+    """What smooth/online/demo produced: the output folder and its report."""
+
+    output: OutputSummary
+    estimates: list[Estimates]
+    warnings: list[str]
+    line: str
+
+
+def _write(out_dir: Path, results: list[Estimates], observations: Observations,
+           scenario: Scenario, log_path: Path, settings: dict[str, object], overwrite: bool,
+           figures: bool, online: Estimates | None = None) -> OutputSummary:
+    from vo_mrcl.outputs import write_output_dir
+
+    return write_output_dir(out_dir, results, truth=observations.ground_truth,
+                            scenario=scenario, settings=settings, online=online,
+                            inputs=[log_path], overwrite=overwrite, figures=figures)
+
+
+def _status_line(out_dir: Path, results: list[Estimates]) -> str:
+    parts = []
+    for est in results:
+        ok = sum(1 for r in est.robots.values() if r.status == "ok")
+        poses = sum(len(r.trajectory) for r in est.robots.values())
+        seconds = est.info.get("total_s")
+        took = f" in {seconds:.2f} s" if isinstance(seconds, float) else ""
+        parts.append(f"{est.method}: {poses} poses, {ok}/{len(est.robots)} robots "
+                     f"localized{took}")
+    return f"wrote {out_dir}: " + "; ".join(parts)
+
+
+def smooth(log_path: Path, out_dir: Path, *, methods: tuple[str, ...] = ("graph",),
+           scenario_path: Path | None = None, overwrite: bool = False, figures: bool = True,
+           progress: ProgressFn | None = None) -> RunResult:
+    """Batch job: read, estimate with each method (the first is the primary), write DIR."""
+    from vo_mrcl.outputs import check_output_dir
+
+    check_output_dir(out_dir, [log_path], overwrite)
+    scenario = resolve_scenario(log_path, scenario_path)
+    observations, warnings = read_observations(log_path, scenario, progress)
+    results = []
+    for method in methods:
+        t0 = time.perf_counter()
+        est = estimate(observations, method)
+        est.info.setdefault("total_s", time.perf_counter() - t0)
+        results.append(est)
+    settings = {"command": "smooth", "log": str(log_path), "methods": list(methods),
+                "scenario": scenario.source}
+    output = _write(out_dir, results, observations, scenario, log_path, settings, overwrite,
+                    figures)
+    return RunResult(output, results, warnings, _status_line(out_dir, results))
+
+
+def report(dirs: list[Path], static: bool | None = None) -> Report:
+    from vo_mrcl.outputs import report_from_output_dirs
+
+    return report_from_output_dirs(dirs, static=static)

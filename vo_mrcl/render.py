@@ -27,6 +27,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from vo_mrcl.errors import ScenarioError
 from vo_mrcl.geometry import FloatArray, planar_to_matrix
 from vo_mrcl.scenario import Camera, Led, SimulationSettings
 
@@ -62,12 +63,16 @@ class ImageFormation:
     pose_block_rows: int = 1  # rows sharing one pose evaluation (1 = a pose per row)
 
     def __post_init__(self) -> None:
-        if self.supersampling < 1 or self.pose_block_rows < 1:
-            raise ValueError("supersampling and pose_block_rows must be >= 1")
+        # Field names match the [simulation] keys, so the message names the key to fix.
+        for name in ("supersampling", "pose_block_rows"):
+            if getattr(self, name) < 1:
+                raise ScenarioError(f"simulation.{name}: must be >= 1, got "
+                                    f"{getattr(self, name)}; give a positive integer")
         for name in ("led_gain", "ambient_dn", "read_noise_dn", "blur_sigma_px",
                      "electrons_per_dn"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"ImageFormation.{name} must be >= 0")
+            if not getattr(self, name) >= 0:
+                raise ScenarioError(f"simulation.{name}: must be >= 0, got "
+                                    f"{getattr(self, name)}; give a non-negative number")
 
     @classmethod
     def from_settings(cls, settings: SimulationSettings) -> ImageFormation:
@@ -167,36 +172,63 @@ def _background(height: int, width: int, formation: ImageFormation,
 # --- rendering ---------------------------------------------------------------------------------
 
 
-def _interp_matrix(targets: np.ndarray, n_grid: int) -> np.ndarray:
-    """(len(targets), n_grid) linear-interpolation weights of fractional grid indices."""
-    i0 = np.clip(np.floor(targets).astype(int), 0, n_grid - 2)
-    frac = targets - i0
-    W = np.zeros((targets.size, n_grid))
-    rows = np.arange(targets.size)
-    W[rows, i0] = 1.0 - frac
-    W[rows, i0 + 1] = frac
-    return W
-
-
-def _normalized_grid(camera: Camera, u_sub: np.ndarray, v_sub: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Undistorted normalized coordinates (len(v_sub), len(u_sub)) of sub-pixel positions.
-
-    Without distortion the map is linear and exact. With distortion it is undistorted on a
-    one-pixel grid and interpolated bilinearly to the sub-samples (the map is smooth).
-    """
+def _normalized_centres(camera: Camera, u: np.ndarray, v: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalized coordinates (len(v), len(u)) of the pixel centres (u, v)."""
     if not any(camera.distortion):
-        xn = (u_sub - camera.cx) / camera.fx
-        yn = (v_sub - camera.cy) / camera.fy
-        return np.broadcast_to(xn[None, :], (v_sub.size, u_sub.size)), \
-            np.broadcast_to(yn[:, None], (v_sub.size, u_sub.size))
-    u_grid = np.arange(math.floor(u_sub[0]) - 1, math.ceil(u_sub[-1]) + 2, dtype=float)
-    v_grid = np.arange(math.floor(v_sub[0]) - 1, math.ceil(v_sub[-1]) + 2, dtype=float)
-    uu, vv = np.meshgrid(u_grid, v_grid)
+        xn = (u - camera.cx) / camera.fx
+        yn = (v - camera.cy) / camera.fy
+        return (np.broadcast_to(xn[None, :], (v.size, u.size)),
+                np.broadcast_to(yn[:, None], (v.size, u.size)))
+    uu, vv = np.meshgrid(u, v)
     xy = camera.normalized(np.stack([uu, vv], axis=-1))
-    Wu = _interp_matrix(u_sub - u_grid[0], u_grid.size)
-    Wv = _interp_matrix(v_sub - v_grid[0], v_grid.size)
-    return Wv @ xy[..., 0] @ Wu.T, Wv @ xy[..., 1] @ Wu.T
+    return xy[..., 0], xy[..., 1]
+
+
+def _bilinear(grid: np.ndarray, gi: np.ndarray, gj: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of ``grid`` at fractional indices (gi, gj) (same shapes)."""
+    i0 = np.clip(np.floor(gi).astype(int), 0, grid.shape[0] - 2)
+    j0 = np.clip(np.floor(gj).astype(int), 0, grid.shape[1] - 2)
+    fi = gi - i0
+    fj = gj - j0
+    return ((1 - fi) * ((1 - fj) * grid[i0, j0] + fj * grid[i0, j0 + 1])
+            + fi * ((1 - fj) * grid[i0 + 1, j0] + fj * grid[i0 + 1, j0 + 1]))
+
+
+def _plane_offsets(R: np.ndarray, c: np.ndarray, xn: np.ndarray, yn: np.ndarray, led: Led
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the rays (xn, yn, 1) of cameras (R, c) hit the LED's horizontal plane.
+
+    ``R`` (..., 3, 3) and ``c`` (..., 3) broadcast against ``xn``, ``yn``. Returns the (x, y)
+    offsets from the LED centre in metres and whether the ray hits the plane in front.
+    """
+    dx = R[..., 0, 0] * xn + R[..., 0, 1] * yn + R[..., 0, 2]
+    dy = R[..., 1, 0] * xn + R[..., 1, 1] * yn + R[..., 1, 2]
+    dz = R[..., 2, 0] * xn + R[..., 2, 1] * yn + R[..., 2, 2]
+    lx, ly, lz = led.position_world_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (lz - c[..., 2]) / dz
+        px = c[..., 0] + s * dx - lx
+        py = c[..., 1] + s * dy - ly
+    ok = np.isfinite(s) & (s > 0.0)
+    return np.where(ok, px, np.inf), np.where(ok, py, np.inf), ok
+
+
+def _row_poses(camera: Camera, pose_at: Callable[[float], np.ndarray], rows: np.ndarray,
+               block: int) -> tuple[np.ndarray, np.ndarray]:
+    """Camera rotation (n, 3, 3) and centre (n, 3) in world for each image row in ``rows``,
+    from the pose at the middle of the row's (or block of rows') exposure."""
+    T_bc = camera.T_base_camera
+    R = np.empty((rows.size, 3, 3))
+    c = np.empty((rows.size, 3))
+    for i in range(0, rows.size, block):
+        k = min(i + block, rows.size)
+        row_mid = 0.5 * (rows[i] + rows[k - 1])
+        t = max(row_mid, 0.0) * camera.row_time_s + 0.5 * camera.exposure_s
+        T_wc = planar_to_matrix(np.asarray(pose_at(float(t)), dtype=float)) @ T_bc
+        R[i:k] = T_wc[:3, :3]
+        c[i:k] = T_wc[:3, 3]
+    return R, c
 
 
 def _bounding_box(camera: Camera, led: Led, pose_at: Callable[[float], np.ndarray],
@@ -229,40 +261,42 @@ def _bounding_box(camera: Camera, led: Led, pose_at: Callable[[float], np.ndarra
 def _led_signal(camera: Camera, led: Led, pose_at: Callable[[float], np.ndarray],
                 phase_s: float, formation: ImageFormation,
                 box: tuple[int, int, int, int]) -> np.ndarray:
-    """LED light (DN, float32) in ``box`` before noise: gain * coverage * duty, blurred."""
+    """LED light (DN, float32) in ``box`` before noise: gain * coverage * duty, blurred.
+
+    Coverage is decided at pixel centres, and supersampled (``supersampling``^2 rays per pixel)
+    only for the pixels the disk's rim may cross: those whose centre's ray lands within one
+    pixel footprint of the rim on the LED's plane.
+    """
     row0, row1, col0, col1 = box
-    ns = formation.supersampling
     rows = np.arange(row0, row1)
-    offsets = (np.arange(ns) + 0.5) / ns - 0.5
-    u_sub = (np.arange(col0, col1)[:, None] + offsets[None, :]).ravel()
-    v_sub = (rows[:, None] + offsets[None, :]).ravel()
-    xn, yn = _normalized_grid(camera, u_sub, v_sub)
-
-    # One camera pose per pixel row (or block of rows), at the middle of the row's exposure.
-    block = formation.pose_block_rows
-    R = np.empty((rows.size, 3, 3))
-    c = np.empty((rows.size, 3))
-    for i in range(0, rows.size, block):
-        k = min(i + block, rows.size)
-        k_mid = 0.5 * (rows[i] + rows[k - 1])
-        t = max(k_mid, 0.0) * camera.row_time_s + 0.5 * camera.exposure_s
-        T_wc = camera_pose_world(camera, pose_at(float(t)))
-        R[i:k] = T_wc[:3, :3]
-        c[i:k] = T_wc[:3, 3]
-    R = np.repeat(R, ns, axis=0)[:, None, :, :]  # (rows*ns, 1, 3, 3)
-    c = np.repeat(c, ns, axis=0)[:, None, :]
-
-    # Ray through each sub-sample, intersected with the LED's horizontal plane.
-    dx = R[..., 0, 0] * xn + R[..., 0, 1] * yn + R[..., 0, 2]
-    dy = R[..., 1, 0] * xn + R[..., 1, 1] * yn + R[..., 1, 2]
-    dz = R[..., 2, 0] * xn + R[..., 2, 1] * yn + R[..., 2, 2]
-    lx, ly, lz = led.position_world_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = (lz - c[..., 2]) / dz
-    px = c[..., 0] + s * dx - lx
-    py = c[..., 1] + s * dy - ly
-    inside = (s > 0.0) & (px * px + py * py <= led.radius_m * led.radius_m)
-    coverage = inside.reshape(rows.size, ns, col1 - col0, ns).mean(axis=(1, 3))
+    # Pixel centres with a one-pixel margin, so that sub-samples can be interpolated.
+    xg, yg = _normalized_centres(camera, np.arange(col0 - 1, col1 + 1, dtype=float),
+                                 np.arange(row0 - 1, row1 + 1, dtype=float))
+    R, c = _row_poses(camera, pose_at, rows, formation.pose_block_rows)
+    px, py, ok = _plane_offsets(R[:, None], c[:, None], xg[1:-1, 1:-1], yg[1:-1, 1:-1], led)
+    radius = led.radius_m
+    dist = np.hypot(px, py)
+    coverage = (dist <= radius).astype(np.float64)
+    ns = formation.supersampling
+    if ns > 1 and np.any(ok):
+        # Largest distance on the plane between neighbouring pixel centres (rows differ in
+        # pose too, so motion during the readout widens it: more supersampling, never less).
+        with np.errstate(invalid="ignore"):
+            steps = [np.hypot(np.diff(px, axis=ax), np.diff(py, axis=ax)) for ax in (0, 1)]
+        finite = [st[np.isfinite(st)] for st in steps]
+        footprint = max((float(f.max()) for f in finite if f.size), default=np.inf)
+        edge = ok & (np.abs(dist - radius) <= footprint)
+        ei, ej = np.nonzero(edge)
+        if ei.size:
+            offsets = (np.arange(ns) + 0.5) / ns - 0.5
+            di, dj = (g.ravel() for g in np.meshgrid(offsets, offsets, indexing="ij"))
+            gi = ei[:, None] + 1.0 + di[None, :]
+            gj = ej[:, None] + 1.0 + dj[None, :]
+            xs = _bilinear(xg, gi, gj)
+            ys = _bilinear(yg, gi, gj)
+            sx, sy, sok = _plane_offsets(R[ei][:, None], c[ei][:, None], xs, ys, led)
+            inside = sok & (sx * sx + sy * sy <= radius * radius)
+            coverage[ei, ej] = inside.mean(axis=1)
 
     duty = square_wave_duty(rows * camera.row_time_s + phase_s, camera.exposure_s,
                             led.frequency_hz)

@@ -319,6 +319,19 @@ def rest_points_table(report: Report) -> TableModel | None:
     return TableModel("Static protocol: error per rest point", columns, rows, numeric, ends)
 
 
+def rich_table(model: TableModel) -> Any:
+    """A ``rich.table.Table`` of a :class:`TableModel` (built, not printed: the CLI prints it)."""
+    from rich.table import Table
+
+    table = Table(title=model.title)
+    for name, numeric in zip(model.columns, model.numeric, strict=True):
+        table.add_column(name, justify="right" if numeric else "left")
+    ends = set(model.section_ends)
+    for i, row in enumerate(model.rows):
+        table.add_row(*row, end_section=i in ends and i != len(model.rows) - 1)
+    return table
+
+
 # --- figures ---------------------------------------------------------------------------------
 
 _METHOD_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b",
@@ -358,9 +371,10 @@ def plot_error_distribution(report: Report, path: str | Path) -> Path:
         ys = np.arange(1, len(xs) + 1) / len(xs)
         ax_cdf.step(np.r_[0.0, xs], np.r_[0.0, ys], where="post", color=colour,
                     label=f"{label} (p90 {np.percentile(e, 90):.2f} cm)")
-        ax_hist.hist(e, bins=bins, color=colour, alpha=0.45, label=label,
+        clipped = np.minimum(e, bins[-1])  # the last bin holds the rare larger errors
+        ax_hist.hist(clipped, bins=bins, color=colour, alpha=0.45, label=label,
                      weights=np.full(len(e), 100.0 / len(e)))
-        ax_hist.hist(e, bins=bins, color=colour, histtype="step", linewidth=1.2,
+        ax_hist.hist(clipped, bins=bins, color=colour, histtype="step", linewidth=1.2,
                      weights=np.full(len(e), 100.0 / len(e)))
     ax_cdf.axhline(0.9, color="0.6", linestyle=":", linewidth=1)
     ax_cdf.set(xlabel="horizontal error (cm)", ylabel="cumulative probability",
@@ -393,6 +407,8 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
     rows = (n + cols - 1) // cols
     leds = list(report.scenario.leds.values()) if report.scenario is not None else []
     limits = _floor_limits(report, leds)
+    static = report.protocol == "static"
+    any_cov = False
     aspect = (limits[3] - limits[1]) / max(limits[2] - limits[0], 1e-6)
     panel_w = 6.4
     fig = _figure(panel_w * cols, rows * (panel_w * min(max(aspect, 0.3), 1.5) + 0.9) + 0.4)
@@ -407,7 +423,9 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
             colour = _ROBOT_COLOURS[k % len(_ROBOT_COLOURS)]
             tr = (m.truth or {}).get(name)
             if tr is not None and len(tr):
-                ax.plot(tr.poses[:, 0], tr.poses[:, 1], color="black", linewidth=1.1,
+                # static runs: the moves between points are context, the estimates matter
+                ax.plot(tr.poses[:, 0], tr.poses[:, 1], color="black",
+                        linewidth=0.6 if static else 1.1, alpha=0.5 if static else 1.0,
                         label=f"{name} ground truth", zorder=4,
                         linestyle="-" if k % 2 == 0 else "--")
             result = m.estimates.robots.get(name) if m.estimates is not None else None
@@ -415,9 +433,11 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
                 continue
             traj = result.trajectory
             ax.plot(traj.poses[:, 0], traj.poses[:, 1], linestyle="none",
-                    marker=_MARKERS[k % len(_MARKERS)], markersize=2.0, color=colour,
-                    alpha=0.45, label=f"{name} estimate", zorder=2)
+                    marker=_MARKERS[k % len(_MARKERS)], markersize=3.5 if static else 2.0,
+                    color=colour, alpha=0.8 if static else 0.45, label=f"{name} estimate",
+                    zorder=5 if static else 2)
             if traj.covariances is not None:
+                any_cov = True
                 for i in _ellipse_indices(traj.stamps_ns, ellipse_interval_s):
                     pts = _ellipse_points(traj.covariances[i, :2, :2], ellipse_sigma_scale)
                     ax.plot(traj.poses[i, 0] + pts[:, 0], traj.poses[i, 1] + pts[:, 1],
@@ -430,8 +450,10 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
         ax.legend(fontsize=7, loc="best")
     for ax in axes[len(report.methods):]:
         ax.set_visible(False)
-    fig.suptitle(f"Trajectories in world; ellipses: 95 % position covariance every "
-                 f"{ellipse_interval_s:g} s", fontsize=10)
+    title = "Trajectories in world"
+    if any_cov and ellipse_interval_s > 0:
+        title += f"; ellipses: 95 % position covariance every {ellipse_interval_s:g} s"
+    fig.suptitle(title, fontsize=10)
     return _save(fig, Path(path))
 
 
@@ -495,7 +517,7 @@ def plot_error_over_time(report: Report, path: str | Path) -> Path:
             gap = np.flatnonzero(np.diff(t) > 1.0) + 1
             colour = _METHOD_COLOURS[k % len(_METHOD_COLOURS)]
             for j, (ts, es) in enumerate(zip(np.split(t, gap), np.split(e, gap), strict=True)):
-                ax.plot(ts, es, color=colour, linewidth=1.0, marker="." if len(ts) < 3 else None,
+                ax.plot(ts, es, color=colour, linewidth=0.8, marker=".", markersize=3,
                         label=m.label if j == 0 else None)
         ax.set(ylabel="error (cm)", title=name)
         ax.set_ylim(bottom=0)

@@ -128,6 +128,7 @@ class NoiseSettings:
     odom_sigma_yaw_floor: float = 1e-4  # rad, per odometry factor
     odom_sigma_yaw_per_sqrt_m: float = 0.01  # rad per sqrt(m travelled)
     odom_sigma_yaw_per_sqrt_rad: float = 0.01  # rad per sqrt(rad turned)
+    odom_sigma_lateral_per_sqrt_m: float = 0.001  # m per sqrt(m): a wheeled base barely slips sideways
 
 
 @dataclass(frozen=True)

@@ -476,6 +476,12 @@ def _check_settings(scenario: Scenario, protocol: str, compress: str) -> None:
     if not 0.0 <= sim.dropout_fraction < 1.0:
         raise bad("dropout_fraction", f"must be in [0, 1), got {sim.dropout_fraction}",
                   "give a fraction such as 0.2")
+    if not 0 <= sim.png_compression <= 9:
+        raise bad("png_compression", f"must be 0-9, got {sim.png_compression}",
+                  "give a cv2 PNG level such as 1 (fast) or 6 (small)")
+    if sim.encoder_ticks_per_rev < 0:
+        raise bad("encoder_ticks_per_rev", f"must be >= 0, got {sim.encoder_ticks_per_rev}",
+                  "give 0 (off) or the encoder resolution, e.g. 4096")
     x0, y0, x1, y1 = sim.arena_m
     if x1 <= x0 or y1 <= y0:
         raise bad("arena_m", "needs x_min < x_max and y_min < y_max", "fix the order")
@@ -573,6 +579,7 @@ def simulate(
         scenario = replace(scenario, simulation=sim)
     protocol = protocol or sim.protocol
     _check_settings(scenario, protocol, compress)
+    formation = ImageFormation.from_settings(sim)  # validates the image settings up front
     if duration_s is not None and duration_s <= 0:
         raise ScenarioError(f"duration_s={duration_s}: must be > 0; give a positive duration")
 
@@ -595,7 +602,6 @@ def simulate(
         plan.captures_ns[name] = [t for t in frames if t + readout_ns <= end_ns]
 
     start_ns = round(sim.start_time_s * 1e9)
-    formation = ImageFormation.from_settings(sim)
     counts: dict[str, int] = {}
 
     def count(topic: str) -> None:

@@ -1,0 +1,149 @@
+"""The batch graph on in-memory simulated observations: accuracy, calibration, gating,
+unobservable robots, nodes for every frame."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vo_mrcl.batch import smooth_graph
+from vo_mrcl.graph import (
+    NO_CALIBRATION,
+    build_problem,
+    correct_increments,
+    node_stamps,
+    odometry_increments,
+)
+from vo_mrcl.metrics import pose_errors
+from vo_mrcl.scenario import Robot
+
+import graph_sim as gs
+
+
+def _mean_mm(est, obs, name: str) -> float:
+    e = pose_errors(est.robots[name].trajectory, obs.ground_truth[name])
+    assert len(e.horizontal_m) > 0.9 * len(est.robots[name].trajectory)
+    return 1e3 * float(e.horizontal_m.mean())
+
+
+@pytest.fixture(scope="module")
+def biased():
+    """2 robots, 60 s, robot2 with a 1 % left/right wheel radius difference."""
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 60.0, seed=1), seed=1,
+                      wheel_errors=[(0.01, 0.01), (0.005, -0.005)], wheel_noise=0.001)
+    return obs, smooth_graph(obs)
+
+
+def test_identity_calibration_leaves_increments_unchanged() -> None:
+    rng = np.random.default_rng(0)
+    inc = rng.normal(size=(50, 3)) * [0.02, 0.001, 0.05]
+    np.testing.assert_allclose(correct_increments(inc, np.array(NO_CALIBRATION)), inc,
+                               atol=1e-15)
+
+
+def test_calibration_model_inverts_wheel_radius_errors() -> None:
+    # A differential drive turning on an arc: the corrected reported increment is the true one.
+    b, el, er = gs.WHEEL_BASE, 0.01, -0.004
+    d, dth = 0.02, 0.03
+    dl, dr = (d - 0.5 * b * dth) * (1 + el), (d + 0.5 * b * dth) * (1 + er)
+    d_rep, th_rep = 0.5 * (dl + dr), (dr - dl) / b
+    rep = np.array([[d_rep * np.cos(th_rep / 2), d_rep * np.sin(th_rep / 2), th_rep]])
+    m = 1 + 0.5 * (el + er)
+    # True d, dth from the reported ones (solve the 2x2 linear map of the wheel errors).
+    M = np.array([[m, b * (er - el) / 4], [(er - el) / b, m]])
+    Minv = np.linalg.inv(M)
+    calib = np.array([Minv[0, 0], Minv[1, 1], Minv[1, 0], Minv[0, 1]])
+    out = correct_increments(rep, calib)
+    np.testing.assert_allclose(out[0], [d * np.cos(dth / 2), d * np.sin(dth / 2), dth],
+                               atol=1e-9)
+
+
+def test_every_frame_gets_a_node_and_gaps_are_filled() -> None:
+    sc = gs.scenario(1)
+    obs = gs.simulate(sc, gs.shuttle_paths(20.0), dropout_fraction=0.3)
+    ro = obs.robots["robot1"]
+    t = node_stamps(ro, 10.0)
+    assert np.all(np.diff(t) > 0)
+    assert len(t) >= len(ro.frame_stamps_ns)
+    for o in ro.leds:
+        assert ro.pixel_stamp_ns(o) in set(t.tolist())
+    # No hole in a log with frames removed: drop half the frames and still get ~10 Hz.
+    ro2 = dataclasses.replace(ro, frame_stamps_ns=ro.frame_stamps_ns[::3], leds=[])
+    t2 = node_stamps(ro2, 10.0)
+    assert np.max(np.diff(t2)) <= 0.15e9
+
+
+def test_batch_accuracy_and_calibration(biased) -> None:
+    obs, est = biased
+    for name in ("robot1", "robot2"):
+        assert est.robots[name].status == "ok"
+        assert _mean_mm(est, obs, name) < 5.0
+    cal = est.info["calibration"]["robot2"]
+    # Expected turn per metre: -(e_r - e_l) / b = 0.01 / 0.16.
+    assert cal[2] == pytest.approx(0.01 / gs.WHEEL_BASE, abs=0.01)
+    assert cal[0] == pytest.approx(1.0, abs=0.003)
+    cal1 = est.info["calibration"]["robot1"]
+    assert cal1[0] == pytest.approx(1 / 1.01, abs=0.003)
+
+
+def test_covariances_are_positive_definite_and_shrink_near_leds(biased) -> None:
+    _, est = biased
+    tr = est.robots["robot1"].trajectory
+    assert tr.covariances is not None and tr.covariances.shape == (len(tr), 3, 3)
+    eig = np.linalg.eigvalsh(tr.covariances)
+    assert np.all(eig > 0)
+    # Position sigma is of the order of the pixel noise on the ceiling (< 5 mm).
+    assert np.median(np.sqrt(tr.covariances[:, 0, 0])) < 5e-3
+
+
+def test_without_calibration_the_biased_robot_is_worse(biased) -> None:
+    obs, est = biased
+    sc = dataclasses.replace(obs.scenario, solver=dataclasses.replace(
+        obs.scenario.solver, calibration_rounds=0))
+    raw = smooth_graph(dataclasses.replace(obs, scenario=sc), covariances=False)
+    assert _mean_mm(raw, obs, "robot2") > _mean_mm(est, obs, "robot2")
+
+
+def test_unobservable_robot_is_unlocalized_not_a_crash() -> None:
+    sc = gs.scenario(3)
+    # robot3 loses its relative pose (its own tree) and sees only one LED: yaw unobservable.
+    robots = list(sc.robots)
+    robots[2] = Robot("robot3", robots[2].camera, None)
+    sc = dataclasses.replace(sc, robots=tuple(robots))
+    obs = gs.simulate(sc, gs.moving_paths(3, 20.0))
+    est = smooth_graph(obs, covariances=False)
+    assert est.robots["robot3"].status == "unlocalized"
+    assert "LED" in est.robots["robot3"].reason
+    assert len(est.robots["robot3"].trajectory) == 0
+    assert est.robots["robot1"].status == "ok"
+    assert _mean_mm(est, obs, "robot1") < 5.0
+    # A robot with no LED at all is also unlocalized.
+    obs.robots["robot3"].leds.clear()
+    est = smooth_graph(obs, covariances=False)
+    assert est.robots["robot3"].status == "unlocalized"
+
+
+def test_wrong_id_outliers_cost_little_accuracy() -> None:
+    sc = gs.scenario(2)
+    paths = gs.moving_paths(2, 40.0, seed=3)
+    clean = gs.simulate(sc, paths, seed=3)
+    dirty = gs.simulate(sc, paths, seed=3, wrong_id_fraction=0.08)
+    e_clean = smooth_graph(clean, covariances=False)
+    e_dirty = smooth_graph(dirty, covariances=False)
+    rejected = sum(r.rejected_observations for r in e_dirty.robots.values())
+    n_leds = sum(len(r.leds) for r in dirty.robots.values())
+    assert 0.04 * n_leds < rejected < 0.15 * n_leds
+    for name in ("robot1", "robot2"):
+        assert _mean_mm(e_dirty, dirty, name) <= 1.2 * _mean_mm(e_clean, clean, name) + 0.1
+
+
+def test_seed_gate_counts_rejections() -> None:
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 20.0, seed=5), seed=5, wrong_id_fraction=0.1)
+    pr = build_problem(obs)
+    assert sum(r.rejected for r in pr.robots.values()) > 0
+    assert all(len(odometry_increments(r.odom)) == len(r.stamps_ns) - 1
+               for r in pr.robots.values())

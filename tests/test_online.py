@@ -1,0 +1,77 @@
+"""Online (iSAM2) estimation: agreement with batch, filtered/smoothed outputs, latency records,
+fixed-lag variant, unobservable robots."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vo_mrcl.batch import smooth_graph
+from vo_mrcl.metrics import pose_errors
+from vo_mrcl.online import run_online
+from vo_mrcl.scenario import Robot
+
+import graph_sim as gs
+
+
+@pytest.fixture(scope="module")
+def run():
+    sc = gs.scenario(2, calibration_rounds=0)
+    obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=2), seed=2, wheel_noise=0.001)
+    return obs, smooth_graph(obs, covariances=False), run_online(obs)
+
+
+def test_batch_and_online_agree_on_the_smoothed_trajectory(run) -> None:
+    obs, batch, online = run
+    for name in ("robot1", "robot2"):
+        a = batch.robots[name].trajectory
+        b = online.smoothed.robots[name].trajectory
+        np.testing.assert_array_equal(a.stamps_ns, b.stamps_ns)
+        d = np.hypot(*(a.poses[:, :2] - b.poses[:, :2]).T)
+        assert d.max() < 1e-3, f"{name}: max difference {d.max() * 1e3:.2f} mm"
+
+
+def test_filtered_estimate_covers_every_node_and_is_causal(run) -> None:
+    obs, batch, online = run
+    assert online.filtered.method == "online-filtered" and online.smoothed.method == "online"
+    for name in ("robot1", "robot2"):
+        f = online.filtered.robots[name].trajectory
+        assert len(f) == len(batch.robots[name].trajectory)
+        assert np.all(np.isfinite(f.poses))
+        ef = pose_errors(f, obs.ground_truth[name]).horizontal_m.mean()
+        es = pose_errors(online.smoothed.robots[name].trajectory,
+                         obs.ground_truth[name]).horizontal_m.mean()
+        assert ef < 0.02 and es <= ef + 1e-4  # smoothing never hurts on average
+    assert len(online.latencies_s) == online.smoothed.info["updates"]
+    assert np.all(online.latencies_s > 0)
+    assert np.all(np.diff(online.update_stamps_ns) >= 0)  # fed in time order
+
+
+def test_smoothed_covariances(run) -> None:
+    _, _, online = run
+    C = online.smoothed.robots["robot1"].trajectory.covariances
+    assert C is not None and np.all(np.linalg.eigvalsh(C) > 0)
+
+
+def test_fixed_lag_variant_gives_every_pose() -> None:
+    sc = gs.scenario(2, calibration_rounds=0)
+    obs = gs.simulate(sc, gs.moving_paths(2, 20.0, seed=4), seed=4)
+    res = run_online(obs, fixed_lag_s=3.0, covariances=False)
+    for name in ("robot1", "robot2"):
+        tr = res.smoothed.robots[name].trajectory
+        assert np.all(np.isfinite(tr.poses))
+        assert pose_errors(tr, obs.ground_truth[name]).horizontal_m.mean() < 0.02
+
+
+def test_online_unobservable_robot() -> None:
+    sc = gs.scenario(3, calibration_rounds=0)
+    robots = list(sc.robots)
+    robots[2] = Robot("robot3", robots[2].camera, None)
+    sc = dataclasses.replace(sc, robots=tuple(robots))
+    obs = gs.simulate(sc, gs.moving_paths(3, 10.0))
+    res = run_online(obs, covariances=False)
+    assert res.smoothed.robots["robot3"].status == "unlocalized"
+    assert res.filtered.robots["robot3"].status == "unlocalized"
+    assert res.smoothed.robots["robot1"].status == "ok"
