@@ -36,7 +36,7 @@ PY
 
 if [ "$what" = sample ] || [ "$what" = all ]; then
     # The bundled sample: the paper's static series (35 points x 6 captures, both robots) with
-    # PNG images, low read noise. ~7.0 MB, 340 s of log, ~60 s to generate on one core.
+    # PNG images, low read noise. ~7.0 MB, 340 s of log, ~25 s to generate on one core.
     run graphs/paper_two_robot_sample.toml datasets/sample_paper_static.mcap static 1 0 - -
 fi
 
@@ -48,6 +48,6 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
     run graphs/large_room.toml out/logs/large_room_det.mcap moving 0 1 60 -             # 4 robots, 8 LEDs
     # Images for front-end benchmarks (low-noise sample settings: ~17 KB per image).
     run graphs/paper_two_robot_sample.toml out/logs/paper_moving_img.mcap moving 0 0 60 -
-    # Images with the default (realistic) noise are ~1.2 MB each: keep such runs short.
+    # Images with the default (realistic) noise are ~1.05 MB each: 10 s = 210 MB.
     run graphs/paper_two_robot.toml out/logs/paper_moving_img_noisy.mcap moving 0 0 10 -
 fi

@@ -185,7 +185,7 @@ def simulate(sc: Scenario, paths: list[tuple[np.ndarray, np.ndarray]], *, seed: 
         truth[robot.name] = Trajectory(robot.name, t_ns, P)
         el, er = wheel_errors[k] if wheel_errors else (0.0, 0.0)
         odom = odometry_from(P, el, er, wheel_noise, rng)
-        step = max(1, int(round(1.0 / (odom_hz * DT))))
+        step = max(1, round(1.0 / (odom_hz * DT)))
         track = OdometryTrack(robot.name, t_ns[::step].copy(), odom[::step].copy())
         cam = robot.camera
         frames = np.arange(t_ns[0] + 50_000_000, t_ns[-1] - 50_000_000,

@@ -525,3 +525,29 @@ def test_depth_modes_use_radius_or_height() -> None:
     for name in radius:
         assert radius[name][0] > 2e-3, (name, radius[name])
         assert height[name][0] < 1e-6, (name, height[name])
+
+
+@pytest.mark.parametrize(("protocol", "duration_s", "timing", "max_mm", "max_deg"), [
+    ("static", 30.0, "image", 1.0, 0.01),  # at rest during captures: the paper's timing is exact
+    ("moving", 15.0, "pixel", 1.0, 0.01),  # moving: rolling shutter compensated
+    ("moving", 15.0, "image", 20.0, 0.5),  # moving, the paper's timing: millimetres
+])
+def test_noiseless_simulated_log(tmp_path: Path, protocol: str, duration_s: float, timing: str,
+                                 max_mm: float, max_deg: float) -> None:
+    simulate = pytest.importorskip("vo_mrcl.simulate").simulate
+    scenario = paper_scenario()
+    sim = dataclasses.replace(scenario.simulation, pixel_noise_px=0.0,
+                              relative_pose_perturbation=False)
+    solver = dataclasses.replace(scenario.solver, closed_form_timing=timing)
+    scenario = dataclasses.replace(scenario, simulation=sim, solver=solver)
+    path = tmp_path / "noiseless.mcap"
+    simulate(scenario, path, protocol=protocol, seed=3, detections_only=True,
+             duration_s=duration_s)
+    observations = collect(LogReader(path), scenario)
+    estimates = solve_closed_form(observations)
+    worst = max_errors(estimates, observations)
+    for name, (pos, yaw, n) in worst.items():
+        assert n > 10 and estimates.robots[name].unsolved_times == 0, (name, n)
+        assert pos * 1e3 < max_mm and math.degrees(yaw) < max_deg, (name, pos, yaw)
+    if timing == "image" and protocol == "moving":
+        assert max(pos for pos, _, _ in worst.values()) > 1e-4  # the shutter shows

@@ -8,11 +8,10 @@ import dataclasses
 import gtsam
 import numpy as np
 import pytest
+from graph_sim import BASE_TOML
 
 from vo_mrcl import factors
 from vo_mrcl.scenario import parse_scenario
-
-from graph_sim import BASE_TOML
 
 
 def _camera(tilted: bool = True):
@@ -116,7 +115,7 @@ def test_position_camera_factor_matches_reference(pose: np.ndarray) -> None:
     A, _ = f.linearize(v).jacobian()
     np.testing.assert_allclose(A, ref.H, atol=1e-9)
     # The covariance is J S J^T with J the Jacobian of (x/z, y/z): check one entry by hand.
-    X, Y, Z = p_meas
+    X, _Y, Z = p_meas
     expected_xx = 1e-4 / Z**2 + (X / Z**2) ** 2 * 4e-4
     assert cov[0, 0] == pytest.approx(expected_xx, rel=1e-12)
 

@@ -345,3 +345,14 @@ def test_luxapose_photo_five_leds_with_their_ids():
     for a, b in [(1, 4), (2, 3), (1, 2), (3, 4)]:
         du, dv = abs(by_id[a].u - by_id[b].u), abs(by_id[a].v - by_id[b].v)
         assert min(du, dv) < 0.05 * max(du, dv)
+
+
+@pytest.mark.parametrize("phase", [0.0, 4.1e-4, 9.3e-4])
+def test_heavy_blur_and_noise_near_black_still_decode(small, phase):
+    """A low lit/dark threshold puts run boundaries in the blurred ramps' tails (a past bug)."""
+    cam = small.robots[0].camera
+    img = synth(cam, [(160.0, 120.0, 30.0, 700.0, phase)], ambient=2.0, noise=8.0, blur=1.5,
+                seed=3)
+    dets = detect_leds(img, cam, small.leds)
+    assert len(dets) == 1 and dets[0].led_id == 2
+    assert abs(dets[0].u - 160.0) < 0.3 and abs(dets[0].v - 120.0) < 0.3

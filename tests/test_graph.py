@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import graph_sim as gs
 import numpy as np
 import pytest
 
@@ -18,8 +19,6 @@ from vo_mrcl.graph import (
 )
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.scenario import Robot
-
-import graph_sim as gs
 
 
 def _mean_mm(est, obs, name: str) -> float:

@@ -188,3 +188,10 @@ def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
         load_scenario(tmp_path / "nope.toml")
     with pytest.raises(ScenarioError, match="is a directory"):
         load_scenario(tmp_path)
+
+
+def test_boolean_settings_are_checked() -> None:
+    s = parse_scenario(MINIMAL + "\n[simulation]\nrelative_pose_perturbation = false\n")
+    assert s.simulation.relative_pose_perturbation is False
+    assert "must be true or false" in _error(
+        MINIMAL + "\n[simulation]\nrelative_pose_perturbation = 0\n")

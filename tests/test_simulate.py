@@ -426,3 +426,17 @@ def test_static_duration_truncates(tmp_path, paper):
     assert summary.duration_s == pytest.approx(30.0, abs=0.05)
     assert 0 < summary.capture_count["robot1"] < 210
     assert summary.counts["/robot1/led"] == summary.capture_count["robot1"]
+
+
+def test_unlinked_robot_starts_under_an_led_of_its_own(tmp_path):
+    text = (GRAPHS / "large_room.toml").read_text()
+    i = text.index('name = "robot4"')
+    j = text.index("\n[simulation]")
+    scenario = parse_scenario(text[:i] + 'name = "robot4"\n' + text[j:], "unlinked.toml")
+    assert scenario.robot("robot4").initial_relative_pose is None
+    summary = simulate(scenario, tmp_path / "u.mcap", duration_s=3.0, detections_only=True)
+    ids = {o.led_id for o in read(tmp_path / "u.mcap", LedObservation, "robot4")}
+    others = {o.led_id for name in ("robot1", "robot2", "robot3")
+              for o in read(tmp_path / "u.mcap", LedObservation, name)}
+    assert ids and not ids & others
+    assert summary.counts["/robot4/led"] == summary.capture_count["robot4"]

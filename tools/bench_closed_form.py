@@ -162,6 +162,39 @@ def moving_run(text: str, level: str, duration_s: float, workdir: Path, timing: 
     return out
 
 
+def noiseless(workdir: Path, moving_s: float) -> dict:
+    """Max errors on noiseless logs (no pixel noise, exact odometry and relative pose)."""
+    import dataclasses
+
+    from vo_mrcl.closed_form import solve_closed_form
+    from vo_mrcl.logio import LogReader
+    from vo_mrcl.metrics import pose_errors
+    from vo_mrcl.observations import collect
+    from vo_mrcl.scenario import load_scenario
+    from vo_mrcl.simulate import simulate
+
+    base = load_scenario(SCENARIO)
+    sim = dataclasses.replace(base.simulation, pixel_noise_px=0.0,
+                              relative_pose_perturbation=False)
+    out: dict = {}
+    for protocol, duration in (("static", None), ("moving", moving_s)):
+        path = workdir / f"noiseless_{protocol}.mcap"
+        simulate(dataclasses.replace(base, simulation=sim), path, protocol=protocol, seed=0,
+                 detections_only=True, duration_s=duration, overwrite=True)
+        for timing in ("image", "pixel"):
+            solver = dataclasses.replace(base.solver, closed_form_timing=timing)
+            scenario = dataclasses.replace(base, simulation=sim, solver=solver)
+            observations = collect(LogReader(path), scenario)
+            estimates = solve_closed_form(observations)
+            for name, result in estimates.robots.items():
+                err = pose_errors(result.trajectory, observations.ground_truth[name])
+                out[f"{protocol}/{timing}/{name}"] = {
+                    "samples": len(err.stamps_ns), "unsolved_times": result.unsolved_times,
+                    "max_horizontal_mm": float(np.max(err.horizontal_m) * 1e3),
+                    "max_yaw_deg": float(np.degrees(np.max(np.abs(err.yaw_rad))))}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10, help="static experiments (seeds 0..N-1)")
@@ -175,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                     "static": {}, "moving": {"duration_s": args.moving_s, "bin_s": BIN_S}}
     with tempfile.TemporaryDirectory() as tmp:
         workdir = args.logs or Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
+        result["noiseless"] = noiseless(workdir, min(args.moving_s, 60.0))
         for level, noise in NOISE_MODELS.items():
             (workdir / level).mkdir(parents=True, exist_ok=True)
             text = SCENARIO.read_text() + noise
@@ -192,6 +227,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def print_report(result: dict) -> None:
+    print("noiseless logs: max horizontal error (mm), max yaw error (deg)")
+    for key, r in result["noiseless"].items():
+        print(f"  {key:24s} n={r['samples']:4d} unsolved {r['unsolved_times']:3d}  "
+              f"{r['max_horizontal_mm']:.2e} mm  {r['max_yaw_deg']:.2e} deg")
     p = result["paper"]
     print("static protocol, horizontal error (cm)          mean  median   p90  95% CI of mean")
     print(f"  paper (robot 1, 210 samples)                 {p['mean_cm']:5.2f}         "

@@ -1,6 +1,7 @@
 """Benchmark of the LED front end (issue 3) on simulated rolling-shutter images.
 
-    python tools/bench_frontend.py [--frames 5100] [--seed 1] [--out bench_frontend.json]
+    python tools/bench_frontend.py [--frames 5100] [--seed 1] [--out bench_out/frontend.json]
+    python tools/bench_frontend.py --quick        # 300 frames, a smoke run (~1 min)
 
 Scenario: graphs/paper_two_robot.toml (2048 x 1536, f = 2500 px, LEDs of 0.09 m at 2.7 m: about
 90 px in radius; 1000/1500/2200 Hz). Each frame shows one LED, placed uniformly over the part of
@@ -82,8 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=5100, help="frames with one LED (default 5100)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenario", default=str(REPO / "graphs" / "paper_two_robot.toml"))
-    ap.add_argument("--out", default="bench_frontend.json", help="JSON results file")
+    ap.add_argument("--out", type=Path, default=REPO / "bench_out" / "frontend.json",
+                    help="JSON results file")
+    ap.add_argument("--quick", action="store_true", help="300 frames (not enough for the 5000 "
+                    "detections the issue asks for)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.frames = 300
     cv2.setNumThreads(1)
     scenario = load_scenario(args.scenario)
     camera = scenario.robots[0].camera
@@ -112,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             match = [d for d in found if math.hypot(d.u - p.u, d.v - p.v) < 0.5 * p.radius_px]
             d = match[0] if match else None
             rows.append({
-                "noise": noise, "blur": blur, "ambient": ambient, "led": L.id,
+                "frame": i, "noise": noise, "blur": blur, "ambient": ambient, "led": L.id,
                 "u_true": p.u, "v_true": p.v, "r_true": p.radius_px,
                 "found": d is not None,
                 "id": d.led_id if d else -1,
@@ -136,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     results["settings"] = {k: getattr(settings, k) for k in settings.__dataclass_fields__}
     results["command"] = "python tools/bench_frontend.py " + " ".join(argv or sys.argv[1:])
     print(report(results))
-    Path(args.out).write_text(json.dumps(results, indent=2))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
     print(f"written {args.out}")
     return 0
 
@@ -177,7 +184,12 @@ def summarise(rows: list[dict], times: list[tuple[float, float]], W: int, H: int
             by_condition[f"{key}={val}"] = {
                 "visible": n_vis, "correct_id_rate": ok / n_vis if n_vis else math.nan,
                 "centre_rms_px": float(np.sqrt(err2[sel].mean())) if sel else math.nan,
-                "radius_rms_px": float(np.sqrt((dr[sel] ** 2).mean())) if sel else math.nan}
+                "radius_rms_px": float(np.sqrt((dr[sel] ** 2).mean())) if sel else math.nan,
+                # Calibration inside one condition: the reported covariance vs one constant
+                # fitted to the whole run (the best any constant can do overall).
+                "pixel_cov_mean_nees": float(nees_arr[sel].mean()) if sel else math.nan,
+                "const_cov_mean_nees": float((err2[sel] / (0.5 * rms**2)).mean())
+                if sel else math.nan}
     t = np.array([w for w, _ in times]) * 1000
     cpu = np.array([c for _, c in times]) * 1000
     return {
@@ -204,6 +216,10 @@ def summarise(rows: list[dict], times: list[tuple[float, float]], W: int, H: int
         if len(found) else math.nan,
         "const_cov_mean_nees": const_cov_nees,
         "by_condition": by_condition,
+        # Fully visible LEDs not detected or not decoded, and wrong IDs (first 50).
+        "failures": [{k: r[k] for k in ("frame", "led", "id", "u_true", "v_true", "r_true", "noise",
+                                         "blur", "ambient", "found")}
+                     for r in vis if r["id"] != r["led"]][:50],
         "ms_per_frame_median": float(np.median(t)),
         "ms_per_frame_p90": float(np.percentile(t, 90)),
         "ms_per_frame_max": float(t.max()),
@@ -312,7 +328,9 @@ def report(r: dict) -> str:
     for key, val in r["by_condition"].items():
         lines.append(f"  {key:14s} visible {val['visible']:5d}  correct-ID "
                      f"{100 * val['correct_id_rate']:7.3f} %  centre RMS {val['centre_rms_px']:.3f}"
-                     f"  radius RMS {val['radius_rms_px']:.3f}")
+                     f"  radius RMS {val['radius_rms_px']:.3f}  NEES reported "
+                     f"{val['pixel_cov_mean_nees']:.2f} / constant "
+                     f"{val['const_cov_mean_nees']:.2f}")
     lines.append("region biases (u, v) px:")
     for key, g in r["regions"].items():
         lines.append(f"  {key}: n {g['n']:4d}  {g['bias_u']:+.4f} {g['bias_v']:+.4f}  "

@@ -35,7 +35,7 @@ def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
         return {}
     try:
         est = solve_closed_form(observations)
-    except Exception:  # noqa: BLE001 - a seed is optional; the graph does not depend on it
+    except Exception:
         return {}
     return {name: res.trajectory for name, res in est.robots.items()
             if res.status == "ok" and len(res.trajectory) >= 2}

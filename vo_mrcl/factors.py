@@ -25,7 +25,7 @@ import gtsam
 import numpy as np
 
 from vo_mrcl.geometry import FloatArray
-from vo_mrcl.scenario import Camera
+from vo_mrcl.scenario import Camera, NoiseSettings
 
 MIN_DEPTH_M = 1e-6  # a point closer to the camera plane than this cannot be projected
 
@@ -73,7 +73,8 @@ def normalized_from_camera(p_cam: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 def distort_with_jacobian(xy: FloatArray, distortion: tuple[float, float, float, float]
                           ) -> tuple[FloatArray, FloatArray]:
-    """OpenCV radial-tangential distortion of normalized (2,) coordinates and its (2, 2) Jacobian."""
+    """OpenCV radial-tangential distortion of normalized (2,) coordinates, with its (2, 2)
+    Jacobian."""
     k1, k2, p1, p2 = distortion
     x, y = float(xy[0]), float(xy[1])
     r2 = x * x + y * y
@@ -157,7 +158,8 @@ def position_camera_factor(key: int, led_world_m: FloatArray, xy: FloatArray,
                                          IDEAL_CALIBRATION, model)
 
 
-def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: object) -> FloatArray:
+def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: NoiseSettings
+                    ) -> FloatArray:
     """Sigmas (K, 3) of odometry increments that grow with distance and rotation travelled.
 
     Random wheel errors add up like a random walk, so variances are linear in distance and
@@ -168,8 +170,7 @@ def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: object)
     sxy = np.sqrt(noise.odom_sigma_xy_floor ** 2 + noise.odom_sigma_xy_per_sqrt_m ** 2 * d)
     # Sideways (body y) motion of a differential drive only comes from the heading change
     # within the increment, so it is far more certain than the distance.
-    slat = np.sqrt(noise.odom_sigma_xy_floor ** 2
-                   + getattr(noise, "odom_sigma_lateral_per_sqrt_m", 0.001) ** 2 * d)
+    slat = np.sqrt(noise.odom_sigma_xy_floor ** 2 + noise.odom_sigma_lateral_per_sqrt_m ** 2 * d)
     syaw = np.sqrt(noise.odom_sigma_yaw_floor ** 2 + noise.odom_sigma_yaw_per_sqrt_m ** 2 * d
                    + noise.odom_sigma_yaw_per_sqrt_rad ** 2 * a)
     return np.stack([sxy, slat, syaw], axis=-1)

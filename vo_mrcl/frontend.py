@@ -12,10 +12,12 @@ Stages, each a function of its own so that it can be tested on small synthetic i
    that row's own plateau); the chord midpoints give ``u`` and the chord half-widths
    ``w(y)^2 = r^2 - (y - v)^2`` give ``v`` and ``r`` by linear least squares. Disks that reach
    the image border are rejected (contract rule 8).
-3. **ID** (:func:`decode_stripes`): the row profile inside the disk, normalised by its running
-   envelope, is split into lit and dark runs; the sub-row transitions between runs are fitted
-   by a line whose slope is half the stripe period ``1 / (f * row_time)`` rows, and the period
-   is matched to the scenario's LED frequencies with a tolerance and a confidence.
+3. **ID** (:func:`stripe_transitions`, :func:`decode_stripes`): the row profile over the LED's
+   central columns is split into lit and dark runs with a low threshold (a dim stripe of a
+   bloomed real LED still counts); each run boundary inside the LED is placed where the profile
+   crosses the mean of its two runs; the edges are fitted by a line whose slope is half the
+   stripe period ``1 / (f * row_time)`` rows, and the period is matched to the scenario's LED
+   frequencies with a tolerance and a posterior confidence (``led_id = 0`` when ambiguous).
 4. **Position** (:func:`position_camera`): eqs. (1)-(5) in the contract's optical frame (x right,
    y down, z along the optical axis): the ray through the undistorted centre is scaled so that
    the point lies at the LED's known height above the camera (eq. 4 with the camera height from
@@ -455,18 +457,22 @@ def stripe_transitions(
 ) -> np.ndarray:
     """Sub-row positions (ROI rows) of the stripe edges of one LED, in order.
 
-    Rows are split into lit and dark with a low threshold (a dim stripe of a bloomed LED next to
-    a bright one still counts); each edge is then placed where the profile crosses the mean of
-    the two runs it separates, which is unbiased for a symmetric exposure ramp. Only edges
-    strictly inside the LED count: inside the fitted disk (1.5 rows from its top and bottom)
-    or between two lit runs, so the disk's own top and bottom are never taken for an edge.
+    Rows are split into lit and dark runs (see below); each edge is then placed where the
+    profile crosses the mean of the two runs it separates, which is unbiased for a symmetric
+    exposure ramp. Only boundaries strictly inside the LED count: the LED spans its lit runs
+    (joined across dark gaps of at most 1.5 half periods) and the fitted disk less 1.5 rows at
+    top and bottom, so the disk's own top and bottom edges are never taken for stripe edges.
     """
     h = profile.size
     contrast = float(profile.max()) - background
     if contrast <= 0 or not periods_rows:
         return np.zeros(0)
-    seg = background + max(settings.stripe_floor * contrast, 3.0 * noise_dn)
-    lit = profile > seg
+    # Lit: above a low floor (a dim stripe of a bloomed LED next to a bright one still counts)
+    # and above half the local envelope over the shortest period (blur that fills the dark
+    # gaps between fast stripes does not join them).
+    floor = max(settings.stripe_floor * contrast, 3.0 * noise_dn)
+    env = _running_max(profile, max(3, round(min(periods_rows))))
+    lit = (profile - background > floor) & (profile - background > 0.5 * (env - background))
     half_min = 0.5 * min(periods_rows)
     half_max = 0.5 * max(periods_rows)
     min_run = max(1, round(0.3 * half_min))
@@ -502,13 +508,15 @@ def stripe_transitions(
         lvl0 = float(np.median(profile[a0 + (b0 - a0 > 2): b0 - (b0 - a0 > 2)]))
         lvl1 = float(np.median(profile[a1 + (b1 - a1 > 2): b1 - (b1 - a1 > 2)]))
         level = 0.5 * (lvl0 + lvl1)
+        # The low threshold puts the run boundary in the tail of a blurred ramp, several rows
+        # from the mid-level: search both runs, keep the crossing nearest the boundary.
+        p0, p1 = profile[a0:b1 - 1], profile[a0 + 1:b1]
+        hit = ((p0 - level) * (p1 - level) <= 0) & (p0 != p1)
         best = None
-        for j in range(max(a0, b0 - 4), min(b1 - 1, b0 + 3)):
-            p0, p1 = profile[j], profile[j + 1]
-            if (p0 - level) * (p1 - level) <= 0 and p0 != p1:
-                x = j + (level - p0) / (p1 - p0)
-                if best is None or abs(x - (b0 - 0.5)) < abs(best - (b0 - 0.5)):
-                    best = x
+        if hit.any():
+            j = np.flatnonzero(hit)
+            x = a0 + j + (level - p0[j]) / (p1[j] - p0[j])
+            best = float(x[np.argmin(np.abs(x - (b0 - 0.5)))])
         if best is not None:
             edges.append(best)
     return np.asarray(edges)

@@ -25,6 +25,7 @@ into the world by a robust 2-D alignment (Procrustes) of LED footprints in slidi
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -117,31 +118,35 @@ def node_stamps(ro: RobotObservations, node_rate_hz: float) -> NDArray[np.int64]
     cam = ro.camera
     led_t = np.array([ro.pixel_stamp_ns(o) for o in ro.leds], np.int64)
     led_frames = {o.stamp_ns for o in ro.leds}
-    middle = int(round((0.5 * cam.readout_s + 0.5 * cam.exposure_s) * 1e9))
+    middle = round((0.5 * cam.readout_s + 0.5 * cam.exposure_s) * 1e9)
     frames = np.array([s + middle for s in ro.frame_stamps_ns if int(s) not in led_frames],
                       np.int64)
     t = np.unique(np.concatenate([led_t, frames]))
-    step = int(round(1e9 / node_rate_hz))
+    step = round(1e9 / node_rate_hz)
     lo, hi = ro.odometry.start_ns, ro.odometry.end_ns
     if len(t) == 0:
         return np.arange(lo, hi + 1, step, dtype=np.int64)
     # Fill gaps in the frames (and the log's ends) with a steady rate: no hole in the output.
     edges = np.concatenate([[min(lo, t[0])], t, [max(hi, t[-1])]])
     fills = [np.arange(a + step, b - step // 2, step, dtype=np.int64)
-             for a, b in zip(edges[:-1], edges[1:], strict=True) if b - a > 1.5 * step]
+             for a, b in itertools.pairwise(edges) if b - a > 1.5 * step]
     return np.unique(np.concatenate([t, *fills])) if fills else t
 
 
-def footprint_in_base(camera, kind: int, value: FloatArray, led_z_m: float) -> FloatArray:
-    """Horizontal offset (2,) of the LED from the base, from a pixel or normalized measurement
-    and the LED's known height (eqs. 3-5 with the camera's real extrinsic)."""
+def footprints_in_base(camera, kind: NDArray[np.int64], value: FloatArray, led_z_m: FloatArray
+                       ) -> FloatArray:
+    """Horizontal offsets (M, 2) of LEDs from the base, from pixel (kind 0) or normalized (kind
+    1) measurements (M, 2) and the LEDs' known heights (M,) (eqs. 3-5 with the camera's real
+    extrinsic; NaN where the ray does not go up)."""
     T = camera.T_base_camera
-    xy = camera.normalized(value) if kind == 0 else np.asarray(value, float)
-    ray = T[:3, :3] @ np.array([xy[0], xy[1], 1.0])
-    if ray[2] <= 1e-6:
-        return np.array([np.nan, np.nan])
-    s = (led_z_m - T[2, 3]) / ray[2]
-    return (T[:3, 3] + s * ray)[:2]
+    xy = np.asarray(value, float).copy()
+    pix = kind == 0
+    if np.any(pix):
+        xy[pix] = camera.normalized(xy[pix])
+    ray = np.c_[xy, np.ones(len(xy))] @ T[:3, :3].T
+    up = ray[:, 2] > 1e-6
+    s = np.where(up, (np.asarray(led_z_m) - T[2, 3]) / np.where(up, ray[:, 2], 1.0), np.nan)
+    return T[:2, 3] + s[:, None] * ray[:, :2]
 
 
 def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenario,
@@ -167,18 +172,17 @@ def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenar
                 continue
             value, cov = factors.position_camera_measurement(p, pcov)
             kind = 1
-        foot = footprint_in_base(ro.camera, kind, value, world[2])
-        if not np.all(np.isfinite(foot)):
-            continue
-        rows.append((node, world, kind, value, cov, foot, obs.led_id))
+        rows.append((node, world, kind, value, cov, obs.led_id))
     if not rows:
         z2 = np.zeros((0, 2))
         return LedMeasurements(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64),
                                z2, np.zeros((0, 2, 2)), z2, np.zeros(0, np.int64))
     cols = list(zip(*rows, strict=True))
-    return LedMeasurements(np.array(cols[0], np.int64), np.array(cols[1]),
-                           np.array(cols[2], np.int64), np.array(cols[3]), np.array(cols[4]),
-                           np.array(cols[5]), np.array(cols[6], np.int64))
+    node, world, kind = np.array(cols[0], np.int64), np.array(cols[1]), np.array(cols[2], np.int64)
+    value, cov, ids = np.array(cols[3]), np.array(cols[4]), np.array(cols[5], np.int64)
+    foot = footprints_in_base(ro.camera, kind, value, world[:, 2])
+    ok = np.all(np.isfinite(foot), axis=1)
+    return LedMeasurements(node[ok], world[ok], kind[ok], value[ok], cov[ok], foot[ok], ids[ok])
 
 
 # --- odometry increments and calibration ------------------------------------------------------
@@ -208,6 +212,34 @@ def correct_increments(inc: FloatArray, calib: FloatArray) -> FloatArray:
     tx = s_d * inc[:, 0] + k * inc[:, 2] * np.cos(half)
     ty = s_d * inc[:, 1] + k * inc[:, 2] * np.sin(half)
     return np.stack([cr * tx - sr * ty, sr * tx + cr * ty, dth], axis=-1)
+
+
+def fit_calibration(raw_inc: FloatArray, solved_inc: FloatArray, sigmas: FloatArray
+                    ) -> FloatArray:
+    """Least-squares calibration (4,) mapping raw increments (K, 3) to solved ones (K, 3).
+
+    Linear in the calibration: translation = s_d * raw translation + k * raw turn (along the
+    chord), turn = s_a * raw turn + c * raw distance; weighted by the odometry sigmas (K, 3)
+    with the weak ridge prior of the batch step. For fixed poses it minimizes the odometry cost,
+    so it is cheap enough to run online on a recent window of estimates.
+    """
+    p = np.asarray(CALIB_PRIOR_SIGMA) ** -2.0
+    half = 0.5 * raw_inc[:, 2]
+    chord = np.stack([np.cos(half), np.sin(half)], -1)
+    # Translation: two unknowns (s_d, k), stacked over x and y.
+    A = np.concatenate([np.stack([raw_inc[:, 0], raw_inc[:, 2] * chord[:, 0]], -1),
+                        np.stack([raw_inc[:, 1], raw_inc[:, 2] * chord[:, 1]], -1)])
+    b = np.concatenate([solved_inc[:, 0], solved_inc[:, 1]])
+    w = np.concatenate([sigmas[:, 0], sigmas[:, 1]]) ** -2.0
+    N = A.T @ (A * w[:, None]) + np.diag([p[0], p[3]])
+    s_d, k = np.linalg.solve(N, A.T @ (w * b) + np.array([p[0], 0.0]))
+    d = np.sign(raw_inc[:, 0]) * np.hypot(raw_inc[:, 0], raw_inc[:, 1])
+    A = np.stack([raw_inc[:, 2], d], -1)
+    turn = raw_inc[:, 2] + wrap_angle(solved_inc[:, 2] - raw_inc[:, 2])
+    w = sigmas[:, 2] ** -2.0
+    N = A.T @ (A * w[:, None]) + np.diag([p[1], p[2]])
+    s_a, c = np.linalg.solve(N, A.T @ (w * turn) + np.array([p[1], 0.0]))
+    return np.array([s_d, s_a, c, k])
 
 
 def increment_sensitivity(raw_inc: FloatArray, calib: FloatArray) -> FloatArray:
@@ -335,6 +367,8 @@ class Problem:
     seeds: dict[str, FloatArray]
     links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)
     info: dict = field(default_factory=dict)
+    _led_cache: dict = field(default_factory=dict)
+    _odo_models: dict = field(default_factory=dict)
 
     @property
     def active(self) -> list[RobotNodes]:
@@ -383,17 +417,25 @@ class Problem:
         sig = factors.odometry_sigmas(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], self.noise)
         return raw, corr, sig
 
-    def odometry_factors(self, r: RobotNodes, start: int = 0, stop: int | None = None
-                         ) -> list[gtsam.NonlinearFactor]:
-        """Between factors of nodes start..stop (increment i joins nodes i and i + 1)."""
+    def odometry_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
+        """Between factors of consecutive nodes (increment i joins nodes i and i + 1)."""
         _, corr, sig = self.odometry(r)
-        stop = len(corr) if stop is None else stop
-        out = []
-        for i in range(start, stop):
-            model = gtsam.noiseModel.Diagonal.Sigmas(sig[i])
-            out.append(gtsam.BetweenFactorPose2(r.key(i), r.key(i + 1), gtsam.Pose2(*corr[i]),
-                                                model))
-        return out
+        models = self._odo_models.get(r.name)
+        if models is None:  # sigmas do not depend on the calibration: build them once
+            models = self._odo_models[r.name] = [gtsam.noiseModel.Diagonal.Sigmas(s)
+                                                 for s in sig]
+        base = (r.index + 1) << ROBOT_KEY_SHIFT
+        Between, Pose2 = gtsam.BetweenFactorPose2, gtsam.Pose2
+        return [Between(base | i, base | (i + 1), Pose2(c[0], c[1], c[2]), m)
+                for i, (c, m) in enumerate(zip(corr.tolist(), models, strict=True))]
+
+    def cached_led_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
+        """:meth:`led_factors` of the active rows, rebuilt only when gating changed them."""
+        mask = r.leds.active.tobytes()
+        hit = self._led_cache.get(r.name)
+        if hit is None or hit[0] != mask:
+            hit = self._led_cache[r.name] = (mask, self.led_factors(r))
+        return hit[1]
 
     def link_factors(self) -> list[gtsam.NonlinearFactor]:
         """Initial relative poses (T21/Q21, eq. 9) as between factors of the first poses."""
@@ -424,7 +466,8 @@ class Problem:
         for r in self.active:
             for f in self.odometry_factors(r):
                 g.add(f)
-            for f in self.led_factors(r, robust=robust):
+            for f in (self.cached_led_factors(r) if robust else
+                      self.led_factors(r, robust=False)):
                 g.add(f)
         for f in self.link_factors():
             g.add(f)

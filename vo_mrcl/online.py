@@ -7,10 +7,19 @@ robot's first pose appears, its initial relative pose (T21/Q21) go into one upda
 relative-pose tree has seen LEDs at two places its factors are buffered (the system is not yet
 observable) and go in with the first update that makes it so.
 
+Odometry calibration online: every ``online_calibration_period_s`` the last
+``ONLINE_CALIB_WINDOW_S`` of estimates are re-solved as a small anchored graph and one joint
+calibration step is taken (as in batch); new edges use the new calibration, with sigmas widened
+by its uncertainty. This periodic refit is timed separately from the per-update latency (a live
+system runs it beside the filter).
+
 Outputs the estimate available right after each node's update (``online-filtered``), the final
-smoothed one (``online``) and the latency of every update. ``fixed_lag_s`` > 0 uses GTSAM's
-IncrementalFixedLagSmoother, which marginalizes poses older than the lag: bounded memory and
-time for unbounded runs (the smoothed estimate of a pose is then its last one in the window).
+smoothed one (``online``) and the latency of every update (``update`` plus reading the new
+poses). Full iSAM2 keeps every robot's newest pose last in the ordering; at the end of the run
+the smoothed estimate re-solves the whole graph with the final calibration. ``fixed_lag_s`` > 0
+uses GTSAM's IncrementalFixedLagSmoother, which marginalizes poses older than the lag: bounded
+memory and time for unbounded runs (the smoothed estimate of a pose is then its last one in the
+window, and there are no smoothed covariances).
 """
 
 from __future__ import annotations
@@ -25,7 +34,13 @@ import numpy as np
 from vo_mrcl.batch import NO_LED_GAP_NS, marginal_covariances, world_covariances
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import FloatArray, se2_compose, wrap_angle
-from vo_mrcl.graph import Problem, RobotNodes, build_problem, footprint_residuals
+from vo_mrcl.graph import (
+    LedMeasurements,
+    Problem,
+    RobotNodes,
+    build_problem,
+    correct_increments,
+)
 from vo_mrcl.observations import Observations
 
 Progress = Callable[[float], None]
@@ -42,6 +57,12 @@ class OnlineResult:
     update_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
+ONLINE_CALIB_WINDOW_S = 120.0  # online odometry calibration: fit on this much recent history
+CALIB_SIGMA_UNFITTED = 0.02  # relative odometry error assumed before the first calibration fit
+CALIB_SIGMA_FITTED = 0.002  # ... and after it
+ANCHOR_SIGMA = (0.005, 0.005, 0.005)  # calibration window: prior on its first poses
+TIP_ORDERING = True  # full iSAM2: keep the robots' newest poses last (False: GTSAM's default)
+LAG_MARGIN_S = 0.3  # fixed lag: read a pose this long before it leaves the window
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
 
 
@@ -52,6 +73,9 @@ def _isam2_params() -> gtsam.ISAM2Params:
     # The estimate of a new pose only needs back-substitution near the root of the Bayes tree;
     # the default wildfire threshold (1e-3) walks most of the history after every update.
     params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(WILDFIRE))
+    # The fixed-lag smoother removes factors every update: reuse their slots, or the factor
+    # list (and every pass over it) grows with the run's length.
+    params.findUnusedFactorSlots = True
     return params
 
 
@@ -96,7 +120,10 @@ class _Engine:
                 ts.insert((k, t))
             self.smoother.update(graph, values, ts)
         else:
-            self.isam.update(graph, values, self._tip_params(list(values.keys())))
+            if TIP_ORDERING:
+                self.isam.update(graph, values, self._tip_params(list(values.keys())))
+            else:
+                self.isam.update(graph, values)
 
     def pose(self, key: int) -> FloatArray | None:
         if self.lag:
@@ -147,6 +174,11 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     led_rows = {r.name: _rows_by_node(r) for r in robots}
     latencies: list[float] = []
     update_ns: list[int] = []
+    leaving = {r.name: 0 for r in robots}
+    fitted: set[str] = set()  # robots whose odometry calibration has been fitted once
+    calib_s: list[float] = []  # wall time of each periodic calibration refit
+    calib_period_ns = int(problem.solver.online_calibration_period_s * 1e9)
+    next_calib = (min(int(r.stamps_ns[0]) for r in robots) + calib_period_ns) if robots else 0
     t_ref = float(min(r.stamps_ns[0] for r in robots)) if robots else 0.0
     for e, (stamp, group) in enumerate(events):
         tree_groups: dict[str, list[tuple[RobotNodes, int]]] = {}
@@ -156,15 +188,19 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             g, v, ts, new_nodes = buffered.pop(tree, None) or (
                 gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
             for r, i in items:
-                pred = _predict(problem, r, i, latest[r.name], odo[r.name][1])
+                pred = _predict(problem, r, i, latest[r.name], odo[r.name][0])
                 key = r.key(i)
                 v.insert(key, gtsam.Pose2(*pred))
                 ts[key] = (r.stamps_ns[i] - t_ref) * 1e-9
                 new_nodes.append((r, i))
                 if i > 0:
-                    _, corr, sig = odo[r.name]
-                    g.add(gtsam.BetweenFactorPose2(r.key(i - 1), key, gtsam.Pose2(*corr[i - 1]),
-                                                   gtsam.noiseModel.Diagonal.Sigmas(sig[i - 1])))
+                    raw, _, sig = odo[r.name]
+                    z = correct_increments(raw[i - 1:i], r.calibration)[0]
+                    s = _calibrated_sigmas(raw[i - 1], sig[i - 1],
+                                           CALIB_SIGMA_FITTED if r.name in fitted
+                                           else CALIB_SIGMA_UNFITTED)
+                    g.add(gtsam.BetweenFactorPose2(r.key(i - 1), key, gtsam.Pose2(*z),
+                                                   gtsam.noiseModel.Diagonal.Sigmas(s)))
                 else:
                     started.add(r.name)
                     for child in [c for c in link_factors if c not in linked]:
@@ -192,20 +228,56 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                     filtered[r.name][i] = p
             latencies.append(time.perf_counter() - t0)
             update_ns.append(int(stamp))
+            if engine.lag:
+                # A pose's smoothed estimate is its last one in the window: read each pose once
+                # more just before the smoother marginalizes it (O(1) per update).
+                horizon = stamp - int((engine.lag - LAG_MARGIN_S) * 1e9)
+                for r in [n for n in robots if tree_of[n.name] == tree]:
+                    k = leaving[r.name]
+                    while k < len(r.stamps_ns) and r.stamps_ns[k] <= horizon and \
+                            np.isfinite(latest[r.name][k, 0]):
+                        p = engine.pose(r.key(k))
+                        if p is not None:
+                            latest[r.name][k] = p
+                        k += 1
+                    leaving[r.name] = k
+        if calib_period_ns and stamp >= next_calib:
+            next_calib = stamp + calib_period_ns
+            t0 = time.perf_counter()
+            for tree in live:
+                members = [r for r in robots if tree_of[r.name] == tree]
+                fitted.update(_refit_calibration(problem, members, latest, stamp))
+            calib_s.append(time.perf_counter() - t0)
         if progress is not None and e % 500 == 0:
             progress(e / max(1, len(events)))
     # Final smoothed estimate; a few extra iterations let relinearization settle.
     smoothed_values = None
     if live:
         if engine.lag is None:
-            for _ in range(3):
-                engine.isam.update()
-        smoothed_values = engine.estimate()
+            # End of the run (full iSAM2 only): the smoothed estimate re-solves the whole graph
+            # from iSAM2's estimate with every odometry edge corrected by the final calibration
+            # (edges made before the calibration converged would otherwise twist the yaw) and
+            # the online gating decisions; a few iterations, warm-started.
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(problem.solver.lm_max_iterations)
+            params.setRelativeErrorTol(1e-7)
+            live_tree = Problem({r.name: r for r in robots if tree_of[r.name] in live},
+                                problem.noise, problem.solver, problem.cameras, {},
+                                [lk for lk in problem.links if tree_of.get(lk[1]) in live])
+            graph = live_tree.graph()
+            smoothed_values = gtsam.LevenbergMarquardtOptimizer(
+                graph, engine.estimate(), params).optimize()
+        else:
+            smoothed_values = engine.estimate()
     smoothed: dict[str, tuple[FloatArray, FloatArray | None]] = {}
     filt: dict[str, tuple[FloatArray, FloatArray | None]] = {}
-    graph_all = None
+    body_covs: dict[str, FloatArray] = {}
     if smoothed_values is not None and engine.lag is None and covariances:
-        graph_all = engine.isam.getFactorsUnsafe()
+        live_robots = [r for r in robots if tree_of[r.name] in live]
+        try:
+            body_covs = marginal_covariances(graph, smoothed_values, live_robots)
+        except RuntimeError:
+            body_covs = {}
     for r in robots:
         if tree_of[r.name] not in live:
             r.observable = False
@@ -218,19 +290,15 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             if np.any(sel):
                 allp = gtsam.utilities.extractPose2(smoothed_values)
                 P[keys[sel] & ((1 << 40) - 1)] = allp[sel]
-        C = None
-        if graph_all is not None:
-            try:
-                C = world_covariances(P, marginal_covariances(graph_all, smoothed_values,
-                                                              [r])[r.name])
-            except RuntimeError:
-                C = None
+        C = world_covariances(P, body_covs[r.name]) if r.name in body_covs else None
         smoothed[r.name] = (P, C)
         F = filtered[r.name]
         missing = ~np.all(np.isfinite(F), axis=1)
         F[missing] = P[missing]
         filt[r.name] = (F, None)
     info = {"updates": len(latencies), "fixed_lag_s": fixed_lag_s or 0.0,
+            "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
+            "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
             "rejected": {r.name: r.rejected for r in robots}}
     lat = np.asarray(latencies)
     if len(lat):
@@ -260,6 +328,60 @@ def _events(robots: list[RobotNodes]) -> list[tuple[int, list[tuple[RobotNodes, 
     return out
 
 
+def _window(r: RobotNodes, lo: int, hi: int) -> RobotNodes:
+    """Nodes lo..hi-1 of a robot as a robot of their own (keys and LED rows re-indexed)."""
+    m = r.leds
+    sel = (m.node >= lo) & (m.node < hi) & m.active
+    leds = LedMeasurements(m.node[sel] - lo, m.led_world[sel], m.kind[sel], m.value[sel],
+                           m.cov[sel], m.footprint_base[sel], m.led_id[sel])
+    return RobotNodes(r.name, r.index, r.stamps_ns[lo:hi], r.odom[lo:hi], leds, r.root,
+                      r.T_root_odom, r.calibration.copy())
+
+
+def _refit_calibration(problem: Problem, members: list[RobotNodes],
+                       latest: dict[str, FloatArray], stamp: int) -> list[str]:
+    """Refit the odometry calibration of a tree's robots on the last ``ONLINE_CALIB_WINDOW_S``
+    of estimates (causal). The window's graph (odometry + LED factors, its first poses anchored
+    at their current estimates) is solved and one joint calibration step taken (as in batch);
+    the new calibration applies to edges made from now on. Returns the robots refitted."""
+    wins = []
+    for r in members:
+        done = np.flatnonzero((r.stamps_ns <= stamp) & np.all(np.isfinite(latest[r.name]), 1))
+        if len(done) < 50:
+            continue
+        hi = int(done[-1]) + 1
+        lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
+        wins.append((r, _window(r, lo, hi), latest[r.name][lo:hi]))
+    if not wins:
+        return []
+    sub = Problem({w.name: w for _, w, _ in wins}, problem.noise, problem.solver,
+                  problem.cameras, {}, [])
+    graph = sub.graph()
+    values = sub.values({w.name: P for _, w, P in wins})
+    anchor = gtsam.noiseModel.Diagonal.Sigmas(np.array(ANCHOR_SIGMA))
+    for _, w, P in wins:
+        graph.add(gtsam.PriorFactorPose2(w.key(0), gtsam.Pose2(*P[0]), anchor))
+    try:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(10)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        step = sub.calibration_step(graph, values, [w for _, w, _ in wins])
+    except RuntimeError:  # an ill-posed window: keep the calibration
+        return []
+    for (r, _, _), d in zip(wins, step, strict=True):
+        r.calibration = r.calibration + d
+    return [r.name for r, _, _ in wins]
+
+
+def _calibrated_sigmas(raw: FloatArray, sig: FloatArray, relative: float) -> FloatArray:
+    """Odometry sigmas (3,) plus the uncertainty of the calibration applied to them (a
+    relative error ``relative`` on distance and turn): edges made before the calibration is
+    known must not be trusted as if it were."""
+    d = float(np.hypot(raw[0], raw[1]))
+    extra = relative * np.array([d, d, abs(raw[2]) + d])
+    return np.sqrt(sig ** 2 + extra ** 2)
+
+
 def _rows_by_node(r: RobotNodes) -> dict[int, list[int]]:
     out: dict[int, list[int]] = {}
     for j, n in enumerate(r.leds.node):
@@ -267,20 +389,20 @@ def _rows_by_node(r: RobotNodes) -> dict[int, list[int]]:
     return out
 
 
-def _predict(problem: Problem, r: RobotNodes, i: int, latest: FloatArray, corr: FloatArray
+def _predict(problem: Problem, r: RobotNodes, i: int, latest: FloatArray, raw: FloatArray
              ) -> FloatArray:
     """Initial value of a new node: the previous estimate moved by odometry, else the seed."""
     if i > 0 and np.all(np.isfinite(latest[i - 1])):
-        return se2_compose(latest[i - 1], corr[i - 1])
+        return se2_compose(latest[i - 1], correct_increments(raw[i - 1:i], r.calibration)[0])
     return problem.seeds[r.name][i].copy()
 
 
 def _gate(problem: Problem, r: RobotNodes, rows: list[int], i: int, pred: FloatArray
           ) -> list[int]:
     """LED rows of node ``i`` whose footprint lands near their LED from the predicted pose."""
-    poses = np.zeros((len(r.stamps_ns), 3))
-    poses[i] = pred
-    res = footprint_residuals(r, poses)[rows]
+    m = r.leds
+    q = se2_compose(pred, np.c_[m.footprint_base[rows], np.zeros(len(rows))])[:, :2]
+    res = np.hypot(*(q - m.led_world[rows, :2]).T)
     ok = [j for j, d in zip(rows, res, strict=True) if d <= problem.solver.gate_distance_m]
     r.leds.active[[j for j in rows if j not in ok]] = False
     r.rejected += len(rows) - len(ok)

@@ -94,6 +94,14 @@ class Report:
 # --- building --------------------------------------------------------------------------------
 
 
+def _mostly_at_rest(method: MethodReport) -> bool:
+    truth = method.truth or {}
+    weighted = [fraction_at_rest(err, truth[name]) * len(err.stamps_ns)
+                for name, err in method.errors.items() if len(err.stamps_ns)]
+    total = sum(len(err.stamps_ns) for err in method.errors.values())
+    return total > 0 and sum(weighted) / total >= STATIC_FRACTION
+
+
 def build_report(
     estimates: Estimates | Sequence[Estimates],
     truth: Mapping[str, Trajectory] | Sequence[Mapping[str, Trajectory] | None] | None,
@@ -129,12 +137,10 @@ def build_report(
     protocol = ""
     if any(m.errors for m in methods):
         if static is None:
-            first = next(m for m in methods if m.errors)
-            tr = first.truth or {}
-            fractions = [fraction_at_rest(err, tr[name]) * len(err.stamps_ns)
-                         for name, err in first.errors.items() if len(err.stamps_ns)]
-            total = sum(len(err.stamps_ns) for err in first.errors.values())
-            static = total > 0 and sum(fractions) / total >= STATIC_FRACTION
+            # Static protocol: some method (the one estimating at capture times, e.g. the
+            # closed form) has nearly all its estimates at rest; a graph that also has nodes
+            # while driving between points must not hide that.
+            static = any(_mostly_at_rest(m) for m in methods if m.errors)
         protocol = "static" if static else "moving"
         if static:
             for m in methods:

@@ -128,7 +128,7 @@ class NoiseSettings:
     odom_sigma_yaw_floor: float = 1e-4  # rad, per odometry factor
     odom_sigma_yaw_per_sqrt_m: float = 0.01  # rad per sqrt(m travelled)
     odom_sigma_yaw_per_sqrt_rad: float = 0.01  # rad per sqrt(rad turned)
-    odom_sigma_lateral_per_sqrt_m: float = 0.001  # m per sqrt(m): a wheeled base barely slips sideways
+    odom_sigma_lateral_per_sqrt_m: float = 0.001  # m per sqrt(m) sideways: wheels barely slip
 
 
 @dataclass(frozen=True)
@@ -144,7 +144,7 @@ class SolverSettings:
     closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
     fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
     gate_distance_m: float = 0.5  # graph: reject LEDs whose footprint is this far from the seed
-    calibration_rounds: int = 4  # graph: solve/refit rounds of the odometry calibration (0 = off)
+    calibration_rounds: int = 2  # graph: solve/refit rounds of the odometry calibration (0 = off)
     lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
     online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
 
@@ -291,6 +291,11 @@ class _Parser:
             if not isinstance(value, str):
                 raise self.fail(key, f"must be a string, got {_show(value)}", 'quote it: "..."')
             return value
+        if kind is bool:
+            if not isinstance(value, bool):
+                raise self.fail(key, f"must be true or false, got {_show(value)}",
+                                "write true or false")
+            return value
         raise TypeError(kind)
 
     def vector(self, data: Mapping[str, Any], key: str, where: str, n: int) -> tuple[float, ...]:
@@ -397,7 +402,7 @@ class _Parser:
                 continue
             kind = hints[name]
             full = _join(key, name)
-            if kind in (int, float, str):
+            if kind in (int, float, str, bool):
                 values[name] = self.check(table[name], full, kind)
             else:  # fixed-length tuple of floats
                 n = len(getattr(cls(), name))

@@ -18,7 +18,8 @@ a gyro with bias and per-sample rate noise ``gyro_noise_rad_s``.
 Placement: the first robot without a reference (in file order, normally robot1) starts at
 ``start_pose_world``; every other robot starts at its reference's start composed with its
 ``initial_relative_pose``, plus a draw from N(0, sigma) when ``relative_pose_perturbation``
-(contract rule 3). Further unlinked robots start next to an LED no other root starts under.
+(contract rule 3). Further unlinked robots start next to an LED no robot placed before starts
+under.
 
 Protocols: ``static`` (the paper's first experiment: the first robot visits ``static_points``
 random points where its camera fully sees its LED, stops and takes ``static_captures`` images at
@@ -300,19 +301,6 @@ def _start_poses(scenario: Scenario, rng: np.random.Generator
         true = nominal + noise if sim.relative_pose_perturbation else nominal
         relative[robot.name] = (float(true[0]), float(true[1]), float(wrap_angle(true[2])))
 
-    roots = [r.name for r in scenario.robots if r.initial_relative_pose is None]
-    for i, name in enumerate(roots):
-        if i == 0:
-            starts[name] = tuple(float(v) for v in sim.start_pose_world)  # type: ignore[assignment]
-        else:
-            # An unlinked robot: under the LED nearest to the arena's centre that no earlier
-            # root starts under (a guess that keeps it observable; scenarios normally link all).
-            used = {_nearest_led(scenario, starts[n]).id for n in starts}
-            free = [led for led in scenario.leds.values() if led.id not in used] or list(
-                scenario.leds.values())
-            led = free[0]
-            starts[name] = (led.position_world_m[0] + 0.2, led.position_world_m[1], 0.0)
-
     def resolve(name: str) -> tuple[float, float, float]:
         if name not in starts:
             rel = by_name[name].initial_relative_pose
@@ -321,8 +309,25 @@ def _start_poses(scenario: Scenario, rng: np.random.Generator
             starts[name] = (float(T[0]), float(T[1]), float(T[2]))
         return starts[name]
 
-    for robot in scenario.robots:
-        resolve(robot.name)
+    def root_of(name: str) -> str:
+        rel = by_name[name].initial_relative_pose
+        return name if rel is None else root_of(rel.reference)
+
+    roots = [r.name for r in scenario.robots if r.initial_relative_pose is None]
+    for i, root in enumerate(roots):
+        if i == 0:
+            starts[root] = tuple(float(v) for v in sim.start_pose_world)  # type: ignore[assignment]
+        else:
+            # An unlinked robot (scenarios normally link all): next to the first LED that no
+            # robot placed so far starts under, so that it sees an LED of its own.
+            used = {_nearest_led(scenario, pose).id for pose in starts.values()}
+            free = [led for led in scenario.leds.values() if led.id not in used] or list(
+                scenario.leds.values())
+            led = free[0]
+            starts[root] = (led.position_world_m[0] + 0.2, led.position_world_m[1], 0.0)
+        for robot in scenario.robots:
+            if root_of(robot.name) == root:
+                resolve(robot.name)
     return starts, relative
 
 
