@@ -239,6 +239,60 @@ def smooth(
 
 
 @app.command()
+def online(
+    log: LogArg,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    fixed_lag: Annotated[float | None, typer.Option(
+        "--fixed-lag", help="Keep only the last S seconds in the smoother (unbounded runs).")
+    ] = None,
+    scenario: ScenarioOpt = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    no_figures: NoFigOpt = False,
+) -> None:
+    """Estimate incrementally (iSAM2) in time order, as a live system would.
+
+    Example: vo-mrcl online run.mcap --out run_online --fixed-lag 30
+    """
+    from vo_mrcl import pipeline
+
+    def job() -> None:
+        with progress_bar("read") as update:
+            result = pipeline.online(log, out_dir, fixed_lag_s=fixed_lag,
+                                     scenario_path=scenario, overwrite=force,
+                                     figures=not no_figures, progress=update)
+        _warn(result.warnings)
+        _show_report(result.output.report, as_json)
+        out.print(result.line)
+
+    _run(job)
+
+
+@app.command()
+def demo(
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
+        "vo_mrcl_demo"),
+    force: ForceOpt = False,
+    no_figures: NoFigOpt = False,
+) -> None:
+    """The whole pipeline on the bundled sample log: detect, every method, the comparison.
+
+    Example: vo-mrcl demo --out demo_out --force
+    """
+    from vo_mrcl import pipeline
+
+    def job() -> None:
+        with progress_bar("detect", unit="msg") as update:
+            result = pipeline.demo(out_dir, overwrite=force, figures=not no_figures,
+                                   progress=update)
+        _warn(result.warnings)
+        _show_report(result.output.report, False)
+        out.print(result.line)
+
+    _run(job)
+
+
+@app.command()
 def report(
     dirs: Annotated[list[Path], typer.Argument(help="Output folders of smooth/online/demo.")],
     as_json: JsonOpt = False,

@@ -206,3 +206,75 @@ def report(dirs: list[Path], static: bool | None = None) -> Report:
     from vo_mrcl.outputs import report_from_output_dirs
 
     return report_from_output_dirs(dirs, static=static)
+
+
+def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
+           scenario_path: Path | None = None, overwrite: bool = False, figures: bool = True,
+           progress: ProgressFn | None = None) -> RunResult:
+    """Online job: iSAM2 (or a fixed-lag window) fed in time order; the smoothed estimate is the
+    primary, the filtered one (what was known at each time) goes beside it."""
+    import numpy as np
+
+    from vo_mrcl.online import run_online
+    from vo_mrcl.outputs import check_output_dir
+
+    check_output_dir(out_dir, [log_path], overwrite)
+    scenario = resolve_scenario(log_path, scenario_path)
+    observations, warnings = read_observations(log_path, scenario, progress)
+    result = run_online(observations, fixed_lag_s=fixed_lag_s)
+    lat = result.latencies_s
+    if lat.size:
+        result.smoothed.info.update({
+            "latency_median_ms": float(np.median(lat) * 1e3),
+            "latency_p99_ms": float(np.percentile(lat, 99) * 1e3),
+            "updates": int(lat.size)})
+    settings = {"command": "online", "log": str(log_path), "fixed_lag_s": fixed_lag_s,
+                "scenario": scenario.source}
+    output = _write(out_dir, [result.smoothed], observations, scenario, log_path, settings,
+                    overwrite, figures, online=result.filtered)
+    line = _status_line(out_dir, [result.smoothed])
+    if lat.size:
+        line += (f"; {lat.size} updates, latency median "
+                 f"{result.smoothed.info['latency_median_ms']:.2f} ms, p99 "
+                 f"{result.smoothed.info['latency_p99_ms']:.2f} ms")
+    return RunResult(output, [result.smoothed, result.filtered], warnings, line)
+
+
+SAMPLE_LOG = Path(__file__).resolve().parents[1] / "datasets" / "sample_paper_static.mcap"
+
+
+def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
+         progress: ProgressFn | None = None) -> RunResult:
+    """The README's main job on the bundled sample: detect, every method, one report."""
+    import tempfile
+
+    from vo_mrcl.online import run_online
+    from vo_mrcl.outputs import check_output_dir
+
+    if not SAMPLE_LOG.is_file():
+        raise ScenarioError(f"{SAMPLE_LOG}: the bundled sample log is missing; reinstall from "
+                            "the repository (pip install -e .) or run datasets/regenerate.sh")
+    check_output_dir(out_dir, [SAMPLE_LOG], overwrite)
+    scenario = resolve_scenario(SAMPLE_LOG, None)
+    with tempfile.TemporaryDirectory() as tmp:
+        detected = Path(tmp) / "detected.mcap"
+        job = detect(SAMPLE_LOG, detected, scenario_path=None, overwrite=False,
+                     progress=progress)
+        observations, warnings = read_observations(detected, scenario)
+    warnings = [*job.warnings, *warnings]
+    results = []
+    for method in METHODS:
+        t0 = time.perf_counter()
+        est = estimate(observations, method)
+        est.info.setdefault("total_s", time.perf_counter() - t0)
+        results.append(est)
+    t0 = time.perf_counter()
+    on = run_online(observations)
+    on.smoothed.info.setdefault("total_s", time.perf_counter() - t0)
+    results.append(on.smoothed)
+    settings = {"command": "demo", "log": str(SAMPLE_LOG), "methods": [*METHODS, "online"],
+                "scenario": scenario.source}
+    output = _write(out_dir, results, observations, scenario, SAMPLE_LOG, settings,
+                    overwrite, figures, online=on.filtered)
+    return RunResult(output, results, warnings,
+                     f"{job.line}\n{_status_line(out_dir, results)}")
