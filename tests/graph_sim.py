@@ -19,6 +19,7 @@ from vo_mrcl.records import LedObservation
 from vo_mrcl.scenario import RelativePose, Robot, Scenario, parse_scenario
 
 DT = 0.005
+POSITION_SIGMA = np.array([0.001, 0.001, 0.01])
 WHEEL_BASE = 0.16
 
 BASE_TOML = """
@@ -171,11 +172,12 @@ def simulate(sc: Scenario, paths: list[tuple[np.ndarray, np.ndarray]], *, seed: 
              pixel_noise: float = 0.5, wheel_errors: list[tuple[float, float]] | None = None,
              wheel_noise: float = 0.0, dropout_fraction: float = 0.0,
              dropout_period_s: float = 10.0, wrong_id_fraction: float = 0.0,
-             camera_hz: float = 10.0, odom_hz: float = 30.0, t0_ns: int = 1_000_000_000_000
-             ) -> Observations:
+             camera_hz: float = 10.0, odom_hz: float = 30.0, t0_ns: int = 1_000_000_000_000,
+             position_only: bool = False) -> Observations:
     """Observations of robots driving ``paths`` (times_s, true poses) in scenario ``sc``."""
     rng = np.random.default_rng(seed)
     rng_ids = np.random.default_rng(seed + 7919)  # own stream: outliers do not change the noise
+    rng_pos = np.random.default_rng(seed + 104729)  # position_camera noise, also its own
     robots: dict[str, RobotObservations] = {}
     truth: dict[str, Trajectory] = {}
     ids = sorted(sc.leds)
@@ -210,10 +212,18 @@ def simulate(sc: Scenario, paths: list[tuple[np.ndarray, np.ndarray]], *, seed: 
                 phase = ((frames - t_ns[0]) / 1e9) % dropout_period_s
                 inside &= phase >= dropout_fraction * dropout_period_s
             noisy = uv + rng.normal(size=uv.shape) * pixel_noise
+            # Front ends without pixels: LED in the camera frame, 1 mm across, 1 cm in depth.
+            pc_noisy = pc + rng_pos.normal(size=pc.shape) * POSITION_SIGMA
             for i in np.flatnonzero(inside):
                 obs_id = led_id
                 if wrong_id_fraction and rng_ids.random() < wrong_id_fraction:
                     obs_id = int(rng_ids.choice([j for j in ids if j != led_id]))
+                if position_only:
+                    leds.append(LedObservation(
+                        robot.name, int(frames[i]), obs_id,
+                        position_camera_m=tuple(float(x) for x in pc_noisy[i]),
+                        position_covariance=tuple(np.diag(np.square(POSITION_SIGMA)).ravel())))
+                    continue
                 leds.append(LedObservation(
                     robot.name, int(frames[i]), obs_id, u=float(noisy[i, 0]),
                     v=float(noisy[i, 1]),

@@ -127,16 +127,32 @@ def test_unobservable_robot_is_unlocalized_not_a_crash() -> None:
 
 def test_wrong_id_outliers_cost_little_accuracy() -> None:
     sc = gs.scenario(2)
+    # Odometry noise close to the simulator's, so the comparison is not dominated by how the
+    # loose default odometry model lets the (weakly observable) yaw wander.
+    sc = dataclasses.replace(sc, noise=dataclasses.replace(
+        sc.noise, odom_sigma_xy_per_sqrt_m=0.002, odom_sigma_yaw_per_sqrt_m=0.002,
+        odom_sigma_yaw_per_sqrt_rad=0.002))
     paths = gs.moving_paths(2, 40.0, seed=3)
     clean = gs.simulate(sc, paths, seed=3)
     dirty = gs.simulate(sc, paths, seed=3, wrong_id_fraction=0.08)
+    # The same observations with the wrong IDs removed by an oracle.
+    oracle = dataclasses.replace(dirty, robots={
+        n: dataclasses.replace(r, leds=[o for o, c in zip(r.leds, clean.robots[n].leds,
+                                                          strict=True)
+                                        if o.led_id == c.led_id])
+        for n, r in dirty.robots.items()})
     e_clean = smooth_graph(clean, covariances=False)
     e_dirty = smooth_graph(dirty, covariances=False)
-    rejected = sum(r.rejected_observations for r in e_dirty.robots.values())
-    n_leds = sum(len(r.leds) for r in dirty.robots.values())
-    assert 0.04 * n_leds < rejected < 0.15 * n_leds
+    e_oracle = smooth_graph(oracle, covariances=False)
     for name in ("robot1", "robot2"):
-        assert _mean_mm(e_dirty, dirty, name) <= 1.2 * _mean_mm(e_clean, clean, name) + 0.1
+        wrong = sum(o.led_id != c.led_id for o, c in zip(dirty.robots[name].leds,
+                                                         clean.robots[name].leds, strict=True))
+        assert wrong > 0.04 * len(dirty.robots[name].leds)
+        assert e_dirty.robots[name].rejected_observations == wrong  # all of them, nothing else
+        d, o = _mean_mm(e_dirty, dirty, name), _mean_mm(e_oracle, oracle, name)
+        assert d == pytest.approx(o, rel=0.01)
+        # Against the clean log the cost is that of 8 % fewer frames (sub-mm differences).
+        assert d <= 1.2 * _mean_mm(e_clean, clean, name) + 0.5
 
 
 def test_seed_gate_counts_rejections() -> None:
@@ -146,3 +162,15 @@ def test_seed_gate_counts_rejections() -> None:
     assert sum(r.rejected for r in pr.robots.values()) > 0
     assert all(len(odometry_increments(r.odom)) == len(r.stamps_ns) - 1
                for r in pr.robots.values())
+
+
+def test_position_camera_observations_without_pixels() -> None:
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=8), seed=8, position_only=True)
+    assert not any(o.has_pixels for r in obs.robots.values() for o in r.leds)
+    pr = build_problem(obs)
+    assert all(np.all(r.leds.kind == 1) for r in pr.robots.values())
+    est = smooth_graph(obs, covariances=False)
+    for name in ("robot1", "robot2"):
+        # 1 mm lateral noise per observation: a few mm at most after smoothing.
+        assert _mean_mm(est, obs, name) < 5.0

@@ -221,7 +221,14 @@ def main() -> None:
     paths = gs.moving_paths(2, 120.0, seed=3)
     clean = with_noise(gs.simulate(sc2, paths, seed=3))
     dirty = with_noise(gs.simulate(sc2, paths, seed=3, wrong_id_fraction=0.08))
-    R["outliers8"] = {"clean": run_pair(clean), "dirty": run_pair(dirty)}
+    oracle = dataclasses.replace(dirty, robots={
+        n: dataclasses.replace(r, leds=[o for o, c in zip(r.leds, clean.robots[n].leds,
+                                                          strict=True) if o.led_id == c.led_id])
+        for n, r in dirty.robots.items()})
+    R["outliers8"] = {"clean": run_pair(clean), "dirty": run_pair(dirty),
+                      "oracle_removed": run_pair(oracle),
+                      "wrong_ids": {n: len(r.leds) - len(oracle.robots[n].leds)
+                                    for n, r in dirty.robots.items()}}
 
     # --- speed ---
     log("batch scaling 1k / 5k / 20k poses (prefixes of the long log)")
@@ -239,13 +246,14 @@ def main() -> None:
     R["batch_per_pose_ratio_largest_vs_1k"] = (scaling[-1]["s_per_1000_poses"]
                                                / scaling[0]["s_per_1000_poses"])
 
-    log("online: full iSAM2 (default and newest-last ordering) on a 300 s prefix, fixed lag "
-        "on the long log")
+    log("online: full iSAM2 (default and newest-last ordering) on a prefix, fixed lag on the "
+        "long log")
     import vo_mrcl.online as online_mod
     on = {}
-    prefix = truncate(obs_long, 300.0)
-    runs = [("isam2_default_ordering_300s", None, prefix, False),
-            ("isam2_tips_last_300s", None, prefix, True),
+    span = 120.0 if args.quick else 300.0
+    prefix = truncate(obs_long, span)
+    runs = [(f"isam2_default_ordering_{span:.0f}s", None, prefix, False),
+            (f"isam2_tips_last_{span:.0f}s", None, prefix, True),
             ("fixed_lag_3s", 3.0, obs_long, True), ("fixed_lag_10s", 10.0, obs_long, True)]
     if not args.quick:
         runs.insert(2, ("isam2_tips_last_full", None, obs_long, True))
@@ -303,7 +311,9 @@ def markdown(R: dict) -> str:
     row("10 robots", R["robots_10"])
     o = R["outliers8"]
     row("outliers clean", o["clean"])
-    row("outliers 8 % wrong ID", o["dirty"], f"rejected {o['dirty']['rejected']}")
+    row("outliers 8 % wrong ID", o["dirty"], f"rejected {o['dirty']['rejected']} of wrong "
+        f"{o['wrong_ids']}")
+    row("outliers removed by an oracle", o["oracle_removed"])
     L += ["", "| poses | batch s | s / 1000 poses | one C++ LM s | ratio |",
           "|---|---|---|---|---|"]
     for s in R["batch_scaling"]:

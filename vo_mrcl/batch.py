@@ -23,6 +23,7 @@ from vo_mrcl.observations import Observations
 Progress = Callable[[float], None]
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
 CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than this: not a seed
+INTERMEDIATE_TOL = 1e-4  # LM relative error tolerance before the last calibration step
 CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
 
 
@@ -68,11 +69,11 @@ def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
     return out
 
 
-def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int
-        ) -> tuple[gtsam.Values, int]:
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+        relative_tol: float = 1e-7) -> tuple[gtsam.Values, int]:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-7)
+    params.setRelativeErrorTol(relative_tol)
     params.setAbsoluteErrorTol(1e-9)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
@@ -90,7 +91,9 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     iterations = 0
     for k in range(rounds + 1):
         graph = sub.graph()
-        values, it = _lm(graph, values, problem.solver.lm_max_iterations)
+        # Intermediate solves only feed a calibration step: a looser tolerance is enough.
+        tol = 1e-7 if k == rounds else INTERMEDIATE_TOL
+        values, it = _lm(graph, values, problem.solver.lm_max_iterations, tol)
         iterations += it
         if k == rounds:
             break
