@@ -171,7 +171,8 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
         try:
             solved.update(solve_tree(problem, tree, covariances))
         except RuntimeError as err:
-            if "ndeterminant" not in str(err):
+            # GTSAM spells it "Indeterminant" in older and "Indeterminate" in newer releases.
+            if "ndetermin" not in str(err):
                 raise EstimationError(f"graph: the optimizer failed ({err})") from err
             for r in tree:
                 r.reason = ("the graph is underdetermined (indeterminant linear system); "

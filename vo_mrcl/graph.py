@@ -162,6 +162,9 @@ def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenar
             cov = obs.pixel_cov
             if not np.any(cov):
                 cov = np.eye(2) * noise.pixel_sigma ** 2
+            # A front end fitting a clean simulated disk can claim 0.005 px; model errors do
+            # not shrink that far, and such weights make the system ill-conditioned.
+            cov = cov + np.eye(2) * noise.pixel_sigma_floor ** 2
             kind, value = 0, np.array([obs.u, obs.v])
         else:
             p = np.asarray(obs.position_camera_m, float)

@@ -276,5 +276,6 @@ def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
                 "scenario": scenario.source}
     output = _write(out_dir, results, observations, scenario, SAMPLE_LOG, settings,
                     overwrite, figures, online=on.filtered)
+    detected_line = job.line.replace(f"wrote {detected}", f"detected {SAMPLE_LOG.name}")
     return RunResult(output, results, warnings,
-                     f"{job.line}\n{_status_line(out_dir, results)}")
+                     f"{detected_line}\n{_status_line(out_dir, results)}")

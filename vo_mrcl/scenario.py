@@ -122,6 +122,7 @@ class NoiseSettings:
     """Measurement noise the estimators assume (all optional, ``[noise]``)."""
 
     pixel_sigma: float = 1.0  # px, used when a message's pixel_covariance is all zero
+    pixel_sigma_floor: float = 0.05  # px, added in quadrature to every message's pixel sigma
     position_camera_sigma: float = 0.02  # m, used when position_covariance is all zero
     odom_sigma_xy_floor: float = 1e-4  # m, per odometry factor
     odom_sigma_xy_per_sqrt_m: float = 0.01  # m per sqrt(m travelled)
