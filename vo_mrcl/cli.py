@@ -286,8 +286,12 @@ def demo(
             result = pipeline.demo(out_dir, overwrite=force, figures=not no_figures,
                                    progress=update)
         _warn(result.warnings)
-        _show_report(result.output.report, False)
+        from vo_mrcl.report import report_table
+
+        print_table(report_table(result.output.report))  # per-point table: `vo-mrcl report`
         out.print(result.line)
+        out.print(f"figures and outputs in {out_dir}; per-point statistics: "
+                  f"vo-mrcl report {out_dir}")
 
     _run(job)
 

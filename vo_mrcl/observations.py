@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from vo_mrcl.errors import LogError
 from vo_mrcl.estimates import Trajectory
 from vo_mrcl.geometry import FloatArray, interpolate_se2, quat_to_rotation
-from vo_mrcl.logio import LogReader
+from vo_mrcl.logio import LogReader, topic_for
 from vo_mrcl.records import (
     CameraInfo,
     GroundTruth,
@@ -35,6 +35,10 @@ Detector = Callable[[str, Image], list[LedObservation]]
 Progress = Callable[[float], None]
 
 MAP_TOLERANCE_M = 0.05  # position_world further than this from the map entry: counted
+# A robot's stamps going back by more than this, in log-time order, is a clock reset: the
+# log mixes two time bases that no sort can untangle, so it is an error (see collect()).
+# Smaller disorder (late messages, duplicates) is sorted out.
+CLOCK_RESET_NS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -120,6 +124,7 @@ class _Collector:
         self.unknown_ids = 0
         self.map_mismatch = 0
         self.non_finite = 0
+        self.newest: dict[type, int] = {}  # record type -> largest stamp so far (clock resets)
 
 
 def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = None,
@@ -128,7 +133,14 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
 
     Robots with a ``/<robot>/led`` topic use it; robots with only images run ``detector`` on
     each image (a :class:`LogError` if there is none). Observations whose ``led_id`` is 0 or not
-    in the map are counted and dropped.
+    in the map, or with neither finite pixels nor a finite position, are counted and dropped.
+
+    Clock resets: a robot's odometry, LED, image or ground-truth stamps that go back by more
+    than :data:`CLOCK_RESET_NS` in log-time order are a :class:`LogError` naming the topic and
+    the times (split the log at the reset, or fix the robot's clock); shorter disorder and
+    duplicates are sorted out. A reset is only visible when the log time is the recorder's
+    clock, as with ``ros2 bag record``; a log whose log times are the header stamps is sorted
+    by them already.
     """
     topics = reader.topics()
     present = {t.topic for t in topics}
@@ -142,7 +154,8 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     for name in names:
         if f"/{name}/odom" not in present:
             raise LogError(f"{reader.path}: required topic /{name}/odom is missing (robot "
-                           f"{name!r} of {scenario.source}); topics present: "
+                           f"{name!r} of {scenario.source}); record it or remove the robot "
+                           f"from the scenario; topics present: "
                            f"{', '.join(sorted(present)) or 'none'}")
     has_led = {name: f"/{name}/led" in present for name in names}
     has_images = {name: any(t in present for t in (f"/{name}/camera/image_raw",
@@ -164,6 +177,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         a = acc.get(record.robot)
         if a is None:
             continue
+        _check_clock(a, record, reader.path)
         if isinstance(record, Odometry):
             pose = (record.x_m, record.y_m, record.yaw_rad)
             if not np.all(np.isfinite(pose)):
@@ -209,6 +223,10 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         if a.unknown_ids:
             warnings.append(f"{reader.path}: /{name}/led: {a.unknown_ids} observations have an "
                             "led_id not in the scenario's map; they are ignored")
+        if a.non_finite:
+            warnings.append(f"{reader.path}: /{name}/led: {a.non_finite} observations have "
+                            "neither finite pixels nor a finite position_camera; they are "
+                            "ignored")
         if a.map_mismatch:
             warnings.append(f"{reader.path}: /{name}/led: {a.map_mismatch} observations give a "
                             "position_world that disagrees with the map; the map is used")
@@ -252,6 +270,19 @@ def _check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
         raise LogError(f"{path}: /tf_static: {record.parent_frame} -> {record.child_frame} is "
                        f"{dt * 1000:.1f} mm / {np.degrees(angle):.2f} deg from the scenario's "
                        "camera extrinsic; fix [camera.extrinsic] or the log")
+
+
+def _check_clock(a: _Collector, record: Odometry | LedObservation | Image | GroundTruth,
+                 path: object) -> None:
+    """A LogError if ``record``'s stamp is a clock reset on its topic (see :func:`collect`)."""
+    newest = a.newest.get(type(record))
+    if newest is None or record.stamp_ns > newest:
+        a.newest[type(record)] = record.stamp_ns
+    elif newest - record.stamp_ns > CLOCK_RESET_NS:
+        raise LogError(f"{path}: {topic_for(record)}: header stamp jumps back "
+                       f"{(newest - record.stamp_ns) / 1e9:.3f} s (to {record.stamp_ns} ns "
+                       f"after {newest} ns): a clock reset mixes two time bases; split the "
+                       "log at the reset (e.g. mcap filter) or fix the robot's clock")
 
 
 def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:

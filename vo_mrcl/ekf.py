@@ -1,0 +1,385 @@
+"""Filter baseline (method ``ekf``): a centralized extended Kalman filter over all robots' poses.
+
+The kind of estimator the cooperative-localization literature compares against: one state per
+relative-pose tree of robots, the stacked planar poses T_world_base = (x, y, yaw) of every robot
+of the tree, with the full joint covariance (so one robot's LED sighting corrects its partners
+through the correlations the initial relative pose created). Unlinked robots are their own tree
+and get their own filter.
+
+- Propagation: each robot's odometry increment between consecutive node times (eqs. 6-8), with
+  the graph's sigmas (:func:`vo_mrcl.factors.odometry_sigmas`, from ``[noise]``) plus a relative
+  term ``ODOM_RELATIVE_SIGMA`` for the systematic wheel errors a filter does not estimate.
+- Update: every LED observation through the graph's measurement model (:mod:`vo_mrcl.factors`:
+  pixels, eqs. 1-5, or ``position_camera`` as normalized coordinates), its analytic Jacobian
+  moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
+  Innovations whose squared Mahalanobis norm exceeds ``GATE_CHI2`` (chi-square, 2 dof, 99.9 %)
+  are rejected and counted.
+- Initialization (how a filter gets the world frame when only single LEDs are seen): until it is
+  initialized the tree's LED footprints are mapped through odometry and the initial relative
+  poses into the root robot's odom frame; as soon as they cover two LED positions at least
+  ``INIT_SPREAD_M`` apart, a robust 2-D alignment (Procrustes) to the map gives T_world_rootodom
+  and the state of every robot; its covariance combines the alignment's residual (translation
+  and yaw about the footprints' centroid) and the relative poses' sigmas (correlated through the
+  shared alignment). Causal: only observations up to that time are used.
+
+Output: the filtered pose (and covariance) at every node of every robot (the graph's node times:
+LED times, camera frame middles and a steady fill) from the initialization on; earlier nodes
+count as ``unsolved_times``. Nothing here looks at future data.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vo_mrcl import factors
+from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
+from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, wrap_angle
+from vo_mrcl.graph import (
+    LedMeasurements,
+    _robust_alignment,
+    led_measurements,
+    node_stamps,
+)
+from vo_mrcl.observations import Observations
+from vo_mrcl.scenario import NoiseSettings, odom_frames_in_root
+
+METHOD = "ekf"
+GATE_CHI2 = 13.815510557964274  # chi-square 2 dof, 99.9 %: -2 ln(0.001)
+ODOM_RELATIVE_SIGMA = 0.02  # relative odometry error (distance and turn) added as process noise
+INIT_SPREAD_M = 0.2  # LED positions must span this much before the world frame is fixed
+INIT_SIGMA_XY_MIN = 0.02  # m, floor of the initial alignment's translation sigma
+INIT_SIGMA_YAW_MIN = 0.01  # rad, floor of its yaw sigma
+NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
+RESET_AFTER_REJECTIONS = 30  # consecutive gated LEDs of a robot: the filter re-initializes
+
+
+def world_jacobian(H_body: FloatArray, yaw: float) -> FloatArray:
+    """Jacobian (m, 3) wrt the world-frame error (dx, dy, dyaw) from GTSAM's body-tangent one.
+
+    With x' = x * Exp([vx, vy, w]), to first order dx_world = R(yaw) (vx, vy), dyaw = w, so
+    H_world = H_body blockdiag(R(yaw)^T, 1).
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    M = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return H_body @ M
+
+
+def measurement(pose: FloatArray, camera, kind: int, led_world: FloatArray, value: FloatArray
+                ) -> tuple[FloatArray, FloatArray]:
+    """Innovation z - h(pose) (2,) and the world-frame Jacobian (2, 3) of h of one LED
+    measurement (kind 0: pixels, eqs. 1-5; kind 1: normalized position_camera)."""
+    if kind == 0:
+        pred = factors.pixel_error(pose, camera, led_world, value)
+    else:
+        pred = factors.normalized_error(pose, camera.T_base_camera, led_world, value)
+    return -pred.value, world_jacobian(pred.H, float(pose[2]))
+
+
+def propagate_jacobians(pose: FloatArray, inc: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """F = d(pose + inc)/d pose and G = d(pose + inc)/d inc (3, 3) of planar composition."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    F = np.array([[1.0, 0.0, -s * inc[0] - c * inc[1]],
+                  [0.0, 1.0, c * inc[0] - s * inc[1]],
+                  [0.0, 0.0, 1.0]])
+    G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return F, G
+
+
+def process_sigmas(inc: FloatArray, noise: NoiseSettings,
+                   relative: float = ODOM_RELATIVE_SIGMA) -> FloatArray:
+    """Sigmas (K, 3) of odometry increments (K, 3) in the body frame: the graph's plus the
+    relative (systematic) term."""
+    d = np.hypot(inc[:, 0], inc[:, 1])
+    sig = factors.odometry_sigmas(d, inc[:, 2], noise)
+    extra = relative * np.stack([d, d, np.abs(inc[:, 2]) + d], axis=-1)
+    return np.sqrt(sig ** 2 + extra ** 2)
+
+
+@dataclass
+class _Robot:
+    name: str
+    stamps_ns: np.ndarray
+    odom: FloatArray  # T_odom_base at the nodes (N, 3)
+    leds: LedMeasurements
+    rows: dict[int, list[int]]
+    camera: object
+    T_root_odom: FloatArray
+    link_sigma: FloatArray
+    inc: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    q_sigma: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    out: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    out_cov: FloatArray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    cur: int = -1  # node the state refers to (-1: not started)
+    rejected: int = 0
+    streak: int = 0  # consecutive rejections
+    updates: int = 0
+    slot: int = 0  # index of the robot in its tree's state
+
+
+@dataclass
+class EkfResult:
+    """The estimate and the wall time of every filter step (``latencies_s`` (U,), one per node
+    event after initialization, with ``update_stamps_ns`` (U,) their log times)."""
+
+    estimates: Estimates
+    latencies_s: FloatArray
+    update_stamps_ns: np.ndarray
+
+
+class _Tree:
+    """The filter of one relative-pose tree."""
+
+    def __init__(self, robots: list[_Robot]) -> None:
+        self.robots = robots
+        for k, r in enumerate(robots):
+            r.slot = k
+        n = 3 * len(robots)
+        self.x = np.zeros(n)
+        self.P = np.zeros((n, n))
+        self.ready = False
+        self.src: list[FloatArray] = []  # footprints in the root's odom frame
+        self.dst: list[FloatArray] = []  # their LEDs in world
+        self.places: set[tuple[float, float]] = set()
+        self.init_ns: int | None = None
+        self.resets = 0
+
+    # -- initialization --
+
+    def collect(self, r: _Robot, i: int, rows: list[int]) -> None:
+        m = r.leds
+        base = se2_compose(r.T_root_odom, r.odom[i])
+        q = se2_compose(base, np.c_[m.footprint_base[rows], np.zeros(len(rows))])[:, :2]
+        self.src.extend(q)
+        self.dst.extend(m.led_world[rows, :2])
+        self.places.update(tuple(np.round(m.led_world[j, :2], 3)) for j in rows)
+
+    def try_init(self, stamp: int) -> bool:
+        if len(self.places) < 2:
+            return False
+        D = np.asarray(self.dst)
+        if np.ptp(D, axis=0).max() < INIT_SPREAD_M:
+            return False
+        S = np.asarray(self.src)
+        T = _robust_alignment(S, D, None)
+        if T is None:
+            return False
+        fitted = se2_compose(T, np.c_[S, np.zeros(len(S))])[:, :2]
+        res = np.hypot(*(fitted - D).T)
+        keep = res < max(0.15, 3.0 * float(np.median(res)))
+        rms = float(np.sqrt(np.mean(res[keep] ** 2))) if keep.any() else float(res.mean())
+        centre = D[keep].mean(axis=0) if keep.any() else D.mean(axis=0)
+        spread = float(np.sqrt(np.mean(np.sum((D[keep] - centre) ** 2, axis=1)))) \
+            if keep.any() else 0.0
+        sig_w = np.array([max(INIT_SIGMA_XY_MIN, rms), max(INIT_SIGMA_XY_MIN, rms),
+                          max(INIT_SIGMA_YAW_MIN, rms / max(spread, 0.1))])
+        self.init_state(T, centre, sig_w)
+        self.ready = True
+        self.init_ns = stamp
+        self.src, self.dst = [], []
+        return True
+
+    def init_state(self, T: FloatArray, centre: FloatArray, sig_w: FloatArray) -> None:
+        """State and covariance of every robot from T_world_rootodom ``T`` (its error is a
+        perturbation about ``centre`` with sigmas ``sig_w``) and the relative poses' sigmas."""
+        C = np.array([centre[0], centre[1], 0.0])
+
+        def pose_of(r: _Robot, dT: FloatArray, dL: FloatArray) -> FloatArray:
+            # C dT C^-1 T: the alignment perturbed about the footprints' centroid.
+            Tw = se2_compose(se2_compose(se2_compose(C, dT), -C), T)
+            node = max(r.cur, 0)
+            return se2_compose(se2_compose(Tw, r.T_root_odom + dL), r.odom[node])
+
+        n = len(self.robots)
+        J_w = np.zeros((3 * n, 3))
+        J_l = np.zeros((3 * n, 3 * n))
+        eps = 1e-6
+        for r in self.robots:
+            k = 3 * r.slot
+            x0 = pose_of(r, np.zeros(3), np.zeros(3))
+            self.x[k:k + 3] = x0
+            for j in range(3):
+                d = np.zeros(3)
+                d[j] = eps
+                dp = pose_of(r, d, np.zeros(3)) - x0
+                dp[2] = wrap_angle(dp[2])
+                J_w[k:k + 3, j] = dp / eps
+                dq = pose_of(r, np.zeros(3), d) - x0
+                dq[2] = wrap_angle(dq[2])
+                J_l[k:k + 3, k + j] = dq / eps
+            r.cur = max(r.cur, 0)
+        link_var = np.concatenate([np.square(r.link_sigma) for r in self.robots])
+        self.P = (J_w @ np.diag(sig_w ** 2) @ J_w.T + J_l @ np.diag(link_var) @ J_l.T
+                  + np.eye(3 * n) * 1e-10)
+
+    # -- filter steps --
+
+    def propagate(self, r: _Robot, i: int) -> None:
+        """Move robot ``r``'s state from its current node to node ``i`` along its odometry."""
+        k = 3 * r.slot
+        while r.cur < i:
+            j = r.cur
+            inc = r.inc[j]
+            F, G = propagate_jacobians(self.x[k:k + 3], inc)
+            self.x[k:k + 3] = se2_compose(self.x[k:k + 3], inc)
+            Q = G @ np.diag(r.q_sigma[j] ** 2) @ G.T
+            P = self.P
+            P[k:k + 3, :] = F @ P[k:k + 3, :]
+            P[:, k:k + 3] = P[:, k:k + 3] @ F.T
+            P[k:k + 3, k:k + 3] += Q
+            r.cur += 1
+
+    def update(self, r: _Robot, i: int, rows: list[int]) -> None:
+        k = 3 * r.slot
+        m = r.leds
+        for j in rows:
+            pose = self.x[k:k + 3]
+            try:
+                y, H = measurement(pose, r.camera, int(m.kind[j]), m.led_world[j], m.value[j])
+            except ValueError:  # behind the camera from this pose: cannot be used
+                r.rejected += 1
+                continue
+            Pk = self.P[:, k:k + 3]  # (n, 3)
+            S = H @ Pk[k:k + 3] @ H.T + m.cov[j]
+            Si = np.linalg.inv(S)
+            d2 = float(y @ Si @ y)
+            if not np.isfinite(d2) or d2 > GATE_CHI2:
+                r.rejected += 1
+                r.streak += 1
+                continue
+            r.streak = 0
+            K = Pk @ H.T @ Si  # (n, 2)
+            self.x += K @ y
+            self.x[k + 2] = wrap_angle(self.x[k + 2])
+            self.P -= K @ S @ K.T
+            self.P = 0.5 * (self.P + self.P.T)
+            r.updates += 1
+            # Other robots' yaws moved too.
+            self.x[2::3] = wrap_angle(self.x[2::3])
+
+
+def _robots(observations: Observations) -> dict[str, list[_Robot]]:
+    sc = observations.scenario
+    roots = odom_frames_in_root(sc)
+    trees: dict[str, list[_Robot]] = {}
+    for robot in sc.robots:
+        ro = observations.robots.get(robot.name)
+        if ro is None:
+            continue
+        stamps = node_stamps(ro, sc.solver.node_rate_hz)
+        odom = ro.odometry.pose_at(stamps)
+        leds = led_measurements(ro, stamps, sc, sc.noise)
+        rows: dict[int, list[int]] = {}
+        for j, nd in enumerate(leds.node):
+            rows.setdefault(int(nd), []).append(j)
+        root, T_root_odom, sigma = roots[robot.name]
+        r = _Robot(robot.name, stamps, odom, leds, rows, ro.camera, T_root_odom, sigma)
+        r.inc = se2_between(odom[:-1], odom[1:]) if len(odom) > 1 else np.zeros((0, 3))
+        r.q_sigma = process_sigmas(r.inc, sc.noise)
+        r.out = np.full((len(stamps), 3), np.nan)
+        r.out_cov = np.full((len(stamps), 3, 3), np.nan)
+        trees.setdefault(root, []).append(r)
+    return trees
+
+
+def run_ekf(observations: Observations) -> EkfResult:
+    """Run the filter over the observations in time order (see the module docstring)."""
+    t_start = time.perf_counter()
+    trees = {root: _Tree(rs) for root, rs in _robots(observations).items()}
+    events = []
+    for root, tree in trees.items():
+        for r in tree.robots:
+            events.append((r.stamps_ns, np.full(len(r.stamps_ns), len(events)),
+                           np.arange(len(r.stamps_ns))))
+    owners = [(tree, r) for tree in trees.values() for r in tree.robots]
+    latencies: list[float] = []
+    update_ns: list[int] = []
+    if events:
+        t = np.concatenate([e[0] for e in events])
+        who = np.concatenate([e[1] for e in events])
+        idx = np.concatenate([e[2] for e in events])
+        order = np.lexsort((who, t))
+        for o in order:
+            tree, r = owners[int(who[o])]
+            i = int(idx[o])
+            rows = r.rows.get(i, [])
+            if not tree.ready:
+                r.cur = i
+                if rows:
+                    tree.collect(r, i, rows)
+                    tree.try_init(int(t[o]))
+                if tree.ready:
+                    k = 3 * r.slot
+                    r.out[i] = tree.x[k:k + 3]
+                    r.out_cov[i] = tree.P[k:k + 3, k:k + 3]
+                continue
+            t0 = time.perf_counter()
+            tree.propagate(r, i)
+            if rows:
+                tree.update(r, i, rows)
+                if r.streak >= RESET_AFTER_REJECTIONS:
+                    # The filter has lost this robot (e.g. a long stretch of wrong odometry):
+                    # widen its uncertainty so the next LEDs pass the gate again.
+                    k = 3 * r.slot
+                    tree.P[k:k + 3, k:k + 3] += np.diag([1.0, 1.0, 0.3]) ** 2
+                    r.streak = 0
+                    tree.resets += 1
+            k = 3 * r.slot
+            r.out[i] = tree.x[k:k + 3]
+            r.out_cov[i] = tree.P[k:k + 3, k:k + 3]
+            latencies.append(time.perf_counter() - t0)
+            update_ns.append(int(t[o]))
+    results: dict[str, RobotResult] = {}
+    for root, tree in trees.items():
+        places = {tuple(np.round(w[:2], 3)) for r in tree.robots for w in r.leds.led_world}
+        for r in tree.robots:
+            gaps = _no_led_intervals(r)
+            done = np.all(np.isfinite(r.out), axis=1)
+            if not tree.ready or not done.any():
+                why = ("no LED observation" if not places else
+                       "only one LED position seen (yaw about it is unobservable)"
+                       if len(places) < 2 else "LED footprints never fixed the world frame")
+                results[r.name] = RobotResult(
+                    Trajectory.empty(r.name), status="unlocalized",
+                    reason=f"{why} in robots {', '.join(x.name for x in tree.robots)}",
+                    observation_times=len(r.stamps_ns), unsolved_times=len(r.stamps_ns),
+                    rejected_observations=r.rejected, no_led_intervals_ns=gaps)
+                continue
+            P = r.out[done].copy()
+            P[:, 2] = wrap_angle(P[:, 2])
+            results[r.name] = RobotResult(
+                Trajectory(r.name, r.stamps_ns[done].copy(), P, r.out_cov[done].copy()),
+                observation_times=len(r.stamps_ns),
+                unsolved_times=int(len(r.stamps_ns) - done.sum()),
+                rejected_observations=r.rejected, no_led_intervals_ns=gaps)
+    lat = np.asarray(latencies)
+    info: dict = {
+        "total_s": time.perf_counter() - t_start, "steps": int(lat.size),
+        "gate_chi2": GATE_CHI2, "odom_relative_sigma": ODOM_RELATIVE_SIGMA,
+        "led_updates": {r.name: r.updates for tree in trees.values() for r in tree.robots},
+        "rejected": {r.name: r.rejected for tree in trees.values() for r in tree.robots},
+        "resets": {root: tree.resets for root, tree in trees.items()},
+        "initialized_ns": {root: tree.init_ns for root, tree in trees.items()},
+        "poses": int(sum(len(res.trajectory) for res in results.values())),
+    }
+    if lat.size:
+        info["latency_p50_s"] = float(np.median(lat))
+        info["latency_p99_s"] = float(np.percentile(lat, 99))
+    return EkfResult(Estimates(METHOD, results, info), lat, np.asarray(update_ns, np.int64))
+
+
+def solve_ekf(observations: Observations) -> Estimates:
+    """The EKF baseline's estimate of every robot (method ``ekf``)."""
+    return run_ekf(observations).estimates
+
+
+def _no_led_intervals(r: _Robot) -> np.ndarray:
+    if not len(r.stamps_ns):
+        return np.zeros((0, 2), np.int64)
+    t = np.unique(r.stamps_ns[r.leds.node])
+    edges = np.concatenate([[r.stamps_ns[0]], t, [r.stamps_ns[-1]]])
+    gaps = np.diff(edges)
+    idx = np.flatnonzero(gaps > NO_LED_GAP_NS)
+    return np.stack([edges[idx], edges[idx + 1]], axis=-1).astype(np.int64).reshape(-1, 2)
