@@ -116,6 +116,15 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
 
 
+def unlocalized_reason(r: RobotNodes) -> str:
+    """Why ``r`` has no estimate; says so when the outlier gates rejected every LED of it."""
+    reason = r.reason or "not solved"
+    if r.rejected and r.rejected >= len(r.leds):
+        return (f"all {r.rejected} LED observations were rejected as outliers, so nothing "
+                "fixes this robot; check the LED ids against the map")
+    return reason
+
+
 def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArray | None]]
                  ) -> dict[str, RobotResult]:
     """RobotResults of every robot: solved ones with trajectories, the others unlocalized."""
@@ -125,7 +134,7 @@ def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArra
                                                                                     np.int64)
         if name not in solved:
             out[name] = RobotResult(Trajectory.empty(name), status="unlocalized",
-                                    reason=r.reason or "not solved",
+                                    reason=unlocalized_reason(r),
                                     observation_times=len(r.stamps_ns),
                                     unsolved_times=len(r.stamps_ns),
                                     rejected_observations=r.rejected, no_led_intervals_ns=gaps)

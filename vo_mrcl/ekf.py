@@ -289,7 +289,7 @@ def run_ekf(observations: Observations) -> EkfResult:
     t_start = time.perf_counter()
     trees = {root: _Tree(rs) for root, rs in _robots(observations).items()}
     events = []
-    for root, tree in trees.items():
+    for tree in trees.values():
         for r in tree.robots:
             events.append((r.stamps_ns, np.full(len(r.stamps_ns), len(events)),
                            np.arange(len(r.stamps_ns))))
@@ -332,7 +332,7 @@ def run_ekf(observations: Observations) -> EkfResult:
             latencies.append(time.perf_counter() - t0)
             update_ns.append(int(t[o]))
     results: dict[str, RobotResult] = {}
-    for root, tree in trees.items():
+    for tree in trees.values():
         places = {tuple(np.round(w[:2], 3)) for r in tree.robots for w in r.leds.led_world}
         for r in tree.robots:
             gaps = _no_led_intervals(r)

@@ -31,7 +31,12 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from vo_mrcl.batch import NO_LED_GAP_NS, marginal_covariances, world_covariances
+from vo_mrcl.batch import (
+    NO_LED_GAP_NS,
+    marginal_covariances,
+    unlocalized_reason,
+    world_covariances,
+)
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import FloatArray, se2_compose, wrap_angle
 from vo_mrcl.graph import (
@@ -417,7 +422,7 @@ def _results(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArray | 
                                                                                     np.int64)
         if name not in solved:
             out[name] = RobotResult(Trajectory.empty(name), status="unlocalized",
-                                    reason=r.reason or "not solved",
+                                    reason=unlocalized_reason(r),
                                     observation_times=len(r.stamps_ns),
                                     unsolved_times=len(r.stamps_ns),
                                     rejected_observations=r.rejected, no_led_intervals_ns=gaps)

@@ -106,6 +106,10 @@ def check_output_dir(out: Path, inputs: Sequence[str | Path], overwrite: bool) -
         raise LogWriteError(f"{out}: already exists; remove it or pass --force")
     if not out.parent.exists():
         raise LogWriteError(f"{out.parent}: no such folder; create it first")
+    # Checked before the job runs, so that a long estimate is not lost at the end.
+    if not os.access(out.parent, os.W_OK | os.X_OK):
+        raise LogWriteError(f"{out.parent}: not writable, so {out.name} cannot be created; "
+                            "give an output folder in a writable place")
 
 
 def write_output_dir(
@@ -152,6 +156,15 @@ def write_output_dir(
         shutil.rmtree(tmp, ignore_errors=True)
         raise LogWriteError(f"{out}: cannot write the output folder ({err.strerror or err}); "
                             "check space and permissions") from err
+    except LogWriteError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        cause = err.__cause__
+        if str(tmp) not in str(err):
+            raise
+        # A file inside the partial folder failed: name the folder the user asked for.
+        why = getattr(cause, "strerror", None) or str(cause or err)
+        raise LogWriteError(f"{out}: cannot write the output folder ({why}); check space "
+                            "and permissions") from err
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from vo_mrcl.errors import EstimationError, ScenarioError
+from vo_mrcl.errors import EstimationError, FrontEndError, LogError, ScenarioError
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.logio import LogReader
 from vo_mrcl.observations import Detector, Observations, collect
@@ -82,13 +82,21 @@ def log_summary(log_path: Path) -> JobSummary:
 # --- front end ---------------------------------------------------------------------------------
 
 
-def image_detector(scenario: Scenario) -> Detector:
-    """The LED front end as an observations-stage detector: (robot, image) -> observations."""
+def image_detector(scenario: Scenario, source: str | Path = "") -> Detector:
+    """The LED front end as an observations-stage detector: (robot, image) -> observations.
+
+    Errors name ``source`` (the log), the image topic and its stamp."""
     from vo_mrcl.frontend import detect_leds
 
     def detect(robot: str, image: Image) -> list[LedObservation]:
         camera = scenario.robot(robot).camera
-        found = detect_leds(image.grey(), camera, scenario.leds)
+        try:
+            found = detect_leds(image.grey(), camera, scenario.leds)
+        except FrontEndError as err:
+            topic = f"/{robot}/camera/image_raw" + ("/compressed" if image.compressed else "")
+            raise FrontEndError(f"{source}: {topic} at {image.stamp_ns} ns: {err}") from err
+        except LogError as err:  # Image.grey() names the topic and time already
+            raise LogError(f"{source}: {err}" if source else str(err)) from err
         return [d.to_observation(robot, image.stamp_ns, scenario.leds) for d in found]
 
     return detect
@@ -127,7 +135,7 @@ def read_observations(log_path: Path, scenario: Scenario,
                       progress: ProgressFn | None = None) -> tuple[Observations, list[str]]:
     """One pass over the log; images are run through the front end where no LED topic exists."""
     with LogReader(log_path) as log:
-        observations = collect(log, scenario, detector=image_detector(scenario),
+        observations = collect(log, scenario, detector=image_detector(scenario, log_path),
                                progress=progress)
         warnings = [*scenario.warnings, *log.warnings, *observations.warnings]
     return observations, warnings
@@ -243,6 +251,17 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
 SAMPLE_LOG = Path(__file__).resolve().parents[1] / "datasets" / "sample_paper_static.mcap"
 
 
+def _is_demo_output(out_dir: Path) -> bool:
+    import json
+
+    try:
+        settings = json.loads((out_dir / "settings.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    inner = settings.get("settings") if isinstance(settings, dict) else None
+    return isinstance(inner, dict) and inner.get("command") == "demo"
+
+
 def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
          progress: ProgressFn | None = None) -> RunResult:
     """The README's main job on the bundled sample: detect, every method, one report."""
@@ -254,6 +273,7 @@ def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
     if not SAMPLE_LOG.is_file():
         raise ScenarioError(f"{SAMPLE_LOG}: the bundled sample log is missing; reinstall from "
                             "the repository (pip install -e .) or run datasets/regenerate.sh")
+    overwrite = overwrite or _is_demo_output(out_dir)  # re-running the demo replaces its own
     check_output_dir(out_dir, [SAMPLE_LOG], overwrite)
     scenario = resolve_scenario(SAMPLE_LOG, None)
     with tempfile.TemporaryDirectory() as tmp:
