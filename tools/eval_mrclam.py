@@ -33,7 +33,7 @@ import platform
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -122,7 +122,7 @@ def _stats(h: np.ndarray) -> dict:
     if len(h) == 0:
         return {"n": 0, "mean_m": float("nan"), "median_m": float("nan"),
                 "rmse_m": float("nan")}
-    return {"n": int(len(h)), "mean_m": float(h.mean()), "median_m": float(np.median(h)),
+    return {"n": len(h), "mean_m": float(h.mean()), "median_m": float(np.median(h)),
             "rmse_m": float(np.sqrt(np.mean(h * h))), "p95_m": float(np.percentile(h, 95))}
 
 
@@ -177,7 +177,7 @@ def markdown(R: dict) -> str:
          f"({R['machine']['cpus']} cores). Duration {R['duration_s']:.0f} s of the log.", "",
          "Per method: mean / median / RMSE in metres (overall = all robots pooled); cov = "
          "fraction of 0.5 s Vicon bins with an estimate.", ""]
-    for variant, v in R["variants"].items():
+    for v in R["variants"].values():
         L += [f"## {v['label']}", "",
               "| method | overall mean | median | RMSE | cov | " +
               " | ".join(f"{n} mean" for n in robots) + " | run s |",
@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[{time.perf_counter() - t_all:7.1f} s] {msg}", flush=True)
 
-    R: dict = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    R: dict = {"date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
                "command": "python tools/eval_mrclam.py " + " ".join(argv or sys.argv[1:]),
                "machine": machine(), "variants": {}}
     try:
