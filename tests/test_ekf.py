@@ -12,11 +12,12 @@ from vo_mrcl import factors
 from vo_mrcl.ekf import (
     measurement,
     propagate_jacobians,
+    propagate_state,
     run_ekf,
     solve_ekf,
     world_jacobian,
 )
-from vo_mrcl.geometry import se2_compose, wrap_angle
+from vo_mrcl.geometry import se2_between, se2_compose, wrap_angle
 from vo_mrcl.metrics import pose_errors
 
 
@@ -106,6 +107,24 @@ def test_world_jacobian_is_the_body_jacobian_rotated():
     np.testing.assert_allclose(world_jacobian(H_body, yaw) @ step_world, [1.0], atol=1e-12)
 
 
+def test_calibrated_propagation_jacobian_matches_numerical():
+    state = np.array([1.0, -2.0, 2.5, 0.02, 0.03, -0.1])
+    inc = np.array([0.03, 0.002, -0.04])
+    new, F = propagate_state(state, inc)
+    d = np.hypot(inc[0], inc[1])
+    u = np.array([1.02 * inc[0], 1.02 * inc[1], 1.03 * inc[2] - 0.1 * d])
+    np.testing.assert_allclose(new[:3], se2_compose(state[:3], u), atol=1e-12)
+    np.testing.assert_allclose(new[3:], state[3:])
+    eps = 1e-7
+    J = np.zeros((6, 6))
+    for k in range(6):
+        dv = np.zeros(6)
+        dv[k] = eps
+        hi, lo = propagate_state(state + dv, inc)[0], propagate_state(state - dv, inc)[0]
+        J[:, k] = (hi - lo) / (2 * eps)
+    np.testing.assert_allclose(F, J, atol=1e-7)
+
+
 def test_propagation_jacobians_match_numerical():
     pose = np.array([1.0, -2.0, 2.5])
     inc = np.array([0.3, 0.05, -0.4])
@@ -155,13 +174,23 @@ def test_wrong_ids_are_rejected():
         assert e.horizontal_m.mean() < 0.01
 
 
-def test_position_camera_measurements():
+def test_position_camera_measurements_and_odometry_calibration():
+    """LEDs given as camera-frame points (no pixels), 1.5 % / -1 % wheel radius errors: the
+    filter's calibration states keep it at the centimetre level while odometry drifts away."""
     sc = gs.scenario(2)
-    obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=2), seed=2, position_only=True)
+    paths = gs.moving_paths(2, 60.0, seed=2)
+    obs = gs.simulate(sc, paths, seed=2, position_only=True,
+                      wheel_errors=[(0.015, -0.01)] * 2)
     res = solve_ekf(obs)
     for name, e in _errors(res, obs).items():
         assert res.robots[name].status == "ok"
-        assert e.horizontal_m.mean() < 0.01, name
+        assert e.horizontal_m.mean() < 0.03, name
+        assert res.robots[name].rejected_observations < 5
+    # Without LEDs the same odometry drifts by decimetres (what the filter corrects).
+    _, P = paths[0]
+    odo = obs.robots["robot1"].odometry
+    dr = se2_compose(P[0], se2_between(odo.poses[0], odo.poses[-1]))
+    assert np.hypot(*(dr[:2] - P[-1, :2])) > 0.1
 
 
 def test_single_led_robot_is_unlocalized():

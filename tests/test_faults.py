@@ -170,7 +170,7 @@ def _full_disk_open(room: int):
     import builtins
 
     def fake_open(path, mode="r", *args, **kwargs):
-        handle = builtins.open(path, mode, *args, **kwargs)
+        handle = builtins.open(path, mode, *args, **kwargs)  # noqa: SIM115 - returned
         return _FullDisk(handle, room) if "w" in mode else handle
 
     return fake_open
@@ -179,10 +179,9 @@ def _full_disk_open(room: int):
 def test_log_writer_on_a_full_disk_leaves_no_file(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(logio, "open", _full_disk_open(20_000), raising=False)
     path = tmp_path / "out.mcap"
-    with pytest.raises(LogWriteError) as info:  # noqa: PT012 - the failure comes mid-stream
-        with LogWriter(path, chunk_size=4000) as log:
-            for i in range(20_000):
-                log.write(Odometry("robot1", 10**9 + i * 10**7, 0.001 * i, 0.0, 0.0))
+    with pytest.raises(LogWriteError) as info, LogWriter(path, chunk_size=4000) as log:
+        for i in range(20_000):
+            log.write(Odometry("robot1", 10**9 + i * 10**7, 0.001 * i, 0.0, 0.0))
     message = str(info.value)
     assert "\n" not in message and str(path) in message and "No space left" in message
     assert _leftovers(tmp_path, "out") == []
@@ -396,7 +395,7 @@ def _run_all_methods(log: Path, scenario: Path, tmp_path: Path) -> dict:
                        ("online", [])):
         out = tmp_path / f"out_{job}"
         result = _cli(job, str(log), "--out", str(out), "--scenario", str(scenario),
-                      "--no-figures")
+                      "--no-figures", *extra)
         assert result.exit_code == 0, result.output
         assert "Traceback" not in result.output and "unlocalized" in result.output
         statuses.update(_statuses(out))

@@ -1,7 +1,10 @@
 """Fuzzing: mutated logs and scenarios end in a result or one of our errors, never a crash.
 
-The number of cases is set by ``VO_MRCL_FUZZ_CASES`` (default 1,000 per target, 2,000 in all);
-a long run: ``VO_MRCL_FUZZ_CASES=50000 pytest tests/test_fuzz.py``.
+The number of cases is set by ``VO_MRCL_FUZZ_CASES`` (default 1,000 per target for the byte-level
+log and scenario targets, 2,000 in all); a long run: ``VO_MRCL_FUZZ_CASES=50000 pytest
+tests/test_fuzz.py``. The third target mutates the values of LED observations and drops
+odometry of a simulated log, then runs every estimator (graph, closed form, online); it is
+slower, so it has its own count, ``VO_MRCL_FUZZ_ESTIMATOR_CASES`` (default CASES / 50).
 """
 
 from __future__ import annotations
@@ -103,3 +106,96 @@ def test_mutated_scenarios_end_in_a_scenario_or_our_error(drop, replace, noise) 
     for robot in scenario.robots:
         q = np.asarray(robot.camera.quat_base_camera_xyzw)
         assert abs(np.linalg.norm(q) - 1.0) < 1e-9
+
+
+# --- estimators on mutated values ---------------------------------------------------------------
+
+ESTIMATOR_CASES = int(os.environ.get("VO_MRCL_FUZZ_ESTIMATOR_CASES", str(max(20, CASES // 50))))
+SCENARIO_OBJ = parse_scenario(SCENARIO, source="fuzz")
+FUZZ_ESTIMATORS = settings(max_examples=ESTIMATOR_CASES, deadline=None, derandomize=True,
+                           suppress_health_check=[HealthCheck.too_slow,
+                                                  HealthCheck.data_too_large])
+
+
+def _base_records() -> list:
+    """A 4 s simulated detection-only log of the paper's scenario, as records."""
+    from vo_mrcl.simulate import simulate
+
+    path = Path(os.environ.get("TMPDIR", "/tmp")) / f"vo_mrcl_fuzz_base_{os.getpid()}.mcap"
+    simulate(SCENARIO_OBJ, path, protocol="moving", seed=5, detections_only=True,
+             duration_s=4.0, overwrite=True)
+    with LogReader(path) as log:
+        records = list(log.records(kinds={Odometry, LedObservation}))
+    path.unlink()
+    return records
+
+
+BASE_RECORDS = _base_records()
+LED_INDEX = [i for i, r in enumerate(BASE_RECORDS) if isinstance(r, LedObservation)]
+weird = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                  st.sampled_from([0.0, -1.0, 1e12, -1e12, 1e-300, 5e-324]))
+led_edit = st.tuples(
+    st.integers(0, len(LED_INDEX) - 1),
+    st.sampled_from(["u", "v", "radius_px", "led_id", "position_camera_m", "pixel_covariance",
+                     "position_covariance", "stamp_ns", "drop"]),
+    weird, st.integers(-3, 5))
+
+
+def _mutate_led(obs: LedObservation, field_name: str, x: float, k: int) -> LedObservation | None:
+    import dataclasses
+
+    if field_name == "drop":
+        return None
+    if field_name == "led_id":
+        return dataclasses.replace(obs, led_id=max(0, k))
+    if field_name == "stamp_ns":  # late, early or duplicated frames (by up to 0.5 s)
+        return dataclasses.replace(obs, stamp_ns=max(0, obs.stamp_ns + k * 100_000_000))
+    if field_name in ("u", "v", "radius_px"):
+        return dataclasses.replace(obs, **{field_name: x})
+    size = {"position_camera_m": 3, "pixel_covariance": 4, "position_covariance": 9}[field_name]
+    values = list(getattr(obs, field_name))
+    values[k % size] = x
+    return dataclasses.replace(obs, **{field_name: tuple(values)})
+
+
+@FUZZ_ESTIMATORS
+@given(edits=st.lists(led_edit, min_size=1, max_size=12),
+       odom_gap=st.one_of(st.none(), st.tuples(st.integers(0, 80), st.integers(1, 80))))
+def test_estimators_on_mutated_observations_end_in_a_status_or_our_error(
+        tmp_path_factory, edits, odom_gap) -> None:
+    from vo_mrcl.batch import smooth_graph
+    from vo_mrcl.closed_form import solve_closed_form
+    from vo_mrcl.online import run_online
+
+    records: list = list(BASE_RECORDS)
+    for index, field_name, x, k in edits:
+        i = LED_INDEX[index]
+        if records[i] is not None:
+            records[i] = _mutate_led(records[i], field_name, x, k)
+    if odom_gap is not None:  # a hole in one robot's odometry
+        start, length = odom_gap
+        odometry = [i for i, r in enumerate(records) if isinstance(r, Odometry)
+                    and r.robot == "robot2"]
+        for i in odometry[start : start + length]:
+            records[i] = None
+    path = tmp_path_factory.getbasetemp() / "fuzz_estimators.mcap"
+    with LogWriter(path, overwrite=True) as log:
+        for record in records:
+            if record is not None:
+                log.write(record)
+    try:
+        with LogReader(path) as log:
+            observations = collect(log, SCENARIO_OBJ)
+        results = [smooth_graph(observations, covariances=False),
+                   solve_closed_form(observations),
+                   run_online(observations, fixed_lag_s=1.0, covariances=False).smoothed]
+    except VoMrclError as err:
+        assert "\n" not in str(err)
+        return
+    for est in results:
+        for name, result in est.robots.items():
+            assert result.status in ("ok", "unlocalized"), (est.method, name)
+            if result.status == "ok":
+                assert np.all(np.isfinite(result.trajectory.poses)), (est.method, name)
+            else:
+                assert result.reason and len(result.trajectory) == 0, (est.method, name)

@@ -120,3 +120,55 @@ def test_camera_info_and_tf_static_must_agree_with_the_scenario(tmp_path: Path) 
                                   (0.0, 0.05, 0.2), cam.quat_base_camera_xyzw)])
     with pytest.raises(LogError, match=r"/tf_static: .* 50.0 mm"):
         _collect(path)
+
+
+def test_out_of_range_values_are_cleared_or_dropped_and_counted(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    t = 1_100_000_000
+    good_cov = (4.0, 0.5, 0.5, 4.0)
+    records = [
+        *_odometry("robot1"), *_odometry("robot2"),
+        # v far outside the image: its rolling-shutter time would be 116 days late.
+        LedObservation("robot2", t, 2, (3.0, 0.8, 2.7), (0.1, 0.2, 2.5), 1000.0, 1e12, 90.0,
+                       good_cov),
+        # pixels outside and the LED behind the camera: nothing usable.
+        LedObservation("robot2", t + 1, 2, (3.0, 0.8, 2.7), (0.1, 0.2, -2.5), -1e9, 700.0),
+        # covariances that are no covariances, a radius of no disk.
+        LedObservation("robot2", t + 2, 2, (3.0, 0.8, 2.7), (0.1, 0.2, 2.5), 1000.0, 700.0,
+                       1e-300, (-1.0, 0.0, 0.0, 1.0), (np.nan,) + (0.0,) * 8),
+        LedObservation("robot2", t + 3, 2, (3.0, 0.8, 2.7), (0.1, 0.2, 2.5), 1000.0, 700.0,
+                       0.0, (1.0, 2.0, 0.0, 1.0), (1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)),
+    ]
+    _write(path, records)
+    obs = _collect(path)
+    r2 = obs.robots["robot2"]
+    assert [o.stamp_ns for o in r2.leds] == [t, t + 2, t + 3] and r2.non_finite == 1
+    far, bad_cov, asym = r2.leds
+    assert np.isnan(far.u) and np.isnan(far.v) and not far.has_pixels
+    assert far.pixel_covariance == good_cov  # kept: it is a valid covariance
+    assert r2.pixel_stamp_ns(far) == t + 10_000  # half the exposure, no row time
+    assert bad_cov.pixel_covariance == (0.0,) * 4 and bad_cov.position_covariance == (0.0,) * 9
+    assert np.isnan(bad_cov.radius_px) and np.isnan(asym.radius_px)
+    assert asym.pixel_covariance == (0.0,) * 4  # not symmetric
+    assert asym.position_covariance == (1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)
+    assert r2.bad_covariance == 3
+    assert any("3 covariances are not finite and positive definite" in w for w in obs.warnings)
+    assert any("/robot2/led: 1 observations have neither" in w for w in obs.warnings)
+
+
+def test_odometry_that_jumps_between_two_tracks_is_an_error(tmp_path: Path) -> None:
+    # A clock reset in a log whose log time is the header stamp: the reader sorts the two
+    # tracks into each other (here the robot had driven 5 m before its clock went back).
+    path = tmp_path / "log.mcap"
+    before = [Odometry("robot1", 10**9 + i * 10**8, 0.01 * i, 0.0, 0.0) for i in range(10)]
+    after = [Odometry("robot1", 10**9 + 5 * 10**7 + i * 10**8, 5.0 + 0.01 * i, 0.0, 0.0)
+             for i in range(10)]
+    _write(path, [*before, *after, *_odometry("robot2")])
+    with pytest.raises(LogError, match=r"/robot1/odom: the pose jumps 5.00 m in 0.050 s at "
+                                       r"1050000000 ns: a clock reset or an odometry reset"):
+        _collect(path)
+    # A fast but plausible robot (2 m/s) is not a jump.
+    path = tmp_path / "fast.mcap"
+    _write(path, [*[Odometry("robot1", 10**9 + i * 10**8, 0.2 * i, 0.0, 0.0)
+                    for i in range(20)], *_odometry("robot2")])
+    assert len(_collect(path).robots["robot1"].odometry.stamps_ns) == 20

@@ -195,3 +195,92 @@ def test_boolean_settings_are_checked() -> None:
     assert s.simulation.relative_pose_perturbation is False
     assert "must be true or false" in _error(
         MINIMAL + "\n[simulation]\nrelative_pose_perturbation = 0\n")
+
+
+def _drop_line(text: str, line: str, occurrence: int = 0) -> str:
+    """``text`` without the ``occurrence``-th line starting with ``line``."""
+    lines = text.splitlines()
+    hits = [i for i, s in enumerate(lines) if s.startswith(line)]
+    del lines[hits[occurrence]]
+    return "\n".join(lines) + "\n"
+
+
+def _drop_section(text: str, header: str) -> str:
+    """``text`` without the first table ``header`` and its keys (up to the next header)."""
+    lines = text.splitlines()
+    start = lines.index(header)
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("[")),
+               len(lines))
+    return "\n".join(lines[:start] + lines[end:]) + "\n"
+
+
+@pytest.mark.parametrize(("line", "occurrence", "key"), [
+    ('name = "a"', 0, "robots[0].name"),
+    ('name = "b"', 0, "robots[1].name"),
+    ("translation =", 0, "camera.extrinsic.translation"),
+    ("quaternion =", 0, "camera.extrinsic.quaternion"),
+    ("reference =", 0, "robots[1].initial_relative_pose.reference"),
+    ("translation =", 1, "robots[1].initial_relative_pose.translation"),
+    ("quaternion =", 1, "robots[1].initial_relative_pose.quaternion"),
+    ("sigma =", 0, "robots[1].initial_relative_pose.sigma"),
+])
+def test_every_required_key_missing_in_turn_is_named(line: str, occurrence: int,
+                                                     key: str) -> None:
+    message = _error(_drop_line(MINIMAL, line, occurrence))
+    assert f"{key}: missing required key" in message
+    assert "add `" in message  # says what to do
+
+
+@pytest.mark.parametrize(("header", "expected"), [
+    ("[camera]", "camera: missing table; add a [camera] table"),
+    ("[camera.extrinsic]", "camera.extrinsic: missing table"),
+    ("[[leds]]", "leds: missing or empty; add at least one [[leds]] table"),
+])
+def test_missing_section_is_named(header: str, expected: str) -> None:
+    text = _drop_section(MINIMAL, header)
+    if header == "[camera]":  # the extrinsic sub-table alone would still define [camera]
+        text = _drop_section(text, "[camera.extrinsic]")
+    assert expected in _error(text)
+
+
+def test_missing_robots_is_named() -> None:
+    text = MINIMAL[: MINIMAL.index("[[robots]]")]
+    assert "robots: missing or empty; add at least one [[robots]] table" in _error(text)
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), [
+    ("id = 1", 'id = "one"', "leds[0].id: must be an integer, got 'one'"),
+    ("width = 640", "width = 640.5", "camera.width: must be an integer, got 640.5"),
+    ('name = "a"', "name = 7", "robots[0].name: must be a string, got 7"),
+    ("radius = 0.09", "radius = true", "leds[0].radius: must be a number, got True"),
+    ("position = [1.0, 2.0, 2.7]", "position = [1.0, 2.0]",
+     "leds[0].position: must be a list of 3 numbers"),
+    ("sigma = [0.01, 0.01, 0.02]", 'sigma = [0.01, "x", 0.02]',
+     "robots[1].initial_relative_pose.sigma[1]: must be a number"),
+    ("[camera.extrinsic]", "extrinsic = 3\n[x]", "camera.extrinsic: must be a table"),
+])
+def test_wrong_types_name_the_key(old: str, new: str, expected: str) -> None:
+    assert old in MINIMAL
+    assert expected in _error(MINIMAL.replace(old, new, 1))
+
+
+@pytest.mark.parametrize(("section", "where"), [
+    ("\n[simulation]\nduraton_s = 5\n", "[simulation]"),
+    ("\n[solver]\ngate_sigmaa = 3\n", "[solver]"),
+    ("\n[noise]\npixel_sigm = 2\n", "[noise]"),
+])
+def test_unknown_keys_in_optional_sections_warn_by_name(section: str, where: str) -> None:
+    s = parse_scenario(MINIMAL + section, source="x.toml")
+    key = section.split("\n")[2].split(" = ")[0]
+    assert len(s.warnings) == 1
+    assert f"x.toml: {where}: unknown key(s) {key} ignored" in s.warnings[0]
+
+
+def test_unknown_keys_elsewhere_warn_by_name() -> None:
+    text = MINIMAL.replace('name = "a"', 'name = "a"\ncolour = "red"')
+    text = text.replace("quaternion = [0.0, 0.0, 0.0, 1.0]",
+                        "quaternion = [0.0, 0.0, 0.0, 1.0]\nframe = 1", 1)
+    s = parse_scenario("title = 'x'\n" + text, source="x.toml")
+    assert "x.toml: top level: unknown key(s) title ignored; check their spelling" in s.warnings
+    assert any("[robots[0]]: unknown key(s) colour" in w for w in s.warnings)
+    assert any("[camera.extrinsic]: unknown key(s) frame" in w for w in s.warnings)

@@ -9,7 +9,8 @@ log then goes through ``vo-mrcl smooth`` (graph, closed-form) and ``vo-mrcl onli
 ``os.wait4`` (per child, unlike RUSAGE_CHILDREN which keeps the maximum over all children).
 
     python tools/bench_load.py [--detection-minutes 60] [--image-minutes 10]
-                               [--skip-images] [--workdir DIR] [--out bench_out/load.json]
+                               [--image-short-minutes M] [--skip-images] [--skip-detections]
+                               [--workdir DIR --reuse] [--out bench_out/load.json]
 """
 
 from __future__ import annotations
@@ -50,16 +51,18 @@ def run_wait4(args: list[str], label: str) -> dict[str, object]:
     return row
 
 
-def bench_log(work: Path, name: str, scenario: Path, minutes: float, detections_only: bool
-              ) -> list[dict[str, object]]:
+def bench_log(work: Path, name: str, scenario: Path, minutes: float, detections_only: bool,
+              reuse: bool = False) -> list[dict[str, object]]:
     log = work / f"{name}.mcap"
     sim = ["simulate", str(scenario), "--out", str(log), "--protocol", "moving",
            "--duration", str(minutes * 60), "--seed", "1", "--force"]
     if detections_only:
         sim.append("--detections-only")
-    rows = [run_wait4(sim, f"{name}: simulate")]
-    rows[-1]["log_mib"] = round(log.stat().st_size / 2**20, 1) if log.exists() else None
-    print(json.dumps(rows[-1]), flush=True)
+    rows: list[dict[str, object]] = []
+    if not (reuse and log.is_file()):
+        rows.append(run_wait4(sim, f"{name}: simulate"))
+        rows[-1]["log_mib"] = round(log.stat().st_size / 2**20, 1) if log.exists() else None
+        print(json.dumps(rows[-1]), flush=True)
     jobs = {
         "smooth graph": ["smooth", str(log), "--out", str(work / f"{name}_graph"),
                          "--method", "graph", "--force", "--no-figures"],
@@ -83,6 +86,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--detection-minutes", type=float, default=60.0)
     parser.add_argument("--image-minutes", type=float, default=10.0)
+    parser.add_argument("--image-short-minutes", type=float, default=None,
+                        help="The short image log (default: a tenth of --image-minutes).")
+    parser.add_argument("--reuse", action="store_true",
+                        help="Keep logs already simulated in --workdir.")
     parser.add_argument("--skip-images", action="store_true")
     parser.add_argument("--skip-detections", action="store_true")
     parser.add_argument("--workdir", type=Path, default=None,
@@ -96,11 +103,13 @@ def main() -> None:
         if not args.skip_detections:
             for minutes in (args.detection_minutes / 10, args.detection_minutes):
                 rows += bench_log(work, f"detections_{minutes:g}min", DETECTION_SCENARIO,
-                                  minutes, True)
+                                  minutes, True, args.reuse)
         if not args.skip_images:
-            for minutes in (args.image_minutes / 10, args.image_minutes):
+            short = args.image_short_minutes
+            for minutes in (args.image_minutes / 10 if short is None else short,
+                            args.image_minutes):
                 rows += bench_log(work, f"images_{minutes:g}min", IMAGE_SCENARIO, minutes,
-                                  False)
+                                  False, args.reuse)
     finally:
         if args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -1,19 +1,25 @@
 """Filter baseline (method ``ekf``): a centralized extended Kalman filter over all robots' poses.
 
 The kind of estimator the cooperative-localization literature compares against: one state per
-relative-pose tree of robots, the stacked planar poses T_world_base = (x, y, yaw) of every robot
-of the tree, with the full joint covariance (so one robot's LED sighting corrects its partners
-through the correlations the initial relative pose created). Unlinked robots are their own tree
-and get their own filter.
+relative-pose tree of robots, the stacked states of every robot of the tree, with the full joint
+covariance (so one robot's LED sighting corrects its partners through the correlations the
+initial relative pose created). A robot's state is its planar pose T_world_base = (x, y, yaw)
+plus three odometry calibration terms (``NS`` = 6): the distance and turn scale errors s, a and
+the yaw drift per metre c, the first-order effect of wheel radius and separation errors (the
+graph estimates the same kind of calibration by alternation). Unlinked robots are their own
+tree and get their own filter.
 
-- Propagation: each robot's odometry increment between consecutive node times (eqs. 6-8), with
-  the graph's sigmas (:func:`vo_mrcl.factors.odometry_sigmas`, from ``[noise]``) plus a relative
-  term ``ODOM_RELATIVE_SIGMA`` for the systematic wheel errors a filter does not estimate.
+- Propagation: each robot's odometry increment between consecutive node times (eqs. 6-8),
+  corrected by (s, a, c) (:func:`propagate_state`), with the graph's sigmas
+  (:func:`vo_mrcl.factors.odometry_sigmas`, from ``[noise]``) plus a relative term
+  ``ODOM_RELATIVE_SIGMA`` for what the calibration terms do not model.
 - Update: every LED observation through the graph's measurement model (:mod:`vo_mrcl.factors`:
   pixels, eqs. 1-5, or ``position_camera`` as normalized coordinates), its analytic Jacobian
   moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
   Innovations whose squared Mahalanobis norm exceeds ``GATE_CHI2`` (chi-square, 2 dof, 99.9 %)
-  are rejected and counted.
+  are rejected and counted. A robot whose LEDs fail the gate ``RESET_AFTER_REJECTIONS`` times
+  in a row is considered lost: its pose uncertainty is widened by ``RESET_SIGMA`` and its
+  correlations dropped (counted in ``info['resets']``).
 - Initialization (how a filter gets the world frame when only single LEDs are seen): until it is
   initialized the tree's LED footprints are mapped through odometry and the initial relative
   poses into the root robot's odom frame; as soon as they cover two LED positions at least
@@ -50,10 +56,15 @@ METHOD = "ekf"
 GATE_CHI2 = 13.815510557964274  # chi-square 2 dof, 99.9 %: -2 ln(0.001)
 ODOM_RELATIVE_SIGMA = 0.02  # relative odometry error (distance and turn) added as process noise
 INIT_SPREAD_M = 0.2  # LED positions must span this much before the world frame is fixed
+INIT_MIN_FOOTPRINTS = 6  # ... with at least this many footprints (the residual sets the sigma)
 INIT_SIGMA_XY_MIN = 0.02  # m, floor of the initial alignment's translation sigma
 INIT_SIGMA_YAW_MIN = 0.01  # rad, floor of its yaw sigma
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
-RESET_AFTER_REJECTIONS = 30  # consecutive gated LEDs of a robot: the filter re-initializes
+RESET_AFTER_REJECTIONS = 5  # consecutive gated LEDs of a robot: its uncertainty is widened
+RESET_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad added to a lost robot's pose
+NS = 6  # states per robot: x, y, yaw, distance scale error, turn scale error, yaw drift per m
+CALIB_SIGMA = (0.05, 0.01, 0.2)  # prior sigmas: distance scale, turn scale (1), drift (rad/m)
+CALIB_WALK_PER_SQRT_M = (1e-4, 1e-4, 1e-3)  # their random walk per sqrt(m) travelled
 
 
 def world_jacobian(H_body: FloatArray, yaw: float) -> FloatArray:
@@ -88,10 +99,32 @@ def propagate_jacobians(pose: FloatArray, inc: FloatArray) -> tuple[FloatArray, 
     return F, G
 
 
+def propagate_state(state: FloatArray, inc: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """One robot's state (6,) = (x, y, yaw, s, a, c) moved by a raw odometry increment (3,) and
+    the (6, 6) Jacobian. The increment is corrected by the calibration states: translation
+    scaled by (1 + s), turn scaled by (1 + a) plus c times the distance (wheel radius and
+    separation errors to first order, as the graph's calibration); s, a, c are constant (their
+    random walk is process noise)."""
+    d = float(np.hypot(inc[0], inc[1]))
+    s, a, c = float(state[3]), float(state[4]), float(state[5])
+    u = np.array([(1.0 + s) * inc[0], (1.0 + s) * inc[1], (1.0 + a) * inc[2] + c * d])
+    F3, G = propagate_jacobians(state[:3], u)
+    F = np.eye(NS)
+    F[:3, :3] = F3
+    F[:3, 3] = G @ np.array([inc[0], inc[1], 0.0])
+    F[:3, 4] = G @ np.array([0.0, 0.0, inc[2]])
+    F[:3, 5] = G @ np.array([0.0, 0.0, d])
+    out = state.copy()
+    out[:3] = se2_compose(state[:3], u)
+    return out, F
+
+
 def process_sigmas(inc: FloatArray, noise: NoiseSettings,
-                   relative: float = ODOM_RELATIVE_SIGMA) -> FloatArray:
+                   relative: float | None = None) -> FloatArray:
     """Sigmas (K, 3) of odometry increments (K, 3) in the body frame: the graph's plus the
-    relative (systematic) term."""
+    relative (systematic) term (default ``ODOM_RELATIVE_SIGMA``)."""
+    if relative is None:
+        relative = ODOM_RELATIVE_SIGMA
     d = np.hypot(inc[:, 0], inc[:, 1])
     sig = factors.odometry_sigmas(d, inc[:, 2], noise)
     extra = relative * np.stack([d, d, np.abs(inc[:, 2]) + d], axis=-1)
@@ -136,7 +169,7 @@ class _Tree:
         self.robots = robots
         for k, r in enumerate(robots):
             r.slot = k
-        n = 3 * len(robots)
+        n = NS * len(robots)
         self.x = np.zeros(n)
         self.P = np.zeros((n, n))
         self.ready = False
@@ -157,7 +190,7 @@ class _Tree:
         self.places.update(tuple(np.round(m.led_world[j, :2], 3)) for j in rows)
 
     def try_init(self, stamp: int) -> bool:
-        if len(self.places) < 2:
+        if len(self.places) < 2 or len(self.src) < INIT_MIN_FOOTPRINTS:
             return False
         D = np.asarray(self.dst)
         if np.ptp(D, axis=0).max() < INIT_SPREAD_M:
@@ -193,13 +226,14 @@ class _Tree:
             return se2_compose(se2_compose(Tw, r.T_root_odom + dL), r.odom[node])
 
         n = len(self.robots)
-        J_w = np.zeros((3 * n, 3))
-        J_l = np.zeros((3 * n, 3 * n))
+        J_w = np.zeros((NS * n, 3))
+        J_l = np.zeros((NS * n, NS * n))
         eps = 1e-6
         for r in self.robots:
-            k = 3 * r.slot
+            k = NS * r.slot
             x0 = pose_of(r, np.zeros(3), np.zeros(3))
             self.x[k:k + 3] = x0
+            self.x[k + 3:k + NS] = 0.0
             for j in range(3):
                 d = np.zeros(3)
                 d[j] = eps
@@ -210,29 +244,50 @@ class _Tree:
                 dq[2] = wrap_angle(dq[2])
                 J_l[k:k + 3, k + j] = dq / eps
             r.cur = max(r.cur, 0)
-        link_var = np.concatenate([np.square(r.link_sigma) for r in self.robots])
+        link_var = np.concatenate([np.r_[np.square(r.link_sigma), np.zeros(NS - 3)]
+                                   for r in self.robots])
+        calib = np.tile(np.r_[0.0, 0.0, 0.0, np.square(CALIB_SIGMA)], n)
         self.P = (J_w @ np.diag(sig_w ** 2) @ J_w.T + J_l @ np.diag(link_var) @ J_l.T
-                  + np.eye(3 * n) * 1e-10)
+                  + np.diag(calib) + np.eye(NS * n) * 1e-10)
 
     # -- filter steps --
 
     def propagate(self, r: _Robot, i: int) -> None:
         """Move robot ``r``'s state from its current node to node ``i`` along its odometry."""
-        k = 3 * r.slot
+        k = NS * r.slot
+        e = k + NS
+        walk = np.square(CALIB_WALK_PER_SQRT_M)
         while r.cur < i:
             j = r.cur
             inc = r.inc[j]
-            F, G = propagate_jacobians(self.x[k:k + 3], inc)
-            self.x[k:k + 3] = se2_compose(self.x[k:k + 3], inc)
-            Q = G @ np.diag(r.q_sigma[j] ** 2) @ G.T
+            # Body-frame increment noise enters through the heading before the step.
+            c, s = np.cos(self.x[k + 2]), np.sin(self.x[k + 2])
+            G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            self.x[k:e], F = propagate_state(self.x[k:e], inc)
             P = self.P
-            P[k:k + 3, :] = F @ P[k:k + 3, :]
-            P[:, k:k + 3] = P[:, k:k + 3] @ F.T
-            P[k:k + 3, k:k + 3] += Q
+            P[k:e, :] = F @ P[k:e, :]
+            P[:, k:e] = P[:, k:e] @ F.T
+            P[k:k + 3, k:k + 3] += G @ np.diag(r.q_sigma[j] ** 2) @ G.T
+            d = float(np.hypot(inc[0], inc[1]))
+            P[k + 3:e, k + 3:e] += np.diag(walk * d)
             r.cur += 1
 
+    def widen(self, r: _Robot) -> None:
+        """The filter has lost robot ``r`` (its LEDs keep failing the gate, e.g. after a stretch
+        of bad odometry): widen its uncertainty by ``RESET_SIGMA`` and drop its correlations
+        (block-diagonal stays positive semi-definite) so its next LEDs pass the gate and do not
+        drag the other robots along."""
+        k, e = NS * r.slot, NS * (r.slot + 1)
+        block = self.P[k:e, k:e].copy()
+        self.P[k:e, :] = 0.0
+        self.P[:, k:e] = 0.0
+        block[:3, :3] += np.diag(np.square(RESET_SIGMA))
+        self.P[k:e, k:e] = block
+        r.streak = 0
+        self.resets += 1
+
     def update(self, r: _Robot, i: int, rows: list[int]) -> None:
-        k = 3 * r.slot
+        k = NS * r.slot
         m = r.leds
         for j in rows:
             pose = self.x[k:k + 3]
@@ -257,7 +312,7 @@ class _Tree:
             self.P = 0.5 * (self.P + self.P.T)
             r.updates += 1
             # Other robots' yaws moved too.
-            self.x[2::3] = wrap_angle(self.x[2::3])
+            self.x[2::NS] = wrap_angle(self.x[2::NS])
 
 
 def _robots(observations: Observations) -> dict[str, list[_Robot]]:
@@ -311,7 +366,7 @@ def run_ekf(observations: Observations) -> EkfResult:
                     tree.collect(r, i, rows)
                     tree.try_init(int(t[o]))
                 if tree.ready:
-                    k = 3 * r.slot
+                    k = NS * r.slot
                     r.out[i] = tree.x[k:k + 3]
                     r.out_cov[i] = tree.P[k:k + 3, k:k + 3]
                 continue
@@ -320,13 +375,8 @@ def run_ekf(observations: Observations) -> EkfResult:
             if rows:
                 tree.update(r, i, rows)
                 if r.streak >= RESET_AFTER_REJECTIONS:
-                    # The filter has lost this robot (e.g. a long stretch of wrong odometry):
-                    # widen its uncertainty so the next LEDs pass the gate again.
-                    k = 3 * r.slot
-                    tree.P[k:k + 3, k:k + 3] += np.diag([1.0, 1.0, 0.3]) ** 2
-                    r.streak = 0
-                    tree.resets += 1
-            k = 3 * r.slot
+                    tree.widen(r)
+            k = NS * r.slot
             r.out[i] = tree.x[k:k + 3]
             r.out_cov[i] = tree.P[k:k + 3, k:k + 3]
             latencies.append(time.perf_counter() - t0)

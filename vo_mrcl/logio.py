@@ -576,16 +576,21 @@ class LogWriter:
         except OSError as err:
             raise LogWriteError(f"{self.path}: cannot create ({err.strerror}); check the "
                                 "folder exists and is writable") from err
-        self._writer = Ros2Writer(self._file, chunk_size=chunk_size,
-                                  compression=CompressionType.ZSTD)
         self._schemas: dict[str, Schema] = {}
         self._raw_schemas: dict[int, int] = {}
         self._fast_channels: dict[str, int] = {}
         self._raw_channels: dict[int, int] = {}
         self._done = False
-        if scenario_text is not None:
-            self._writer.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml",
-                                        scenario_text.encode("utf-8"))
+        try:  # the header and the attachment are written at once: the disk may be full already
+            self._writer = Ros2Writer(self._file, chunk_size=chunk_size,
+                                      compression=CompressionType.ZSTD)
+            if scenario_text is not None:
+                self._writer.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml",
+                                            scenario_text.encode("utf-8"))
+        except OSError as err:
+            self.abort()
+            raise LogWriteError(f"{self.path}: write failed ({err.strerror}); "
+                                "free disk space and run again") from err
 
     def __enter__(self) -> LogWriter:
         return self

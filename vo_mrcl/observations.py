@@ -9,6 +9,7 @@ number of pixels.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -39,6 +40,12 @@ MAP_TOLERANCE_M = 0.05  # position_world further than this from the map entry: c
 # log mixes two time bases that no sort can untangle, so it is an error (see collect()).
 # Smaller disorder (late messages, duplicates) is sorted out.
 CLOCK_RESET_NS = 1_000_000_000
+# Odometry that moves farther than this between two samples, faster than the speed below,
+# is two tracks merged: a clock reset in a log whose log times are the header stamps (sorted
+# into each other), or an odometry reset (robot restarted). Ground robots stay far below.
+MAX_ODOMETRY_JUMP_M = 1.0
+MAX_ODOMETRY_SPEED_MPS = 10.0
+MIN_RADIUS_PX = 0.5  # an LED image radius below this is no disk: treated as unknown (eq. 3)
 
 
 @dataclass(frozen=True)
@@ -82,7 +89,8 @@ class RobotObservations:
     undecoded: int = 0  # led_id 0
     unknown_ids: int = 0  # led_id not in the map
     map_mismatch: int = 0  # position_world disagrees with the map (kept, map wins)
-    non_finite: int = 0  # observations with neither finite pixels nor finite position
+    non_finite: int = 0  # observations with neither usable pixels nor a usable position
+    bad_covariance: int = 0  # covariances that were not positive definite (default used)
 
     def pixel_stamp_ns(self, obs: LedObservation) -> int:
         """When the LED centre was exposed (contract rule 5): row ``v`` plus half the exposure."""
@@ -124,6 +132,7 @@ class _Collector:
         self.unknown_ids = 0
         self.map_mismatch = 0
         self.non_finite = 0
+        self.bad_covariance = 0
         self.newest: dict[type, int] = {}  # record type -> largest stamp so far (clock resets)
 
 
@@ -138,9 +147,11 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     Clock resets: a robot's odometry, LED, image or ground-truth stamps that go back by more
     than :data:`CLOCK_RESET_NS` in log-time order are a :class:`LogError` naming the topic and
     the times (split the log at the reset, or fix the robot's clock); shorter disorder and
-    duplicates are sorted out. A reset is only visible when the log time is the recorder's
-    clock, as with ``ros2 bag record``; a log whose log times are the header stamps is sorted
-    by them already.
+    duplicates are sorted out. A reset shows in the stream when the log time is the
+    recorder's clock (``ros2 bag record``); where the log times are the header stamps (the
+    contract) the reader sorts the two time bases into each other, and the odometry then jumps
+    between tracks: more than :data:`MAX_ODOMETRY_JUMP_M` faster than
+    :data:`MAX_ODOMETRY_SPEED_MPS` is a :class:`LogError` too.
     """
     topics = reader.topics()
     present = {t.topic for t in topics}
@@ -210,13 +221,14 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         if not a.odom_ns:
             raise LogError(f"{reader.path}: /{name}/odom has no messages; the topic is required")
         stamps, poses = _strictly_increasing(a.odom_ns, a.odom)
+        _check_odometry_jumps(name, stamps, poses, reader.path)
         leds = sorted(a.leds, key=lambda o: o.stamp_ns)
         robots[name] = RobotObservations(
             robot=name, camera=scenario.robot(name).camera,
             odometry=OdometryTrack(name, stamps, poses), leds=leds,
             frame_stamps_ns=np.unique(np.asarray(a.frames, np.int64)),
             undecoded=a.undecoded, unknown_ids=a.unknown_ids, map_mismatch=a.map_mismatch,
-            non_finite=a.non_finite)
+            non_finite=a.non_finite, bad_covariance=a.bad_covariance)
         if a.gt_ns:
             gt_stamps, gt_poses = _strictly_increasing(a.gt_ns, a.gt)
             truth[name] = Trajectory(name, gt_stamps, gt_poses)
@@ -225,8 +237,12 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
                             "led_id not in the scenario's map; they are ignored")
         if a.non_finite:
             warnings.append(f"{reader.path}: /{name}/led: {a.non_finite} observations have "
-                            "neither finite pixels nor a finite position_camera; they are "
-                            "ignored")
+                            "neither finite pixels in the image nor a finite position_camera "
+                            "in front of the camera; they are ignored")
+        if a.bad_covariance:
+            warnings.append(f"{reader.path}: /{name}/led: {a.bad_covariance} covariances are "
+                            "not finite and positive definite; the scenario's [noise] "
+                            "defaults are used")
         if a.map_mismatch:
             warnings.append(f"{reader.path}: /{name}/led: {a.map_mismatch} observations give a "
                             "position_world that disagrees with the map; the map is used")
@@ -285,6 +301,22 @@ def _check_clock(a: _Collector, record: Odometry | LedObservation | Image | Grou
                        "log at the reset (e.g. mcap filter) or fix the robot's clock")
 
 
+def _check_odometry_jumps(robot: str, stamps_ns: NDArray[np.int64], poses: FloatArray,
+                          path: object) -> None:
+    """A LogError at the first implausible odometry jump (see MAX_ODOMETRY_JUMP_M)."""
+    if len(stamps_ns) < 2:
+        return
+    step_m = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    dt_s = np.diff(stamps_ns) / 1e9
+    bad = np.flatnonzero((step_m > MAX_ODOMETRY_JUMP_M) & (step_m > MAX_ODOMETRY_SPEED_MPS * dt_s))
+    if bad.size:
+        k = int(bad[0])
+        raise LogError(f"{path}: /{robot}/odom: the pose jumps {step_m[k]:.2f} m in "
+                       f"{dt_s[k]:.3f} s at {int(stamps_ns[k + 1])} ns: a clock reset or an "
+                       "odometry reset merges two tracks; split the log there or fix the "
+                       "odometry source")
+
+
 def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
     if obs.led_id == 0:
         a.undecoded += 1
@@ -293,9 +325,8 @@ def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
     if led is None:
         a.unknown_ids += 1
         return
-    pixels_ok = np.isfinite(obs.u) and np.isfinite(obs.v)
-    position_ok = bool(np.all(np.isfinite(obs.position_camera_m)))
-    if not pixels_ok and not position_ok:
+    obs = _sanitized(obs, scenario.robot(obs.robot).camera, a)
+    if obs is None:
         a.non_finite += 1
         return
     world = np.asarray(obs.position_world_m, dtype=float)
@@ -303,6 +334,54 @@ def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
             MAP_TOLERANCE_M:
         a.map_mismatch += 1
     a.leds.append(obs)
+
+
+def _valid_covariance(values: tuple[float, ...], n: int) -> bool:
+    """All zero (= use the default), or a finite symmetric positive-definite n x n matrix."""
+    c = np.asarray(values, dtype=float)
+    if c.size != n * n or not np.all(np.isfinite(c)):
+        return False
+    if not np.any(c):
+        return True
+    c = c.reshape(n, n)
+    if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12 * float(np.max(np.abs(c)))):
+        return False
+    return bool(np.all(np.linalg.eigvalsh(c) > 0))
+
+
+def _sanitized(obs: LedObservation, camera: Camera, a: _Collector) -> LedObservation | None:
+    """The observation with unusable parts cleared, or None if nothing usable is left.
+
+    Pixels must be finite and inside the image (with one image of margin: a centroid can sit
+    just off the edge), else they are set to NaN and ``position_camera`` is used (the
+    contract's rule); ``position_camera`` must be finite with the LED in front of the camera.
+    A covariance that is not finite and positive definite is replaced by zeros (= the
+    scenario default) and counted in ``bad_covariance``; a radius outside
+    [:data:`MIN_RADIUS_PX`, image size] becomes NaN (unknown). Without this a single bad
+    message can give a singular system or, through the rolling-shutter time of row ``v``, a
+    node span of years.
+    """
+    changes: dict[str, object] = {}
+    u, v = obs.u, obs.v
+    pixels_ok = bool(np.isfinite(u) and np.isfinite(v)
+                     and -camera.width <= u <= 2 * camera.width
+                     and -camera.height <= v <= 2 * camera.height)
+    if not pixels_ok and (np.isfinite(u) or np.isfinite(v)):
+        changes["u"] = changes["v"] = float("nan")
+    p = np.asarray(obs.position_camera_m, dtype=float)
+    position_ok = bool(np.all(np.isfinite(p)) and p[2] > 0)
+    if not pixels_ok and not position_ok:
+        return None
+    if not _valid_covariance(obs.pixel_covariance, 2):
+        changes["pixel_covariance"] = (0.0,) * 4
+        a.bad_covariance += 1
+    if not _valid_covariance(obs.position_covariance, 3):
+        changes["position_covariance"] = (0.0,) * 9
+        a.bad_covariance += 1
+    r = obs.radius_px
+    if not np.isnan(r) and not (MIN_RADIUS_PX <= r <= max(camera.width, camera.height)):
+        changes["radius_px"] = float("nan")
+    return dataclasses.replace(obs, **changes) if changes else obs
 
 
 def _strictly_increasing(stamps: list[int], values: list[tuple[float, float, float]]

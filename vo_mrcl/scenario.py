@@ -325,8 +325,9 @@ class _Parser:
     def unknown(self, data: Mapping[str, Any], known: set[str], where: str) -> None:
         extra = sorted(set(data) - known)
         if extra:
+            label = f"[{where}]" if where else "top level"
             self.warnings.append(
-                f"{self.source}: [{where}]: unknown key(s) {', '.join(extra)} ignored; "
+                f"{self.source}: {label}: unknown key(s) {', '.join(extra)} ignored; "
                 "check their spelling"
             )
 
