@@ -192,8 +192,8 @@ def detect(
 
 
 MethodOpt = Annotated[list[str] | None, typer.Option(
-    "--method", "-m", help="graph (default) or closed-form; repeat for several, the first is "
-    "the primary.")]
+    "--method", "-m", help="graph (default), closed-form (the paper) or ekf; repeat for "
+    "several, the first is the primary.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the report as JSON.")]
 NoFigOpt = Annotated[bool, typer.Option("--no-figures", help="Skip the PNG figures.")]
 

@@ -290,9 +290,17 @@ def rest_intervals(truth: Trajectory, radius_m: float = 0.005, yaw_tol_rad: floa
     yaw = truth.poses[:, 2]
     min_ns = min_duration_s * 1e9
     while i < n:
-        moved = (np.hypot(*(xy[i:] - xy[i]).T) > radius_m) | (
-            np.abs(wrap_angle(yaw[i:] - yaw[i])) > yaw_tol_rad)
-        stop = np.flatnonzero(moved)
+        # Look ahead in windows that double until a sample leaves the tolerance: linear in
+        # the log length overall (scanning xy[i:] at every i was quadratic on hour-long logs).
+        width = 64
+        while True:
+            end = min(n, i + width)
+            moved = (np.hypot(*(xy[i:end] - xy[i]).T) > radius_m) | (
+                np.abs(wrap_angle(yaw[i:end] - yaw[i])) > yaw_tol_rad)
+            stop = np.flatnonzero(moved)
+            if len(stop) or end == n:
+                break
+            width *= 2
         j = i + (int(stop[0]) if len(stop) else n - i)  # first sample outside
         if truth.stamps_ns[j - 1] - truth.stamps_ns[i] >= min_ns:
             out.append((int(truth.stamps_ns[i]), int(truth.stamps_ns[j - 1])))

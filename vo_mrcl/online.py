@@ -134,7 +134,7 @@ class _Engine:
         if self.lag:
             try:
                 p = self.smoother.calculateEstimatePose2(key)
-            except RuntimeError:  # already marginalized out
+            except (RuntimeError, IndexError):  # already marginalized out (gtsam raises both)
                 return None
         else:
             p = self.isam.calculateEstimatePose2(key)

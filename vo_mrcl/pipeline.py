@@ -128,7 +128,7 @@ def detect(log_path: Path, out_path: Path, *, scenario_path: Path | None, overwr
 
 # --- estimation --------------------------------------------------------------------------------
 
-METHODS = ("graph", "closed-form")
+METHODS = ("graph", "closed-form", "ekf")
 
 
 def read_observations(log_path: Path, scenario: Scenario,
@@ -152,6 +152,10 @@ def estimate(observations: Observations, method: str,
         from vo_mrcl.closed_form import solve_closed_form
 
         return solve_closed_form(observations)
+    if method == "ekf":
+        from vo_mrcl.ekf import solve_ekf
+
+        return solve_ekf(observations)
     raise EstimationError(f"--method: unknown method {method!r}; use one of "
                           f"{', '.join(METHODS)}")
 
@@ -229,7 +233,16 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
     check_output_dir(out_dir, [log_path], overwrite)
     scenario = resolve_scenario(log_path, scenario_path)
     observations, warnings = read_observations(log_path, scenario, progress)
-    result = run_online(observations, fixed_lag_s=fixed_lag_s)
+    try:
+        result = run_online(observations, fixed_lag_s=fixed_lag_s)
+    except RuntimeError as err:
+        if "ndetermin" not in str(err):
+            raise
+        # Known open issue: iSAM2 can meet an ill-conditioned update on some multi-robot logs.
+        raise EstimationError(
+            f"{log_path}: online: the incremental system became indeterminate (GTSAM: "
+            f"{str(err).strip().splitlines()[0]}); use `vo-mrcl smooth` for this log, or "
+            "another --fixed-lag") from err
     lat = result.latencies_s
     if lat.size:
         result.smoothed.info.update({
