@@ -273,7 +273,7 @@ def test_fast_decoders_agree_with_the_generic_decoder(tmp_path: Path) -> None:
             robot, kind, ros_type = logio.parse_topic(channel.topic)
             if ros_type not in FAST_DECODERS:
                 continue
-            generic = logio._to_records(kind, robot, channel.topic,
+            generic = logio.to_records(kind, robot, channel.topic,
                                         factory.decoder_for("cdr", schema)(message.data))[0]
             fast = FAST_DECODERS[ros_type](robot, message.data)
             if isinstance(fast, LedObservation) and fast.led_id == 0:

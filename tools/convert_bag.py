@@ -42,15 +42,13 @@ from typing import Any
 from mcap.records import Channel, Message, Schema
 
 from vo_mrcl.errors import VoMrclError
-from vo_mrcl.geometry import quat_to_yaw
-from vo_mrcl.logio import LogWriter, parse_topic
+from vo_mrcl.logio import LogWriter, parse_topic, to_records
 from vo_mrcl.records import (
     CameraInfo,
     GroundTruth,
     Image,
     LedObservation,
     Odometry,
-    Record,
     StaticTransform,
 )
 from vo_mrcl.scenario import parse_scenario
@@ -96,66 +94,7 @@ def parse_mappings(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
-# --- deserialized message -> record (works for ROS 1 and ROS 2 messages alike) --------------------
-
-
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-def _xyz(p: Any) -> tuple[float, float, float]:
-    return (float(p.x), float(p.y), float(p.z))
-
-
-def _xyzw(q: Any) -> tuple[float, float, float, float]:
-    return (float(q.x), float(q.y), float(q.z), float(q.w))
-
-
-def _field(msg: Any, name: str) -> Any:
-    """A field by its ROS 2 name, falling back to the ROS 1 spelling (CameraInfo's D, K)."""
-    if hasattr(msg, name):
-        return getattr(msg, name)
-    return getattr(msg, name.upper())
-
-
-def to_records(kind: type, robot: str, topic: str, msg: Any) -> list[Record]:
-    """The vo_mrcl record(s) of one deserialized message on contract topic ``topic``."""
-    if kind is Odometry:
-        pose = msg.pose.pose
-        return [Odometry(robot, _stamp_ns(msg.header), float(pose.position.x),
-                         float(pose.position.y), float(quat_to_yaw(_xyzw(pose.orientation))),
-                         float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z))]
-    if kind is GroundTruth:
-        return [GroundTruth(robot, _stamp_ns(msg.header), _xyz(msg.pose.position),
-                            _xyzw(msg.pose.orientation))]
-    if kind is LedObservation:
-        return [LedObservation(
-            robot, _stamp_ns(msg.header), int(msg.led_id), _xyz(msg.position_world),
-            _xyz(msg.position_camera), float(msg.u), float(msg.v), float(msg.radius),
-            tuple(float(c) for c in msg.pixel_covariance),
-            tuple(float(c) for c in msg.position_covariance), msg.header.frame_id)]
-    if kind is Image:
-        if topic.endswith("/compressed"):
-            return [Image(robot, _stamp_ns(msg.header), msg.format, bytes(msg.data),
-                          compressed=True, frame_id=msg.header.frame_id)]
-        return [Image(robot, _stamp_ns(msg.header), msg.encoding, bytes(msg.data),
-                      int(msg.width), int(msg.height), int(msg.step),
-                      frame_id=msg.header.frame_id)]
-    if kind is CameraInfo:
-        return [CameraInfo(robot, _stamp_ns(msg.header), int(msg.width), int(msg.height),
-                           tuple(float(v) for v in _field(msg, "k")),
-                           tuple(float(v) for v in _field(msg, "d")), msg.distortion_model,
-                           msg.header.frame_id)]
-    if kind is StaticTransform:
-        return [StaticTransform(_stamp_ns(tf.header), tf.header.frame_id, tf.child_frame_id,
-                                _xyz(tf.transform.translation), _xyzw(tf.transform.rotation),
-                                robot=tf.child_frame_id.split("/")[0]
-                                if "/" in tf.child_frame_id else "")
-                for tf in msg.transforms]
-    raise AssertionError(kind)
-
-
-# --- the conversion ------------------------------------------------------------------------------
+# --- the conversion (records from deserialized messages: vo_mrcl.logio.to_records) ------------- ------------------------------------------------------------------------------
 
 
 def _ros2_typestore() -> Any:

@@ -337,7 +337,7 @@ class LogReader:
                 pass  # let the generic decoder say what is wrong
         try:
             msg = decoder(message.data)
-            return _to_records(kind, robot, channel.topic, msg)
+            return to_records(kind, robot, channel.topic, msg)
         except LogError:
             raise
         except Exception as err:  # the CDR decoder raises many types on bad bytes
@@ -430,6 +430,11 @@ def _reorder(
         yield heapq.heappop(heap)[2]
 
 
+def _field(msg: Any, name: str) -> Any:
+    """A field by its ROS 2 name, or its ROS 1 spelling (CameraInfo's D and K)."""
+    return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())
+
+
 def _stamp_ns(header: Any) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
@@ -442,7 +447,8 @@ def _xyzw(q: Any) -> tuple[float, float, float, float]:
     return (float(q.x), float(q.y), float(q.z), float(q.w))
 
 
-def _to_records(kind: type, robot: str, topic: str, msg: Any) -> list[Record]:
+def to_records(kind: type, robot: str, topic: str, msg: Any) -> list[Record]:
+    """The typed record(s) of one decoded message (mcap_ros2 or rosbags objects alike)."""
     if kind is Odometry:
         pose = msg.pose.pose
         return [Odometry(robot, _stamp_ns(msg.header), float(pose.position.x),
@@ -466,7 +472,8 @@ def _to_records(kind: type, robot: str, topic: str, msg: Any) -> list[Record]:
                             _xyzw(msg.pose.orientation))]
     if kind is CameraInfo:
         return [CameraInfo(robot, _stamp_ns(msg.header), int(msg.width), int(msg.height),
-                           tuple(float(v) for v in msg.k), tuple(float(v) for v in msg.d),
+                           tuple(float(v) for v in _field(msg, "k")),
+                           tuple(float(v) for v in _field(msg, "d")),
                            msg.distortion_model, msg.header.frame_id)]
     if kind is StaticTransform:
         return [StaticTransform(_stamp_ns(tf.header), tf.header.frame_id, tf.child_frame_id,

@@ -31,14 +31,9 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from vo_mrcl.batch import (
-    NO_LED_GAP_NS,
-    marginal_covariances,
-    unlocalized_reason,
-    world_covariances,
-)
-from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
-from vo_mrcl.geometry import FloatArray, se2_compose, wrap_angle
+from vo_mrcl.batch import marginal_covariances, results_from, world_covariances
+from vo_mrcl.estimates import Estimates
+from vo_mrcl.geometry import FloatArray, se2_compose
 from vo_mrcl.graph import (
     LedMeasurements,
     Problem,
@@ -310,8 +305,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         info.update({"latency_p50_s": float(np.median(lat)),
                      "latency_p99_s": float(np.percentile(lat, 99))})
     return OnlineResult(
-        Estimates("online-filtered", _results(problem, filt), dict(info)),
-        Estimates("online", _results(problem, smoothed), info),
+        Estimates("online-filtered", results_from(problem, filt), dict(info)),
+        Estimates("online", results_from(problem, smoothed), info),
         lat, np.asarray(update_ns, np.int64))
 
 
@@ -414,23 +409,3 @@ def _gate(problem: Problem, r: RobotNodes, rows: list[int], i: int, pred: FloatA
     return ok
 
 
-def _results(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArray | None]]
-             ) -> dict[str, RobotResult]:
-    out = {}
-    for name, r in problem.robots.items():
-        gaps = r.no_led_intervals(NO_LED_GAP_NS) if len(r.stamps_ns) else np.zeros((0, 2),
-                                                                                    np.int64)
-        if name not in solved:
-            out[name] = RobotResult(Trajectory.empty(name), status="unlocalized",
-                                    reason=unlocalized_reason(r),
-                                    observation_times=len(r.stamps_ns),
-                                    unsolved_times=len(r.stamps_ns),
-                                    rejected_observations=r.rejected, no_led_intervals_ns=gaps)
-            continue
-        P, C = solved[name]
-        P = P.copy()
-        P[:, 2] = wrap_angle(P[:, 2])
-        out[name] = RobotResult(Trajectory(name, r.stamps_ns.copy(), P, C),
-                                observation_times=len(r.stamps_ns),
-                                rejected_observations=r.rejected, no_led_intervals_ns=gaps)
-    return out
