@@ -94,7 +94,7 @@ def parse_mappings(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
-# --- the conversion (records from deserialized messages: vo_mrcl.logio.to_records) ------------- ------------------------------------------------------------------------------
+# --- the conversion (records from messages: vo_mrcl.logio.to_records) ---------------------
 
 
 def _ros2_typestore() -> Any:
