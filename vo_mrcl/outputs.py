@@ -26,11 +26,12 @@ equals the horizontal error.
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import json
 import os
 import re
 import shutil
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -328,19 +329,23 @@ def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
     return [float(v) for v in full.ravel()]
 
 
-def pose_messages(trajectory: Trajectory, frame_id: str = "world") -> list[dict[str, Any]]:
-    """``PoseWithCovarianceStamped`` dicts, one per pose."""
+def iter_pose_messages(trajectory: Trajectory, frame_id: str = "world"
+                       ) -> Iterator[dict[str, Any]]:
+    """``PoseWithCovarianceStamped`` dicts, one per pose, made as they are consumed."""
     if not len(trajectory):
-        return []
+        return
     quats = yaw_to_quat(trajectory.poses[:, 2])
-    out = []
     for i, stamp in enumerate(trajectory.stamps_ns):
         x, y, _ = trajectory.poses[i]
         cov = trajectory.covariances[i] if trajectory.covariances is not None else None
-        out.append({"header": {"stamp": _stamp(stamp), "frame_id": frame_id},
-                    "pose": {"pose": _pose_dict(x, y, trajectory.z_m, quats[i]),
-                             "covariance": covariance_6x6(cov)}})
-    return out
+        yield {"header": {"stamp": _stamp(stamp), "frame_id": frame_id},
+               "pose": {"pose": _pose_dict(x, y, trajectory.z_m, quats[i]),
+                        "covariance": covariance_6x6(cov)}}
+
+
+def pose_messages(trajectory: Trajectory, frame_id: str = "world") -> list[dict[str, Any]]:
+    """``PoseWithCovarianceStamped`` dicts, one per pose."""
+    return list(iter_pose_messages(trajectory, frame_id))
 
 
 def path_message(trajectory: Trajectory, frame_id: str = "world",
@@ -396,38 +401,45 @@ def write_estimates_mcap(
     """Write ``estimates.mcap`` (topics in the module docstring), in time order, atomically."""
     methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
     names = list(method_topics) if method_topics is not None else [e.method for e in methods]
-    items: list[tuple[int, int, str, str, dict[str, Any]]] = []  # (stamp, seq, topic, type, msg)
+    # One time-sorted stream per topic, merged lazily: an hour-long run has hundreds of
+    # thousands of pose messages, which must not all sit in memory as dicts at once.
+    streams: list[Iterator[tuple[int, str, str, dict[str, Any]]]] = []
 
-    def add(stamp_ns: int, topic: str, short: str, message: dict[str, Any]) -> None:
-        items.append((int(stamp_ns), len(items), topic, short, message))
+    def poses(traj: Trajectory, topic: str) -> Iterator[tuple[int, str, str, dict[str, Any]]]:
+        for stamp, msg in zip(traj.stamps_ns, iter_pose_messages(traj), strict=True):
+            yield int(stamp), topic, "geometry_msgs/PoseWithCovarianceStamped", msg
+
+    def one(stamp_ns: int, topic: str, short: str, make: Callable[[], dict[str, Any]]
+            ) -> Iterator[tuple[int, str, str, dict[str, Any]]]:
+        yield int(stamp_ns), topic, short, make()
 
     def add_method(est: Estimates, prefix: str, suffix: str) -> None:
         for robot, result in est.robots.items():
             traj = result.trajectory
-            for stamp, msg in zip(traj.stamps_ns, pose_messages(traj), strict=True):
-                add(stamp, f"{prefix}/{robot}/estimate{suffix}",
-                    "geometry_msgs/PoseWithCovarianceStamped", msg)
+            streams.append(poses(traj, f"{prefix}/{robot}/estimate{suffix}"))
             if len(traj):
-                add(traj.stamps_ns[-1], f"{prefix}/{robot}/path{suffix}", "nav_msgs/Path",
-                    path_message(traj))
+                streams.append(one(traj.stamps_ns[-1], f"{prefix}/{robot}/path{suffix}",
+                                   "nav_msgs/Path", lambda traj=traj: path_message(traj)))
 
     add_method(methods[0], "", "")
     for est, name in zip(methods[1:], names[1:], strict=False):
         add_method(est, f"/{_topic_name(name)}", "")
     if online is not None:
         add_method(online, "", "_online")
+    firsts = [int(r.trajectory.stamps_ns[0]) for e in [*methods, *([online] if online else [])]
+              for r in e.robots.values() if len(r.trajectory)]
     for robot, tr in (truth or {}).items():
         if len(tr):
-            add(tr.stamps_ns[-1], f"/{robot}/truth_path", "nav_msgs/Path",
-                path_message(tr, max_poses=MAX_TRUTH_PATH_POSES))
+            firsts.append(int(tr.stamps_ns[-1]))
+            streams.append(one(tr.stamps_ns[-1], f"/{robot}/truth_path", "nav_msgs/Path",
+                               lambda tr=tr: path_message(tr, max_poses=MAX_TRUTH_PATH_POSES)))
     if scenario is not None:
-        start = min((s for s, *_ in items), default=0)
-        add(start, "/led_map", "visualization_msgs/MarkerArray",
-            led_map_message(scenario, start))
-    items.sort(key=lambda item: (item[0], item[1]))
+        start = min(firsts, default=0)
+        streams.insert(0, one(start, "/led_map", "visualization_msgs/MarkerArray",
+                              lambda: led_map_message(scenario, start)))
     with LogWriter(path, scenario_text=scenario.text if scenario is not None and scenario.text
                    else None, overwrite=overwrite) as writer:
-        for stamp, _, topic, short, message in items:
+        for stamp, topic, short, message in heapq.merge(*streams, key=lambda item: item[0]):
             writer.write_message(topic, short, message, stamp)
 
 
