@@ -29,7 +29,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import resource
 import sys
 import tempfile
@@ -45,6 +44,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import bench_graph as bg  # noqa: E402
 import graph_sim as gs  # noqa: E402
+from machine import machine  # noqa: E402
 
 from vo_mrcl.batch import smooth_graph  # noqa: E402
 from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
@@ -57,20 +57,6 @@ from vo_mrcl.simulate import simulate  # noqa: E402
 
 METHODS = ("closed-form", "graph", "online", "online-filtered", "ekf")
 LAG_S = 3.0
-
-
-def machine() -> dict:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu_model": model or platform.processor(),
-            "platform": platform.platform(), "python": platform.python_version(),
-            "loadavg_start": os.getloadavg()}
 
 
 def peak_rss_mb() -> float:

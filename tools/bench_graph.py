@@ -14,7 +14,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 import graph_sim as gs  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "tools"))
+from machine import machine  # noqa: E402
 
 from vo_mrcl.batch import smooth_graph  # noqa: E402
 from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
@@ -158,9 +160,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     args.cache.mkdir(parents=True, exist_ok=True)
     long_s = 240.0 if args.quick else 1200.0
-    R: dict = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                           "python": platform.python_version(),
-                           "loadavg_start": os.getloadavg()}, "noise": BENCH_NOISE}
+    R: dict = {"machine": machine(), "noise": BENCH_NOISE}
     t_all = time.perf_counter()
 
     def log(msg: str) -> None:

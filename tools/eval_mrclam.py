@@ -28,8 +28,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -44,6 +42,9 @@ from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import coverage_fraction, pose_errors
 from vo_mrcl.observations import Observations, collect
 from vo_mrcl.scenario import parse_scenario
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 TIME_BIN_NS = 500_000_000
@@ -193,19 +194,6 @@ def markdown(R: dict) -> str:
                      + f" | {m['seconds']:.1f} |")
         L.append("")
     return "\n".join(L)
-
-
-def machine() -> dict:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu_model": model or platform.processor(),
-            "platform": platform.platform(), "python": platform.python_version()}
 
 
 def main(argv: list[str] | None = None) -> int:
