@@ -30,6 +30,7 @@ from vo_mrcl.errors import VoMrclError
 from vo_mrcl.report import TableModel
 
 if TYPE_CHECKING:
+    from vo_mrcl.pipeline import RunResult
     from vo_mrcl.report import Report
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -210,6 +211,19 @@ def _show_report(report: Report, as_json: bool) -> None:
         print_table(rest)
 
 
+def _run_estimation(call: Callable[..., RunResult], as_json: bool) -> None:
+    """smooth and online: run the job with a progress bar, then warnings, report, summary."""
+
+    def job() -> None:
+        with progress_bar("read") as update:
+            result = call(update)
+        _warn(result.warnings)
+        _show_report(result.output.report, as_json)
+        out.print(result.line)
+
+    _run(job)
+
+
 @app.command()
 def smooth(
     log: LogArg,
@@ -226,16 +240,9 @@ def smooth(
     """
     from vo_mrcl import pipeline
 
-    def job() -> None:
-        with progress_bar("read") as update:
-            result = pipeline.smooth(log, out_dir, methods=tuple(method or ["graph"]),
-                                     scenario_path=scenario, overwrite=force,
-                                     figures=not no_figures, progress=update)
-        _warn(result.warnings)
-        _show_report(result.output.report, as_json)
-        out.print(result.line)
-
-    _run(job)
+    _run_estimation(lambda update: pipeline.smooth(
+        log, out_dir, methods=tuple(method or ["graph"]), scenario_path=scenario,
+        overwrite=force, figures=not no_figures, progress=update), as_json)
 
 
 @app.command()
@@ -256,16 +263,9 @@ def online(
     """
     from vo_mrcl import pipeline
 
-    def job() -> None:
-        with progress_bar("read") as update:
-            result = pipeline.online(log, out_dir, fixed_lag_s=fixed_lag,
-                                     scenario_path=scenario, overwrite=force,
-                                     figures=not no_figures, progress=update)
-        _warn(result.warnings)
-        _show_report(result.output.report, as_json)
-        out.print(result.line)
-
-    _run(job)
+    _run_estimation(lambda update: pipeline.online(
+        log, out_dir, fixed_lag_s=fixed_lag, scenario_path=scenario, overwrite=force,
+        figures=not no_figures, progress=update), as_json)
 
 
 @app.command()

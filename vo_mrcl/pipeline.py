@@ -160,6 +160,14 @@ def estimate(observations: Observations, method: str,
                           f"{', '.join(METHODS)}")
 
 
+def estimate_timed(observations: Observations, method: str) -> Estimates:
+    """:func:`estimate`, with its wall time in ``info['total_s']`` if the method gave none."""
+    t0 = time.perf_counter()
+    est = estimate(observations, method)
+    est.info.setdefault("total_s", time.perf_counter() - t0)
+    return est
+
+
 @dataclass
 class RunResult:
     """What smooth/online/demo produced: the output folder and its report."""
@@ -201,12 +209,7 @@ def smooth(log_path: Path, out_dir: Path, *, methods: tuple[str, ...] = ("graph"
     check_output_dir(out_dir, [log_path], overwrite)
     scenario = resolve_scenario(log_path, scenario_path)
     observations, warnings = read_observations(log_path, scenario, progress)
-    results = []
-    for method in methods:
-        t0 = time.perf_counter()
-        est = estimate(observations, method)
-        est.info.setdefault("total_s", time.perf_counter() - t0)
-        results.append(est)
+    results = [estimate_timed(observations, method) for method in methods]
     settings = {"command": "smooth", "log": str(log_path), "methods": list(methods),
                 "scenario": scenario.source}
     output = _write(out_dir, results, observations, scenario, log_path, settings, overwrite,
@@ -295,12 +298,7 @@ def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
                      progress=progress)
         observations, warnings = read_observations(detected, scenario)
     warnings = [*job.warnings, *warnings]
-    results = []
-    for method in METHODS:
-        t0 = time.perf_counter()
-        est = estimate(observations, method)
-        est.info.setdefault("total_s", time.perf_counter() - t0)
-        results.append(est)
+    results = [estimate_timed(observations, method) for method in METHODS]
     t0 = time.perf_counter()
     on = run_online(observations)
     on.smoothed.info.setdefault("total_s", time.perf_counter() - t0)
