@@ -9,6 +9,7 @@ time, plus Gaussian pixel noise. Returns :class:`vo_mrcl.observations.Observatio
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 
@@ -22,45 +23,13 @@ DT = 0.005
 POSITION_SIGMA = np.array([0.001, 0.001, 0.01])
 WHEEL_BASE = 0.16
 
-BASE_TOML = """
-[camera]
-width = 2048
-height = 1536
-fx = 2500.0
-fy = 2500.0
-cx = 1023.5
-cy = 767.5
-distortion = [-0.05, 0.01, 0.0005, -0.0003]
-row_time = 1.0e-5
-exposure = 2.0e-5
-[camera.extrinsic]
-translation = [0.02, -0.01, 0.20]
-quaternion = [0.0, 0.0, -0.7071068, 0.7071068]
-[[leds]]
-id = 1
-position = [5.00, 0.80, 2.70]
-radius = 0.09
-frequency = 1000.0
-[[leds]]
-id = 2
-position = [3.00, 0.80, 2.70]
-radius = 0.09
-frequency = 1500.0
-[[leds]]
-id = 3
-position = [0.00, 1.75, 2.70]
-radius = 0.09
-frequency = 2200.0
-[[robots]]
-name = "robot1"
-[[robots]]
-name = "robot2"
-[robots.initial_relative_pose]
-reference = "robot1"
-translation = [3.00, -0.90, 0.0]
-quaternion = [0.0, 0.0, 0.0, 1.0]
-sigma = [0.01, 0.01, 0.0175]
-"""
+# The paper's layout (graphs/paper_two_robot.toml) with lens distortion and a camera offset, so
+# that the tests exercise both.
+_PAPER = (Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml").read_text()
+BASE_TOML = (_PAPER.replace("distortion = [0.0, 0.0, 0.0, 0.0]",
+                            "distortion = [-0.05, 0.01, 0.0005, -0.0003]")
+             .replace("translation = [0.0, 0.0, 0.20]", "translation = [0.02, -0.01, 0.20]"))
+assert BASE_TOML.count("[-0.05, 0.01") == 1 and BASE_TOML.count("[0.02, -0.01, 0.20]") == 1
 
 
 def scenario(n_robots: int = 2, **solver: float) -> Scenario:

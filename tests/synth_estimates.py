@@ -2,63 +2,21 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import interpolate_se2, wrap_angle
-from vo_mrcl.scenario import Scenario, parse_scenario
+from vo_mrcl.scenario import Scenario, load_scenario
 
-SCENARIO_TEXT = """
-[camera]
-width = 2048
-height = 1536
-fx = 2500.0
-fy = 2500.0
-cx = 1023.5
-cy = 767.5
-distortion = [0.0, 0.0, 0.0, 0.0]
-row_time = 1.0e-5
-exposure = 2.0e-5
-
-[camera.extrinsic]
-translation = [0.0, 0.0, 0.20]
-quaternion = [0.0, 0.0, -0.7071068, 0.7071068]
-
-[[leds]]
-id = 1
-position = [5.00, 0.80, 2.70]
-radius = 0.09
-frequency = 1000.0
-
-[[leds]]
-id = 2
-position = [3.00, 0.80, 2.70]
-radius = 0.09
-frequency = 1500.0
-
-[[leds]]
-id = 3
-position = [0.00, 1.75, 2.70]
-radius = 0.09
-frequency = 2200.0
-
-[[robots]]
-name = "robot1"
-
-[[robots]]
-name = "robot2"
-[robots.initial_relative_pose]
-reference = "robot1"
-translation = [3.00, -0.90, 0.0]
-quaternion = [0.0, 0.0, 0.0, 1.0]
-sigma = [0.01, 0.01, 0.0175]
-"""
+PAPER = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
 
 T0_NS = 1_700_000_000_000_000_000
 
 
 def scenario() -> Scenario:
-    return parse_scenario(SCENARIO_TEXT, "synthetic.toml")
+    return load_scenario(PAPER)
 
 
 def moving_truth(duration_s: float = 60.0, rate_hz: float = 100.0) -> dict[str, Trajectory]:
