@@ -120,7 +120,7 @@ def test_unobservable_robot_is_unlocalized_not_a_crash() -> None:
     assert est.robots["robot1"].status == "ok"
     assert _mean_mm(est, obs, "robot1") < 5.0
     # A robot with no LED at all is also unlocalized.
-    obs.robots["robot3"].leds.clear()
+    obs.robots["robot3"].leds = []
     est = smooth_graph(obs, covariances=False)
     assert est.robots["robot3"].status == "unlocalized"
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.writer import IndexType
+from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.writer import Writer as Ros2Writer
@@ -303,3 +303,26 @@ def test_fast_encoders_write_the_bytes_the_generic_encoder_writes() -> None:
         else:
             fast = encode_pose_stamped(record)
         assert fast == generic(message), short
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
+def test_every_chunk_compression_reads_the_same(tmp_path: Path, compression: str) -> None:
+    """Chunks compressed as another recorder may choose, small enough that many are merged."""
+    kind = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4,
+            "zstd": CompressionType.ZSTD}[compression]
+    path = tmp_path / f"{compression}.mcap"
+    stamps = [int(t) for t in np.arange(1, 301) * 10_000_000]
+    with open(path, "wb") as f:
+        writer = Ros2Writer(f, chunk_size=2000, compression=kind)
+        odom = writer.register_msgdef("nav_msgs/msg/Odometry", schema_text("nav_msgs/Odometry"))
+        for k, t in enumerate(stamps):
+            writer.write_message("/r/odom", odom, _odometry_dict(t, 0.01 * k, 0.002 * k),
+                                 log_time=t, publish_time=t)
+        writer.finish()
+    with LogReader(path) as log:
+        assert log.has_index
+        records = list(log.records())
+        assert not log.warnings
+    assert [r.stamp_ns for r in records] == stamps
+    assert [r.x_m for r in records] == pytest.approx([0.01 * k for k in range(300)])
+    assert [r.yaw_rad for r in records] == pytest.approx([0.002 * k for k in range(300)])

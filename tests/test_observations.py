@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +11,7 @@ import pytest
 
 from vo_mrcl.errors import LogError
 from vo_mrcl.logio import LogReader, LogWriter
-from vo_mrcl.observations import collect
+from vo_mrcl.observations import LedTable, collect
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.scenario import load_scenario
 
@@ -172,3 +174,101 @@ def test_odometry_that_jumps_between_two_tracks_is_an_error(tmp_path: Path) -> N
     _write(path, [*[Odometry("robot1", 10**9 + i * 10**8, 0.2 * i, 0.0, 0.0)
                     for i in range(20)], *_odometry("robot2")])
     assert len(_collect(path).robots["robot1"].odometry.stamps_ns) == 20
+
+
+def _bits(value: object) -> object:
+    """Floats (also inside tuples) as their 8 bytes: NaN == NaN, -0.0 != 0.0."""
+    if isinstance(value, tuple):
+        return tuple(_bits(v) for v in value)
+    if isinstance(value, float):
+        return struct.pack("<d", value)
+    return (type(value), value)
+
+
+def _same(a: LedObservation, b: LedObservation) -> bool:
+    return all(_bits(getattr(a, f.name)) == _bits(getattr(b, f.name))
+               for f in dataclasses.fields(LedObservation))
+
+
+def _varied_leds() -> list[LedObservation]:
+    """Valid observations (nothing for collect() to clear) with every field different."""
+    out = []
+    for i in range(40):
+        t = 1_400_000_000 - (i % 7) * 37_000_000  # out of order, with repeated stamps
+        pixels = i % 5 != 0
+        u, v = (900.0 + i / 3, 650.0 - i * 0.1) if pixels else (np.nan, np.nan)
+        pix_cov = (2.0 + i, 0.25, 0.25, 3.0 + i) if i % 2 else (0.0,) * 4
+        pos_cov = ((1e-4, 0.0, 0.0, 0.0, 2e-4, 0.0, 0.0, 0.0, 3e-4 + i * 1e-6) if i % 3
+                   else (0.0,) * 9)
+        out.append(LedObservation(
+            "robot2", t, 2, (3.0 + i * 1e-4, 0.8, 2.7) if i % 4 else (np.nan,) * 3,
+            (-0.0 if i == 1 else 0.1 + i / 7, -0.2 - i / 11, 2.5 + i * 1e-15), u, v,
+            90.0 + i / 9 if i % 6 else np.nan, pix_cov, pos_cov,
+            "robot2/camera_optical" if i % 8 else "robot2/other_frame"))
+    return out
+
+
+def test_led_table_round_trips_every_field_bit_for_bit(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    _write(path, [*_odometry("robot1"), *_odometry("robot2"), *_varied_leds(),
+                  GroundTruth("robot2", 10**9, (0.3, 1.6, 0.0), (0.0, 0.0, 0.1, 0.995)),
+                  GroundTruth("robot2", 2 * 10**9, (0.4, 1.7, 0.0), (0.0, 0.0, 0.2, 0.98))])
+    with LogReader(path) as log:  # what the reader yields, sorted stably by stamp
+        read = [r for r in log.records() if r.robot == "robot2"]
+    expected = sorted((r for r in read if isinstance(r, LedObservation)),
+                      key=lambda o: o.stamp_ns)
+    obs = _collect(path)
+    table = obs.robots["robot2"].leds
+    assert isinstance(table, LedTable) and len(table) == len(expected) == 40
+    assert all(_same(a, b) for a, b in zip(table, expected, strict=True))
+    assert all(_same(table[i], expected[i]) for i in range(len(table)))
+    assert {o.frame_id for o in table} == {"robot2/camera_optical", "robot2/other_frame"}
+    # The columns are the same numbers, for vectorized callers.
+    np.testing.assert_array_equal(table.stamps_ns, [o.stamp_ns for o in expected])
+    np.testing.assert_array_equal(table.u, [o.u for o in expected])
+    np.testing.assert_array_equal(table.position_covariance,
+                                  [o.position_covariance for o in expected])
+    # Odometry and ground truth columns hold the reader's values bit for bit.
+    odom = sorted((r for r in read if isinstance(r, Odometry)), key=lambda o: o.stamp_ns)
+    track = obs.robots["robot2"].odometry
+    assert track.poses.tobytes() == np.array([[o.x_m, o.y_m, o.yaw_rad] for o in odom]).tobytes()
+    gt = [r for r in read if isinstance(r, GroundTruth)]
+    assert obs.ground_truth["robot2"].poses.tobytes() == np.array([g.pose for g in gt]).tobytes()
+    # The vectorized rolling-shutter times are the per-observation ones.
+    r2 = obs.robots["robot2"]
+    want = [r2.pixel_stamp_ns(o) for o in table]
+    assert r2.pixel_stamps_ns().tolist() == want
+    assert dataclasses.replace(r2, leds=list(table)).pixel_stamps_ns().tolist() == want
+
+
+def test_led_table_is_a_read_only_sequence() -> None:
+    leds = sorted(_varied_leds(), key=lambda o: o.stamp_ns)
+    table = LedTable.from_observations("robot2", leds)
+    assert len(table) == 40 and len(LedTable.from_observations("robot2", [])) == 0
+    assert _same(table[-1], leds[-1]) and _same(table[-40], leds[0])
+    with pytest.raises(IndexError):
+        table[40]
+    with pytest.raises(IndexError):
+        table[-41]
+    part = table[3:30:4]
+    assert isinstance(part, LedTable) and len(part) == len(leds[3:30:4])
+    assert all(_same(a, b) for a, b in zip(part, leds[3:30:4], strict=True))
+    assert all(_same(a, b) for a, b in zip(reversed(table), leds[::-1], strict=True))
+    # Equality and `in` compare records as a list would (NaN != NaN: finite ones here).
+    finite = LedTable.from_observations("robot2", [_led("robot2", 10**9 + i, 2) for i in range(3)])
+    assert finite[1] in finite and finite == finite[:] == list(finite) and finite != finite[1:]
+    assert len(table[100:]) == 0 and list(table[100:]) == []
+    with pytest.raises(ValueError):
+        table.u[0] = 1.0  # the columns are read-only
+    with pytest.raises(ValueError, match="robot1"):
+        LedTable.from_observations("robot1", leds)
+
+
+def test_led_table_memory_per_observation_is_bounded() -> None:
+    # Issue 7: ~1 KB per LedObservation object; the table's columns must stay small.
+    n = 1000
+    table = LedTable.from_observations("robot2", [
+        LedObservation("robot2", 10**9 + i, 2, (3.0, 0.8, 2.7), (0.1, 0.2, 2.5), 1000.0, 700.0,
+                       90.0, frame_id="robot2/camera_optical") for i in range(n)])
+    assert table.nbytes / n <= 256
+    assert table.frame_ids == ("robot2/camera_optical",)  # one string per table, not per row

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from vo_mrcl.batch import smooth_graph
+from vo_mrcl.geometry import se2_between
 from vo_mrcl.metrics import pose_errors
+from vo_mrcl.observations import OdometryTrack
 from vo_mrcl.online import run_online
 from vo_mrcl.scenario import Robot
 
@@ -92,3 +94,36 @@ def test_online_odometry_calibration_is_estimated_causally() -> None:
                           obs.ground_truth["robot1"]).horizontal_m.mean()
            for k, e in (("cal", res), ("raw", raw))}
     assert err["cal"] < err["raw"]
+
+
+def test_online_waits_for_a_chained_robots_reference_to_start() -> None:
+    # robot3 is referenced to robot2, whose log starts 0.5 s after robot3's: robot3's first
+    # poses carry one LED each and no relative pose yet, so they must wait for robot2 (fed
+    # alone they make the system indeterminate).
+    sc = gs.scenario(3, calibration_rounds=0, online_calibration_period_s=0.0)
+    r1, r2, r3 = sc.robots
+    T12, T13 = r2.initial_relative_pose.T_ref_odom, r3.initial_relative_pose.T_ref_odom
+    T23 = se2_between(T12, T13)
+    rel = dataclasses.replace(r3.initial_relative_pose, reference="robot2",
+                              translation_m=(float(T23[0]), float(T23[1]), 0.0),
+                              quat_xyzw=(0.0, 0.0, float(np.sin(T23[2] / 2)),
+                                         float(np.cos(T23[2] / 2))))
+    sc = dataclasses.replace(sc, robots=(r1, r2, dataclasses.replace(r3,
+                                                                     initial_relative_pose=rel)))
+    obs = gs.simulate(sc, gs.moving_paths(3, 20.0, seed=5), seed=5)
+    ro = obs.robots["robot2"]
+    late = ro.odometry.start_ns + 500_000_000
+    keep = ro.odometry.stamps_ns >= late
+    obs.robots["robot2"] = dataclasses.replace(
+        ro, odometry=OdometryTrack("robot2", ro.odometry.stamps_ns[keep],
+                                   ro.odometry.poses[keep]),
+        leds=[o for o in ro.leds if o.stamp_ns >= late],
+        frame_stamps_ns=ro.frame_stamps_ns[ro.frame_stamps_ns >= late])
+    assert obs.robots["robot3"].odometry.start_ns < late
+    for lag in (None, 3.0):
+        res = run_online(obs, fixed_lag_s=lag, covariances=False)
+        for name in ("robot1", "robot2", "robot3"):
+            r = res.smoothed.robots[name]
+            assert r.status == "ok", (lag, name, r.reason)
+            err = pose_errors(r.trajectory, obs.ground_truth[name]).horizontal_m
+            assert err.mean() < 0.02, (lag, name, err.mean())

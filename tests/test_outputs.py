@@ -12,7 +12,7 @@ import synth_estimates as synth
 import vo_mrcl.outputs as outputs
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.estimates import read_tum
-from vo_mrcl.logio import LogReader
+from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.outputs import (
     UNESTIMATED_VARIANCE,
     covariance_6x6,
@@ -238,6 +238,18 @@ def test_rosbags_reads_estimates_mcap(written: Path, run: dict) -> None:
         times = [m.log_time for _, _, m in log.raw_messages()]
         assert times == sorted(times)
         assert log.scenario_text() == run["scenario"].text
+
+
+def test_lazy_path_message_serializes_as_the_dicts(run: dict, tmp_path: Path) -> None:
+    # estimates.mcap writes its Paths lazily (issue 7: ~1.5 KB a pose as dicts).
+    traj = run["batch"].robots["robot1"].trajectory
+    path = tmp_path / "paths.mcap"
+    with LogWriter(path) as log:
+        log.write_message("/dicts", "nav_msgs/Path", outputs.path_message(traj), 1)
+        log.write_message("/lazy", "nav_msgs/Path", outputs.path_message(traj, lazy=True), 1)
+    with LogReader(path) as log:
+        data = {channel.topic: message.data for _, channel, message in log.raw_messages()}
+    assert data["/lazy"] == data["/dicts"] and len(data["/lazy"]) > 56 * len(traj) > 0
 
 
 def test_our_reader_reads_a_rosbags_log(tmp_path: Path) -> None:

@@ -8,9 +8,13 @@ log then goes through ``vo-mrcl smooth`` (graph, closed-form) and ``vo-mrcl onli
 3``, every job in its own process; the peak resident set size of each process comes from
 ``os.wait4`` (per child, unlike RUSAGE_CHILDREN which keeps the maximum over all children).
 
+``--stages`` also runs each detection log's jobs stage by stage in one process (read, estimate,
+write; Linux: the peak of each stage from VmHWM, reset between stages) and prints the growth
+from the short to the long log per pose (KiB/pose) of each stage.
+
     python tools/bench_load.py [--detection-minutes 60] [--image-minutes 10]
                                [--image-short-minutes M] [--skip-images] [--skip-detections]
-                               [--workdir DIR --reuse] [--out bench_out/load.json]
+                               [--stages] [--workdir DIR --reuse] [--out bench_out/load.json]
 """
 
 from __future__ import annotations
@@ -49,6 +53,110 @@ def run_wait4(args: list[str], label: str) -> dict[str, object]:
     if proc.returncode != 0:
         row["stderr"] = stderr.strip()[-500:]
     return row
+
+
+STAGE_METHODS = ("closed-form", "graph", "online")
+
+
+def _vm_mib() -> dict[str, float]:
+    """VmRSS and VmHWM (peak since the last reset) of this process, MiB."""
+    out = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                out[key] = int(value.split()[0]) / 1024
+    return out
+
+
+def stage_child(log: Path, method: str) -> None:
+    """Child process of --stages: one job stage by stage, a JSON line of MiB per stage."""
+    import gc
+
+    from vo_mrcl.outputs import write_output_dir
+    from vo_mrcl.pipeline import estimate_timed, read_observations, resolve_scenario
+
+    if method == "online":
+        from vo_mrcl.online import run_online
+    elif method == "graph":
+        import vo_mrcl.batch  # noqa: F401 - its imports (GTSAM) are not the estimate's memory
+    row: dict[str, object] = {"log": log.name, "method": method}
+
+    def mark(stage: str) -> None:
+        gc.collect()
+        vm = _vm_mib()
+        row[f"{stage}_peak_mib"] = round(vm["VmHWM"], 1)
+        row[f"{stage}_after_mib"] = round(vm["VmRSS"], 1)
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset VmHWM to the current RSS: the next peak is the next stage's
+
+    scenario = resolve_scenario(log, None)
+    mark("start")
+    observations, _ = read_observations(log, scenario)
+    mark("read")
+    online = None
+    if method == "online":
+        result = run_online(observations, fixed_lag_s=3.0)
+        results, online = [result.smoothed], result.filtered
+    else:
+        results = [estimate_timed(observations, method)]
+    mark("estimate")
+    with tempfile.TemporaryDirectory() as tmp:
+        write_output_dir(Path(tmp) / "out", results, truth=observations.ground_truth,
+                         scenario=scenario, settings={"command": "bench_load"}, online=online,
+                         inputs=[log], figures=False)
+        mark("write")
+    row["poses"] = sum(len(r.trajectory) for r in results[0].robots.values())
+    row["leds"] = sum(len(r.leds) for r in observations.robots.values())
+    print(json.dumps(row), flush=True)
+
+
+def bench_stages(logs: list[Path]) -> list[dict[str, object]]:
+    """--stages: every method on every log, each in its own process."""
+    rows = []
+    for log in logs:
+        for method in STAGE_METHODS:
+            out = subprocess.run([sys.executable, __file__, "--stage-child", str(log), method],
+                                 capture_output=True, text=True)
+            if out.returncode != 0:
+                rows.append({"log": log.name, "method": method, "exit": out.returncode,
+                             "stderr": out.stderr.strip()[-500:]})
+            else:
+                rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def print_stages(rows: list[dict[str, object]]) -> None:
+    """Peak above the previous stage's end, MiB, and its growth short -> long log per pose."""
+    stages = ("read", "estimate", "write")
+    prev = {"read": "start", "estimate": "read", "write": "estimate"}
+    print(f"{'log':24s} {'method':12s} {'poses':>6s} "
+          + " ".join(f"{s + ' MiB':>12s}" for s in stages))
+    by_method: dict[str, list[dict[str, object]]] = {}
+    for r in rows:
+        if "poses" not in r:
+            continue
+        by_method.setdefault(str(r["method"]), []).append(r)
+        cost = [float(r[f"{s}_peak_mib"]) - float(r[f"{prev[s]}_after_mib"]) for s in stages]
+        print(f"{r['log']!s:24s} {r['method']!s:12s} {r['poses']!s:>6s} "
+              + " ".join(f"{c:12.1f}" for c in cost))
+    print("growth per pose, short -> long log (KiB/pose of the stage's peak above its start):")
+    for method, pair in by_method.items():
+        if len(pair) < 2:
+            continue
+        a, b = pair[0], pair[-1]
+        dn = int(str(b["poses"])) - int(str(a["poses"]))
+        if dn <= 0:
+            continue
+        per = []
+        for s in stages:
+            ca = float(a[f"{s}_peak_mib"]) - float(a[f"{prev[s]}_after_mib"])
+            cb = float(b[f"{s}_peak_mib"]) - float(b[f"{prev[s]}_after_mib"])
+            per.append(f"{s} {(cb - ca) * 1024 / dn:.2f}")
+        total = (max(float(b[f"{s}_peak_mib"]) for s in stages)
+                 - max(float(a[f"{s}_peak_mib"]) for s in stages))
+        print(f"  {method:12s} {', '.join(per)}; process peak {total * 1024 / dn:.2f}")
 
 
 def bench_log(work: Path, name: str, scenario: Path, minutes: float, detections_only: bool,
@@ -94,16 +202,28 @@ def main() -> None:
     parser.add_argument("--skip-detections", action="store_true")
     parser.add_argument("--workdir", type=Path, default=None,
                         help="Keep the logs and outputs here (default: a temporary folder).")
+    parser.add_argument("--stages", action="store_true",
+                        help="Also measure the detection logs stage by stage (Linux).")
+    parser.add_argument("--stage-child", nargs=2, metavar=("LOG", "METHOD"),
+                        help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=None, help="Also write the rows as JSON.")
     args = parser.parse_args()
+    if args.stage_child:
+        stage_child(Path(args.stage_child[0]), args.stage_child[1])
+        return
     work = args.workdir or Path(tempfile.mkdtemp(prefix="vo_mrcl_load_"))
     work.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, object]] = []
+    stage_rows: list[dict[str, object]] = []
     try:
         if not args.skip_detections:
+            logs = []
             for minutes in (args.detection_minutes / 10, args.detection_minutes):
                 rows += bench_log(work, f"detections_{minutes:g}min", DETECTION_SCENARIO,
                                   minutes, True, args.reuse)
+                logs.append(work / f"detections_{minutes:g}min.mcap")
+            if args.stages:
+                stage_rows = bench_stages(logs)
         if not args.skip_images:
             short = args.image_short_minutes
             for minutes in (args.image_minutes / 10 if short is None else short,
@@ -117,9 +237,11 @@ def main() -> None:
     for r in rows:
         print(f"{r['job']!s:48s} {r['seconds']!s:>8s} {r['peak_rss_mib']!s:>9s} "
               f"{r.get('output_mib', r.get('log_mib', ''))!s:>8s} {r['exit']}")
+    if stage_rows:
+        print_stages(stage_rows)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(rows, indent=2) + "\n")
+        args.out.write_text(json.dumps(rows + stage_rows, indent=2) + "\n")
 
 
 if __name__ == "__main__":

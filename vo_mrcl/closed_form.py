@@ -45,7 +45,7 @@ from vo_mrcl.geometry import (
     se2_transform_points,
     wrap_angle,
 )
-from vo_mrcl.observations import Observations, RobotObservations
+from vo_mrcl.observations import LedTable, Observations, RobotObservations
 from vo_mrcl.scenario import Camera, Scenario, camera_rotation_is_upward, odom_frames_in_root
 
 METHOD = "closed-form"
@@ -267,23 +267,22 @@ class _Prepared:
 
 
 def _prepare(robot: RobotObservations, scenario: Scenario, timing: str, depth: str) -> _Prepared:
-    obs = robot.leds
+    # Columns, not one LedObservation object per row: the same numbers (issue 7).
+    obs = LedTable.of(robot.robot, robot.leds)
     n = len(obs)
     camera = robot.camera
-    stamps = np.asarray([o.stamp_ns for o in obs], np.int64)
-    if timing == "pixel":
-        ref = np.asarray([robot.pixel_stamp_ns(o) for o in obs], np.int64)
-    else:
-        ref = stamps.copy()
-    ids = np.asarray([o.led_id for o in obs], np.int64)
-    leds = [scenario.leds[o.led_id] for o in obs]
+    stamps = obs.stamps_ns.copy()
+    # pixel_stamps_ns() = [robot.pixel_stamp_ns(o) for o in obs], vectorized.
+    ref = robot.pixel_stamps_ns() if timing == "pixel" else stamps.copy()
+    ids = obs.led_ids.copy()
+    leds = [scenario.leds[i] for i in ids.tolist()]
     world = np.asarray([led.position_world_m for led in leds], float).reshape(n, 3)
-    p_camera = np.asarray([o.position_camera_m for o in obs], float).reshape(n, 3)
-    pixels = np.asarray([o.has_pixels for o in obs], bool)
+    p_camera = obs.position_camera_m.copy()
+    pixels = np.isfinite(obs.u) & np.isfinite(obs.v)  # LedObservation.has_pixels
     if np.any(pixels):
-        u = np.asarray([o.u for o in obs], float)[pixels]
-        v = np.asarray([o.v for o in obs], float)[pixels]
-        radius = np.asarray([o.radius_px for o in obs], float)[pixels]
+        u = obs.u[pixels]
+        v = obs.v[pixels]
+        radius = obs.radius_px[pixels]
         led_radius = np.asarray([led.radius_m for led in leds], float)[pixels]
         led_z = world[pixels, 2]
         cam_z = np.full(len(u), camera_height_m(camera))
@@ -485,7 +484,8 @@ def closed_form_poses(observations: Observations, tolerance_s: float | None = No
     out: dict[str, dict[int, FloatArray | None]] = {}
     for name, result in estimates.robots.items():
         robot = observations.robots[name]
-        stamps = np.union1d(robot.frame_stamps_ns, [o.stamp_ns for o in robot.leds])
+        stamps = np.union1d(robot.frame_stamps_ns,
+                            LedTable.of(name, robot.leds).stamps_ns)
         table: dict[int, FloatArray | None] = {int(t): None for t in stamps}
         traj = result.trajectory
         for t, pose in zip(traj.stamps_ns, traj.poses, strict=True):

@@ -13,14 +13,17 @@ import heapq
 import io
 import os
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+import lz4.frame
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader, breakup_chunk
+from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.writer import CompressionType
 from mcap_ros2.decoder import DecoderFactory
@@ -103,6 +106,42 @@ def topic_for(record: Record) -> str:
 
 # --- reading -----------------------------------------------------------------------------------
 
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_OP_MESSAGE = 0x05
+
+
+def _chunk_messages(chunk: Chunk) -> list[Message]:
+    """The Message records of one chunk, CRC-checked. One struct unpack per message: mcap's
+    own chunk reader reads every field through a stream object, several times slower."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise McapError(f"unsupported chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise McapError("chunk CRC mismatch")
+    messages: list[Message] = []
+    pos, end = 0, len(data)
+    while pos < end:
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        pos += _RECORD_HEAD.size
+        if length > end - pos:
+            raise McapError("a record runs past the end of its chunk")
+        if opcode == _OP_MESSAGE:
+            if length < _MESSAGE_HEAD.size:
+                raise McapError("a message record is shorter than its header")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
+            messages.append(Message(channel_id=channel_id, sequence=sequence, log_time=log_time,
+                                    publish_time=publish_time,
+                                    data=data[pos + _MESSAGE_HEAD.size: pos + length]))
+        pos += length
+    return messages
+
+
 
 class LogReader:
     """Read a vo_mrcl log without loading it into memory.
@@ -126,6 +165,7 @@ class LogReader:
         self._topics: list[TopicInfo] | None = None
         self._decoders: dict[int, Any] = {}
         self._fast: dict[int, Any] = {}
+        self._topics_by_channel: dict[int, tuple[str, type | None, str]] = {}
         self._factory = DecoderFactory()
 
     def __enter__(self) -> LogReader:
@@ -267,14 +307,13 @@ class LogReader:
             self._file.seek(index.chunk_start_offset + 1 + 8)
             body = io.BytesIO(self._file.read(index.chunk_length - 9))
             chunk = Chunk.read(ReadDataStream(body))
-            records = breakup_chunk(chunk, validate_crc=True)
+            return _chunk_messages(chunk)
         except _DAMAGE as err:
             self.warnings.append(
                 f"{self.path}: chunk at byte {index.chunk_start_offset} "
                 f"({index.message_start_time / 1e9:.3f}-{index.message_end_time / 1e9:.3f} s) "
                 f"is unreadable ({type(err).__name__}); its messages are skipped")
             return []
-        return [r for r in records if isinstance(r, Message)]
 
     def _scan_messages(
         self, wanted: set[str] | None
@@ -323,7 +362,10 @@ class LogReader:
 
     def decode(self, schema: Schema | None, channel: Channel, message: Message) -> list[Record]:
         """The typed record(s) of one raw message (a TFMessage gives one per transform)."""
-        robot, kind, ros_type = parse_topic(channel.topic)
+        parsed = self._topics_by_channel.get(channel.id)
+        if parsed is None:
+            parsed = self._topics_by_channel[channel.id] = parse_topic(channel.topic)
+        robot, kind, ros_type = parsed
         if kind is None:
             return []
         decoder = self._decoders.get(channel.id)

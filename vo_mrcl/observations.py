@@ -4,14 +4,18 @@
 (from ``/<robot>/led``, or from the front end run on the images as they stream by), the camera
 frame times and the ground truth (for metrics only; estimators never read it). Images are
 dropped as soon as they are processed, so memory grows with the number of poses, not the
-number of pixels.
+number of pixels; and every per-message value is kept in flat numpy columns (odometry, ground
+truth, :class:`LedTable`), not one Python object per message (~1 KB each): about 200 bytes per
+LED observation and 32 per odometry or ground-truth sample.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable
+from array import array
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,12 +83,189 @@ class OdometryTrack:
         return int(self.stamps_ns[-1])
 
 
+# LedTable columns of ``LedTable.values`` (float64): where each LedObservation field sits.
+_WORLD, _CAMERA, _U, _V, _RADIUS = slice(0, 3), slice(3, 6), 6, 7, 8
+_PIXEL_COV, _POSITION_COV = slice(9, 13), slice(13, 22)
+_N_VALUES = 22
+
+
+class LedTable(Sequence[LedObservation]):
+    """One robot's LED observations as numpy columns: a read-only sequence of
+    :class:`LedObservation` built on access (~200 bytes per row instead of ~1 KB per object).
+
+    Columns (N rows): ``stamps_ns`` (N,) int64, ``led_ids`` (N,) int64, ``values`` (N, 22)
+    float64 = position_world_m (3), position_camera_m (3), u, v, radius_px, pixel_covariance
+    (4, row-major 2x2), position_covariance (9, row-major 3x3), and ``frame_index`` (N,) int32
+    into ``frame_ids`` (the distinct ``frame_id`` strings). Named views: :attr:`u`,
+    :attr:`position_world_m`, ... Slicing gives a table (views, no copy); indexing and
+    iteration give records equal field by field, bit for bit, to the ones stored.
+    """
+
+    __slots__ = ("frame_ids", "frame_index", "led_ids", "robot", "stamps_ns", "values")
+
+    def __init__(self, robot: str, stamps_ns: NDArray[np.int64], led_ids: NDArray[np.int64],
+                 values: FloatArray, frame_index: NDArray[np.int32],
+                 frame_ids: tuple[str, ...] = ("",)) -> None:
+        n = len(stamps_ns)
+        # Read-only views: the caller's arrays stay writable, the table's are not.
+        arrays = tuple(np.asarray(a, t).view() for a, t in (
+            (stamps_ns, np.int64), (led_ids, np.int64), (values, np.float64),
+            (frame_index, np.int32)))
+        if arrays[1].shape != (n,) or arrays[2].shape != (n, _N_VALUES) \
+                or arrays[3].shape != (n,) or arrays[0].shape != (n,):
+            raise ValueError(f"LedTable: stamps_ns, led_ids, frame_index must be ({n},) and "
+                             f"values ({n}, {_N_VALUES})")
+        if n and (arrays[3].min() < 0 or arrays[3].max() >= len(frame_ids)):
+            raise ValueError("LedTable: frame_index outside frame_ids")
+        for a in arrays:
+            a.flags.writeable = False
+        self.robot = robot
+        self.stamps_ns, self.led_ids, self.values, self.frame_index = arrays
+        self.frame_ids = tuple(frame_ids)
+
+    @classmethod
+    def from_observations(cls, robot: str, observations: Iterable[LedObservation]) -> LedTable:
+        """A table of ``observations`` (in their order); each must be ``robot``'s."""
+        columns = _LedColumns(robot)
+        for obs in observations:
+            columns.append(obs)
+        return columns.table()
+
+    @classmethod
+    def of(cls, robot: str, leds: Sequence[LedObservation]) -> LedTable:
+        """``leds`` itself if it is a table, else a table of it (vectorized readers)."""
+        return leds if isinstance(leds, LedTable) else cls.from_observations(robot, leds)
+
+    # --- named column views (N,) or (N, k) --------------------------------------------------
+    @property
+    def position_world_m(self) -> FloatArray:
+        return self.values[:, _WORLD]
+
+    @property
+    def position_camera_m(self) -> FloatArray:
+        return self.values[:, _CAMERA]
+
+    @property
+    def u(self) -> FloatArray:
+        return self.values[:, _U]
+
+    @property
+    def v(self) -> FloatArray:
+        return self.values[:, _V]
+
+    @property
+    def radius_px(self) -> FloatArray:
+        return self.values[:, _RADIUS]
+
+    @property
+    def pixel_covariance(self) -> FloatArray:
+        """(N, 4): row-major 2x2, px^2; zeros = the scenario default."""
+        return self.values[:, _PIXEL_COV]
+
+    @property
+    def position_covariance(self) -> FloatArray:
+        """(N, 9): row-major 3x3, m^2; zeros = unknown."""
+        return self.values[:, _POSITION_COV]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the columns (the frame_id strings aside)."""
+        return sum(a.nbytes for a in (self.stamps_ns, self.led_ids, self.values,
+                                      self.frame_index))
+
+    # --- Sequence ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @overload
+    def __getitem__(self, index: int) -> LedObservation: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> LedTable: ...
+
+    def __getitem__(self, index: int | slice) -> LedObservation | LedTable:
+        if isinstance(index, slice):
+            return LedTable(self.robot, self.stamps_ns[index], self.led_ids[index],
+                            self.values[index], self.frame_index[index], self.frame_ids)
+        i = range(len(self))[index]  # IndexError and negative indices as for a list
+        return self._record(int(self.stamps_ns[i]), int(self.led_ids[i]),
+                            self.values[i].tolist(), int(self.frame_index[i]))
+
+    def __iter__(self) -> Iterator[LedObservation]:
+        step = 4096  # rows converted to Python numbers at a time: fast, and bounded memory
+        for start in range(0, len(self), step):
+            stop = start + step
+            rows = zip(self.stamps_ns[start:stop].tolist(), self.led_ids[start:stop].tolist(),
+                       self.values[start:stop].tolist(), self.frame_index[start:stop].tolist(),
+                       strict=True)
+            for stamp, led_id, values, frame in rows:
+                yield self._record(stamp, led_id, values, frame)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, LedTable | list | tuple):
+            return NotImplemented
+        return len(self) == len(other) and all(a == b for a, b in zip(self, other, strict=True))
+
+    __hash__ = None  # type: ignore[assignment]  # mutable-looking, like a list
+
+    def __repr__(self) -> str:
+        return f"LedTable({self.robot!r}, {len(self)} observations)"
+
+    def _record(self, stamp_ns: int, led_id: int, v: list[float], frame: int) -> LedObservation:
+        return LedObservation(self.robot, stamp_ns, led_id, (v[0], v[1], v[2]),
+                              (v[3], v[4], v[5]), v[6], v[7], v[8], tuple(v[9:13]),
+                              tuple(v[13:22]), self.frame_ids[frame])
+
+
+class _LedColumns:
+    """Growable LED columns (array.array: 8 bytes a number) for :func:`collect`."""
+
+    def __init__(self, robot: str) -> None:
+        self.robot = robot
+        self.stamps = array("q")
+        self.ids = array("q")
+        self.values = array("d")
+        self.frames = array("i")
+        self.frame_ids: dict[str, int] = {}
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def append(self, obs: LedObservation) -> None:
+        if obs.robot != self.robot:
+            raise ValueError(f"LedTable of {self.robot!r}: observation of {obs.robot!r}")
+        row = (*obs.position_world_m, *obs.position_camera_m, obs.u, obs.v, obs.radius_px,
+               *obs.pixel_covariance, *obs.position_covariance)
+        if len(row) != _N_VALUES:
+            raise ValueError(f"/{obs.robot}/led at {obs.stamp_ns} ns: position_world, "
+                             "position_camera (3 each), pixel_covariance (4) and "
+                             "position_covariance (9) have the wrong lengths")
+        self.values.extend(row)
+        self.stamps.append(obs.stamp_ns)
+        self.ids.append(obs.led_id)
+        self.frames.append(self.frame_ids.setdefault(obs.frame_id, len(self.frame_ids)))
+
+    def table(self, order: NDArray[np.intp] | None = None) -> LedTable:
+        """The rows as a table, in ``order`` if given (indices into the rows)."""
+        stamps = np.frombuffer(self.stamps, np.int64) if self.stamps else np.zeros(0, np.int64)
+        ids = np.frombuffer(self.ids, np.int64) if self.ids else np.zeros(0, np.int64)
+        values = (np.frombuffer(self.values, np.float64) if self.values
+                  else np.zeros(0)).reshape(-1, _N_VALUES)
+        frames = np.frombuffer(self.frames, np.int32) if self.frames else np.zeros(0, np.int32)
+        if order is None:
+            order = np.arange(len(stamps))
+        # Fancy indexing copies: the table owns its arrays, the buffers can go.
+        return LedTable(self.robot, stamps[order], ids[order], values[order], frames[order],
+                        tuple(self.frame_ids) or ("",))
+
+
 @dataclass
 class RobotObservations:
     robot: str
     camera: Camera
     odometry: OdometryTrack
-    leds: list[LedObservation]  # decoded, in the map; sorted by stamp
+    # Decoded, in the map; sorted by stamp. collect() gives a LedTable; any sequence will do.
+    leds: Sequence[LedObservation]
     frame_stamps_ns: NDArray[np.int64]  # camera frames (image or LED message times), sorted
     undecoded: int = 0  # led_id 0
     unknown_ids: int = 0  # led_id not in the map
@@ -98,6 +279,19 @@ class RobotObservations:
             return obs.stamp_ns + round(0.5 * self.camera.exposure_s * 1e9)
         offset_s = obs.v * self.camera.row_time_s + 0.5 * self.camera.exposure_s
         return obs.stamp_ns + round(offset_s * 1e9)
+
+    def pixel_stamps_ns(self) -> NDArray[np.int64]:
+        """:meth:`pixel_stamp_ns` of every observation in ``leds``, (N,) int64, same values."""
+        if isinstance(self.leds, LedTable):
+            stamps, v = self.leds.stamps_ns, self.leds.v
+        else:  # any sequence (tests and tools filter with lists)
+            stamps = np.array([o.stamp_ns for o in self.leds], np.int64)
+            v = np.array([o.v for o in self.leds], float)
+        half = 0.5 * self.camera.exposure_s
+        # Same float operations as pixel_stamp_ns, and np.rint rounds half to even as round().
+        offset_s = np.where(np.isfinite(v), v * self.camera.row_time_s + half, half)
+        offset_ns = np.where(np.isfinite(v), offset_s * 1e9, half * 1e9)
+        return stamps + np.rint(offset_ns).astype(np.int64)
 
 
 @dataclass
@@ -118,15 +312,16 @@ class Observations:
 
 
 class _Collector:
-    """Per-robot accumulators; lists of numbers, turned into arrays at the end."""
+    """Per-robot accumulators: flat typed arrays (8 bytes a number), turned into numpy at the
+    end; a list of tuples would take ~150 bytes a sample (issue 7)."""
 
-    def __init__(self) -> None:
-        self.odom_ns: list[int] = []
-        self.odom: list[tuple[float, float, float]] = []
-        self.leds: list[LedObservation] = []
-        self.frames: list[int] = []
-        self.gt_ns: list[int] = []
-        self.gt: list[tuple[float, float, float]] = []
+    def __init__(self, robot: str) -> None:
+        self.odom_ns = array("q")
+        self.odom = array("d")  # x, y, yaw per sample
+        self.leds = _LedColumns(robot)
+        self.frames = array("q")
+        self.gt_ns = array("q")
+        self.gt = array("d")  # x, y, yaw per sample
         self.images = 0
         self.undecoded = 0
         self.unknown_ids = 0
@@ -177,7 +372,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
             raise LogError(f"{reader.path}: robot {name!r} has images but no /{name}/led "
                            "topic; run `vo-mrcl detect` first")
 
-    acc = {name: _Collector() for name in names}
+    acc = {name: _Collector(name) for name in names}
     time_range = reader.time_range_ns()
     kinds = {Odometry, LedObservation, GroundTruth, Image, CameraInfo, StaticTransform}
     last_report = 0
@@ -195,7 +390,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
                 raise LogError(f"{reader.path}: /{record.robot}/odom at {record.stamp_ns} ns: "
                                "non-finite pose; fix the odometry source")
             a.odom_ns.append(record.stamp_ns)
-            a.odom.append(pose)
+            a.odom.extend(pose)
         elif isinstance(record, LedObservation):
             if has_led[record.robot]:
                 a.frames.append(record.stamp_ns)
@@ -208,7 +403,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
                     _add_led(a, obs, scenario)
         elif isinstance(record, GroundTruth):
             a.gt_ns.append(record.stamp_ns)
-            a.gt.append(tuple(record.pose))
+            a.gt.extend(record.pose.tolist())
         if progress is not None and time_range and count - last_report >= 2000:
             last_report = count
             span = max(1, time_range[1] - time_range[0])
@@ -222,11 +417,14 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
             raise LogError(f"{reader.path}: /{name}/odom has no messages; the topic is required")
         stamps, poses = _strictly_increasing(a.odom_ns, a.odom)
         _check_odometry_jumps(name, stamps, poses, reader.path)
-        leds = sorted(a.leds, key=lambda o: o.stamp_ns)
+        led_stamps = np.frombuffer(a.leds.stamps, np.int64) if a.leds else np.zeros(0, np.int64)
+        leds = a.leds.table(np.argsort(led_stamps, kind="stable"))  # as sorted(key=stamp)
+        a.leds = _LedColumns(name)  # the buffers go now, not at the end of collect()
         robots[name] = RobotObservations(
             robot=name, camera=scenario.robot(name).camera,
             odometry=OdometryTrack(name, stamps, poses), leds=leds,
-            frame_stamps_ns=np.unique(np.asarray(a.frames, np.int64)),
+            frame_stamps_ns=np.unique(np.frombuffer(a.frames, np.int64)) if a.frames
+            else np.zeros(0, np.int64),
             undecoded=a.undecoded, unknown_ids=a.unknown_ids, map_mismatch=a.map_mismatch,
             non_finite=a.non_finite, bad_covariance=a.bad_covariance)
         if a.gt_ns:
@@ -384,11 +582,11 @@ def _sanitized(obs: LedObservation, camera: Camera, a: _Collector) -> LedObserva
     return dataclasses.replace(obs, **changes) if changes else obs
 
 
-def _strictly_increasing(stamps: list[int], values: list[tuple[float, float, float]]
+def _strictly_increasing(stamps: array[int], values: array[float]
                          ) -> tuple[NDArray[np.int64], FloatArray]:
-    """Sort by stamp and keep the first of duplicated stamps."""
-    t = np.asarray(stamps, np.int64)
-    v = np.asarray(values, float).reshape(-1, 3)
+    """Sort by stamp and keep the first of duplicated stamps; ``values`` is flat (x, y, yaw)."""
+    t = np.frombuffer(stamps, np.int64) if stamps else np.zeros(0, np.int64)
+    v = (np.frombuffer(values, np.float64) if values else np.zeros(0)).reshape(-1, 3)
     order = np.argsort(t, kind="stable")
     t, v = t[order], v[order]
     keep = np.concatenate([[True], np.diff(t) > 0])

@@ -2,10 +2,11 @@
 
 As a live system would: at each node time the new pose (predicted by odometry from the robot's
 latest estimate), its odometry factor, its LED factors (gated against the prediction: a
-footprint farther than ``gate_distance_m`` from its LED is an implausible ID) and, when a
-robot's first pose appears, its initial relative pose (T21/Q21) go into one update. Until a
-relative-pose tree has seen LEDs at two places its factors are buffered (the system is not yet
-observable) and go in with the first update that makes it so.
+footprint farther than ``gate_distance_m`` from its LED is an implausible ID) and, once a
+robot and its reference have both started, its initial relative pose (T21/Q21) go into one
+update. A robot's factors wait until that relative pose joins it to its tree, and a tree's
+until its joined robots have seen LEDs at two places (before that the system is not
+observable); they go in with the first update that makes it so.
 
 Odometry calibration online: every ``online_calibration_period_s`` the last
 ``ONLINE_CALIB_WINDOW_S`` of estimates are re-solved as a small anchored graph and one joint
@@ -64,18 +65,22 @@ ANCHOR_SIGMA = (0.005, 0.005, 0.005)  # calibration window: prior on its first p
 TIP_ORDERING = True  # full iSAM2: keep the robots' newest poses last (False: GTSAM's default)
 LAG_MARGIN_S = 0.3  # fixed lag: read a pose this long before it leaves the window
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
+RELINEARIZE_SKIP = 10  # iSAM2: check for relinearization every this many updates
 
 
-def _isam2_params() -> gtsam.ISAM2Params:
+def _isam2_params(fixed_lag: bool = False) -> gtsam.ISAM2Params:
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(0.01)
-    params.relinearizeSkip = 1
+    # The relinearization check scans every variable's delta: every 10th update (GTSAM's
+    # default) keeps that O(poses) pass off most updates; accuracy is unchanged on our logs.
+    params.relinearizeSkip = RELINEARIZE_SKIP
     # The estimate of a new pose only needs back-substitution near the root of the Bayes tree;
     # the default wildfire threshold (1e-3) walks most of the history after every update.
     params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(WILDFIRE))
     # The fixed-lag smoother removes factors every update: reuse their slots, or the factor
-    # list (and every pass over it) grows with the run's length.
-    params.findUnusedFactorSlots = True
+    # list (and every pass over it) grows with the run's length. Full iSAM2 never removes
+    # any, and the slot search would scan the whole factor list on every update.
+    params.findUnusedFactorSlots = fixed_lag
     return params
 
 
@@ -89,7 +94,7 @@ class _Engine:
     def __init__(self, fixed_lag_s: float | None) -> None:
         self.lag = fixed_lag_s if fixed_lag_s and fixed_lag_s > 0 else None
         if self.lag:
-            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, _isam2_params())
+            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, _isam2_params(True))
         else:
             self.isam = _isam2()
         self.tips: dict[int, int] = {}  # robot index -> newest key
@@ -159,13 +164,14 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                                      for r in robots}
     filtered = {r.name: np.full((len(r.stamps_ns), 3), np.nan) for r in robots}
     tree_of = {r.name: r.root for r in robots}
-    places: dict[str, set] = {}
-    buffered: dict[str, tuple[gtsam.NonlinearFactorGraph, gtsam.Values, dict, list]] = {}
+    places: dict[str, set] = {}  # LED positions seen by the joined robots of each tree
+    buffered: dict[str, _Batch] = {}  # per tree, until it is observable
+    pending: dict[str, _Batch] = {}  # per robot, until its relative pose joins it to its tree
     live: set[str] = set()
-    links = {child: (ref, child) for ref, child, _, _ in problem.links}
+    ref_of = {child: ref for ref, child, _, _ in problem.links}
     link_factors: dict[str, gtsam.NonlinearFactor] = {}
     started: set[str] = set()
-    linked: set[str] = set()
+    joined: set[str] = set()
     for f, (_, child, _, _) in zip(problem.link_factors(), [lk for lk in problem.links
                                    if problem.robots[lk[0]].observable
                                    and problem.robots[lk[1]].observable], strict=True):
@@ -185,43 +191,57 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         for r, i in group:
             tree_groups.setdefault(tree_of[r.name], []).append((r, i))
         for tree, items in tree_groups.items():
-            g, v, ts, new_nodes = buffered.pop(tree, None) or (
-                gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
+            batch = buffered.pop(tree, None) or _Batch()
             for r, i in items:
+                # A robot's factors wait until its relative pose can join it to its tree (its
+                # reference has started and is joined): alone, one LED leaves it undetermined.
+                into = batch if r.name in joined else pending.setdefault(r.name, _Batch())
                 pred = _predict(problem, r, i, latest[r.name], odo[r.name][0])
                 key = r.key(i)
-                v.insert(key, gtsam.Pose2(*pred))
-                ts[key] = (r.stamps_ns[i] - t_ref) * 1e-9
-                new_nodes.append((r, i))
+                into.values.insert(key, gtsam.Pose2(*pred))
+                into.stamps[key] = (r.stamps_ns[i] - t_ref) * 1e-9
+                into.nodes.append((r, i))
                 if i > 0:
                     raw, _, sig = odo[r.name]
                     z = correct_increments(raw[i - 1:i], r.calibration)[0]
                     s = _calibrated_sigmas(raw[i - 1], sig[i - 1],
                                            CALIB_SIGMA_FITTED if r.name in fitted
                                            else CALIB_SIGMA_UNFITTED)
-                    g.add(gtsam.BetweenFactorPose2(r.key(i - 1), key, gtsam.Pose2(*z),
-                                                   gtsam.noiseModel.Diagonal.Sigmas(s)))
-                else:
-                    started.add(r.name)
-                    for child in [c for c in link_factors if c not in linked]:
-                        if {links[child][0], child} <= started:
-                            g.add(link_factors[child])
-                            linked.add(child)
+                    into.graph.add(gtsam.BetweenFactorPose2(
+                        r.key(i - 1), key, gtsam.Pose2(*z), gtsam.noiseModel.Diagonal.Sigmas(s)))
                 rows = led_rows[r.name].get(i, [])
                 if rows:
                     ok = _gate(problem, r, rows, i, pred)
                     for f in problem.led_factors(r, np.asarray(ok, np.int64)):
-                        g.add(f)
-                    places.setdefault(tree, set()).update(
-                        tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
+                        into.graph.add(f)
+                    into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
                 latest[r.name][i] = pred
-            if tree not in live and len(places.get(tree, ())) < 2:
-                buffered[tree] = (g, v, ts, new_nodes)
+                if i == 0:
+                    started.add(r.name)
+                    for name in _join(started, joined, ref_of, link_factors):
+                        if name in ref_of:
+                            batch.graph.add(link_factors[name])
+                        waited = pending.pop(name, None)
+                        if waited is not None:
+                            # GTSAM's fixed-lag smoother fails ("remove variables ... that are
+                            # not unused") marginalizing poses inserted after newer poses of
+                            # their tree: date the waiting poses to when they join.
+                            waited.stamps = dict.fromkeys(waited.stamps, (stamp - t_ref) * 1e-9)
+                        batch.merge(waited)
+            places.setdefault(tree, set()).update(batch.places)
+            batch.places.clear()
+            if tree not in live and len(places[tree]) < 2:
+                buffered[tree] = batch
                 continue
+            if batch.values.size() == 0:
+                continue
+            if tree not in live:
+                # Same for a tree's first update, which may hold more than the lag's worth.
+                batch.stamps = dict.fromkeys(batch.stamps, (stamp - t_ref) * 1e-9)
             live.add(tree)
             t0 = time.perf_counter()
-            engine.update(g, v, ts)
-            for r, i in new_nodes:
+            engine.update(batch.graph, batch.values, batch.stamps)
+            for r, i in batch.nodes:
                 p = engine.pose(r.key(i))
                 if p is not None:
                     latest[r.name][i] = p
@@ -308,6 +328,44 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         Estimates("online-filtered", results_from(problem, filt), dict(info)),
         Estimates("online", results_from(problem, smoothed), info),
         lat, np.asarray(update_ns, np.int64))
+
+
+@dataclass
+class _Batch:
+    """New factors, values (with their times for the fixed-lag smoother) and nodes not yet
+    given to the engine, and the LED positions they saw."""
+
+    graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    values: gtsam.Values = field(default_factory=gtsam.Values)
+    stamps: dict[int, float] = field(default_factory=dict)
+    nodes: list[tuple[RobotNodes, int]] = field(default_factory=list)
+    places: set = field(default_factory=set)
+
+    def merge(self, other: _Batch | None) -> None:
+        if other is None:
+            return
+        self.graph.push_back(other.graph)
+        self.values.insert(other.values)
+        self.stamps.update(other.stamps)
+        self.nodes.extend(other.nodes)
+        self.places.update(other.places)
+
+
+def _join(started: set[str], joined: set[str], ref_of: dict[str, str],
+          link_factors: dict[str, gtsam.NonlinearFactor]) -> list[str]:
+    """Robots that can now join their tree, in order: a root once it has started, a linked
+    robot once it and its reference have started and the reference has joined."""
+    out: list[str] = []
+    grew = True
+    while grew:
+        grew = False
+        for name in sorted(started - joined):
+            ref = ref_of.get(name)
+            if ref is None or (ref in joined and name in link_factors):
+                joined.add(name)
+                out.append(name)
+                grew = True
+    return out
 
 
 def _events(robots: list[RobotNodes]) -> list[tuple[int, list[tuple[RobotNodes, int]]]]:

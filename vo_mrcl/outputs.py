@@ -348,17 +348,57 @@ def pose_messages(trajectory: Trajectory, frame_id: str = "world") -> list[dict[
     return list(iter_pose_messages(trajectory, frame_id))
 
 
+class _PathPoses:
+    """The poses of a ``nav_msgs/Path`` as numbers; each PoseStamped dict is made on access."""
+
+    def __init__(self, trajectory: Trajectory, frame_id: str, max_poses: int | None) -> None:
+        n = len(trajectory)
+        index = np.arange(n)
+        if max_poses is not None and n > max_poses:
+            index = np.unique(np.linspace(0, n - 1, max_poses).round().astype(int))
+        self.trajectory, self.frame_id, self.index = trajectory, frame_id, index
+        self.quats = yaw_to_quat(trajectory.poses[index, 2]) if n else np.zeros((0, 4))
+
+    def header(self, k: int) -> dict[str, Any]:
+        return {"stamp": _stamp(self.trajectory.stamps_ns[self.index[k]]),
+                "frame_id": self.frame_id}
+
+    def pose(self, k: int) -> dict[str, Any]:
+        i, tr = self.index[k], self.trajectory
+        return _pose_dict(tr.poses[i, 0], tr.poses[i, 1], tr.z_m, self.quats[k])
+
+
+class _LazyPoseStamped:
+    """One PoseStamped of a :class:`_PathPoses`: ``header`` and ``pose`` are made when read.
+
+    mcap_ros2 reads a field as ``msg[name]``, else ``getattr(msg, name)``; so a Path of these
+    serializes as the dicts would, at ~100 bytes a pose instead of ~1.5 KB (issue 7)."""
+
+    __slots__ = ("_k", "_poses")
+
+    def __init__(self, poses: _PathPoses, k: int) -> None:
+        self._poses, self._k = poses, k
+
+    @property
+    def header(self) -> dict[str, Any]:
+        return self._poses.header(self._k)
+
+    @property
+    def pose(self) -> dict[str, Any]:
+        return self._poses.pose(self._k)
+
+
 def path_message(trajectory: Trajectory, frame_id: str = "world",
-                 max_poses: int | None = None) -> dict[str, Any]:
-    """A ``nav_msgs/Path`` of the trajectory, stamped at its last pose."""
+                 max_poses: int | None = None, lazy: bool = False) -> dict[str, Any]:
+    """A ``nav_msgs/Path`` of the trajectory, stamped at its last pose.
+
+    ``lazy``: the poses are objects whose fields are made when the writer reads them (same
+    message, a fifteenth of the memory); else plain dicts."""
     n = len(trajectory)
-    index = np.arange(n)
-    if max_poses is not None and n > max_poses:
-        index = np.unique(np.linspace(0, n - 1, max_poses).round().astype(int))
-    quats = yaw_to_quat(trajectory.poses[index, 2]) if n else np.zeros((0, 4))
-    poses = [{"header": {"stamp": _stamp(trajectory.stamps_ns[i]), "frame_id": frame_id},
-              "pose": _pose_dict(trajectory.poses[i, 0], trajectory.poses[i, 1], trajectory.z_m,
-                                 q)} for i, q in zip(index, quats, strict=True)]
+    path = _PathPoses(trajectory, frame_id, max_poses)
+    poses: list[Any] = [_LazyPoseStamped(path, k) for k in range(len(path.index))]
+    if not lazy:
+        poses = [{"header": p.header, "pose": p.pose} for p in poses]
     end = int(trajectory.stamps_ns[-1]) if n else 0
     return {"header": {"stamp": _stamp(end), "frame_id": frame_id}, "poses": poses}
 
@@ -388,6 +428,10 @@ def led_map_message(scenario: Scenario, stamp_ns: int) -> dict[str, Any]:
     return {"markers": markers}
 
 
+# A message dict, or a function making it (called when the message is written).
+MessageOrMaker = dict[str, Any] | Callable[[], dict[str, Any]]
+
+
 def write_estimates_mcap(
     path: str | Path,
     estimates: Estimates | Sequence[Estimates],
@@ -403,15 +447,17 @@ def write_estimates_mcap(
     names = list(method_topics) if method_topics is not None else [e.method for e in methods]
     # One time-sorted stream per topic, merged lazily: an hour-long run has hundreds of
     # thousands of pose messages, which must not all sit in memory as dicts at once.
-    streams: list[Iterator[tuple[int, str, str, dict[str, Any]]]] = []
+    streams: list[Iterator[tuple[int, str, str, MessageOrMaker]]] = []
 
     def poses(traj: Trajectory, topic: str) -> Iterator[tuple[int, str, str, dict[str, Any]]]:
         for stamp, msg in zip(traj.stamps_ns, iter_pose_messages(traj), strict=True):
             yield int(stamp), topic, "geometry_msgs/PoseWithCovarianceStamped", msg
 
     def one(stamp_ns: int, topic: str, short: str, make: Callable[[], dict[str, Any]]
-            ) -> Iterator[tuple[int, str, str, dict[str, Any]]]:
-        yield int(stamp_ns), topic, short, make()
+            ) -> Iterator[tuple[int, str, str, Callable[[], dict[str, Any]]]]:
+        # The message is made when written, not here: heapq.merge takes the first item of
+        # every stream up front, and a Path as dicts is ~1.5 KB a pose (issue 7).
+        yield int(stamp_ns), topic, short, make
 
     def add_method(est: Estimates, prefix: str, suffix: str) -> None:
         for robot, result in est.robots.items():
@@ -419,7 +465,8 @@ def write_estimates_mcap(
             streams.append(poses(traj, f"{prefix}/{robot}/estimate{suffix}"))
             if len(traj):
                 streams.append(one(traj.stamps_ns[-1], f"{prefix}/{robot}/path{suffix}",
-                                   "nav_msgs/Path", lambda traj=traj: path_message(traj)))
+                                   "nav_msgs/Path",
+                                   lambda traj=traj: path_message(traj, lazy=True)))
 
     add_method(methods[0], "", "")
     for est, name in zip(methods[1:], names[1:], strict=False):
@@ -432,7 +479,8 @@ def write_estimates_mcap(
         if len(tr):
             firsts.append(int(tr.stamps_ns[-1]))
             streams.append(one(tr.stamps_ns[-1], f"/{robot}/truth_path", "nav_msgs/Path",
-                               lambda tr=tr: path_message(tr, max_poses=MAX_TRUTH_PATH_POSES)))
+                               lambda tr=tr: path_message(tr, max_poses=MAX_TRUTH_PATH_POSES,
+                                                          lazy=True)))
     if scenario is not None:
         start = min(firsts, default=0)
         streams.insert(0, one(start, "/led_map", "visualization_msgs/MarkerArray",
@@ -440,7 +488,8 @@ def write_estimates_mcap(
     with LogWriter(path, scenario_text=scenario.text if scenario is not None and scenario.text
                    else None, overwrite=overwrite) as writer:
         for stamp, topic, short, message in heapq.merge(*streams, key=lambda item: item[0]):
-            writer.write_message(topic, short, message, stamp)
+            writer.write_message(topic, short, message() if callable(message) else message,
+                                 stamp)
 
 
 # --- reading back ----------------------------------------------------------------------------
