@@ -272,3 +272,35 @@ def test_led_table_memory_per_observation_is_bounded() -> None:
                        90.0, frame_id="robot2/camera_optical") for i in range(n)])
     assert table.nbytes / n <= 256
     assert table.frame_ids == ("robot2/camera_optical",)  # one string per table, not per row
+
+
+def test_covariance_check_agrees_with_eigenvalues() -> None:
+    """The per-message PD check (LDL^T pivots) against numpy's eigenvalues, near-singular and
+    indefinite matrices included."""
+    from vo_mrcl.observations import _valid_covariance
+
+    def reference(values: tuple[float, ...], n: int) -> bool:
+        c = np.asarray(values, float)
+        if not np.all(np.isfinite(c)):
+            return False
+        if not np.any(c):
+            return True
+        c = c.reshape(n, n)
+        if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12 * float(np.max(np.abs(c)))):
+            return False
+        return bool(np.all(np.linalg.eigvalsh(c) > 0))
+
+    rng = np.random.default_rng(7)
+    outcomes = set()
+    for k in range(4000):
+        n = 2 + k % 2
+        A = rng.normal(size=(n, n))
+        M = [A @ A.T, A + A.T, A, np.outer(A[0], A[0]) + 1e-9 * np.eye(n)][k % 4]
+        values = tuple(float(v) for v in M.ravel())
+        expected = reference(values, n)
+        assert _valid_covariance(values, n) == expected, M
+        outcomes.add(expected)
+    assert outcomes == {True, False}
+    assert _valid_covariance((0.0,) * 9, 3)  # zeros: use the default
+    assert not _valid_covariance((1.0, 0.0, 0.0, float("nan")), 2)
+    assert not _valid_covariance((1.0, 0.5, 0.4, 1.0), 2)  # not symmetric

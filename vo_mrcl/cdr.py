@@ -15,7 +15,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 
-from vo_mrcl.geometry import quat_to_yaw
+from vo_mrcl.geometry import yaw_of_quat
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry, Record
 from vo_mrcl.schemas import DEFINITIONS
 
@@ -75,7 +75,7 @@ def decode_odometry(robot: str, data: bytes) -> Odometry:
     v, _, _, _, _, w = struct.unpack_from(e + "6d", data, pos)
     if pos + 8 * (6 + 36) > len(data):
         raise ValueError("truncated Odometry")
-    return Odometry(robot, stamp, x, y, float(quat_to_yaw((qx, qy, qz, qw))), v, w)
+    return Odometry(robot, stamp, x, y, yaw_of_quat(qx, qy, qz, qw), v, w)
 
 
 def decode_led(robot: str, data: bytes) -> LedObservation:

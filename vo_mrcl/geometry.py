@@ -7,6 +7,8 @@ Conventions (see docs/log-format.md): quaternions are ``quat_xyzw``; a planar po
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -67,6 +69,11 @@ def quat_to_yaw(quat_xyzw: ArrayLike) -> FloatArray:
     q = np.asarray(quat_xyzw, dtype=float)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def yaw_of_quat(x: float, y: float, z: float, w: float) -> float:
+    """:func:`quat_to_yaw` of one quaternion, without numpy (per-message decoding)."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 # --- SE(2) -------------------------------------------------------------------------------------

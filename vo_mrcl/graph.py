@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from vo_mrcl import factors
 from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, se2_inverse, wrap_angle
-from vo_mrcl.observations import Observations, RobotObservations
+from vo_mrcl.observations import LedTable, Observations, RobotObservations
 from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
 
 Progress = Callable[[float], None]
@@ -116,11 +116,11 @@ class RobotNodes:
 def node_stamps(ro: RobotObservations, node_rate_hz: float) -> NDArray[np.int64]:
     """Node times of one robot (see the module docstring), sorted and unique."""
     cam = ro.camera
-    led_t = np.array([ro.pixel_stamp_ns(o) for o in ro.leds], np.int64)
-    led_frames = {o.stamp_ns for o in ro.leds}
+    led_t = ro.pixel_stamps_ns()
+    table = LedTable.of(ro.robot, ro.leds)
     middle = round((0.5 * cam.readout_s + 0.5 * cam.exposure_s) * 1e9)
-    frames = np.array([s + middle for s in ro.frame_stamps_ns if int(s) not in led_frames],
-                      np.int64)
+    frame_t = np.asarray(ro.frame_stamps_ns, np.int64)
+    frames = frame_t[~np.isin(frame_t, table.stamps_ns)] + middle
     t = np.unique(np.concatenate([led_t, frames]))
     step = round(1e9 / node_rate_hz)
     lo, hi = ro.odometry.start_ns, ro.odometry.end_ns
@@ -151,38 +151,37 @@ def footprints_in_base(camera, kind: NDArray[np.int64], value: FloatArray, led_z
 
 def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenario,
                      noise: NoiseSettings) -> LedMeasurements:
-    """LED measurements of one robot, attached to their nodes."""
-    rows: list[tuple] = []
-    for obs in ro.leds:
-        led = scenario.leds[obs.led_id]
-        world = np.asarray(led.position_world_m, float)
-        t = ro.pixel_stamp_ns(obs)
-        node = int(np.searchsorted(stamps_ns, t))
-        if obs.has_pixels:
-            cov = obs.pixel_cov
-            if not np.any(cov):
-                cov = np.eye(2) * noise.pixel_sigma ** 2
-            # A front end fitting a clean simulated disk can claim 0.005 px; model errors do
-            # not shrink that far, and such weights make the system ill-conditioned.
-            cov = cov + np.eye(2) * noise.pixel_sigma_floor ** 2
-            kind, value = 0, np.array([obs.u, obs.v])
-        else:
-            p = np.asarray(obs.position_camera_m, float)
-            pcov = obs.position_cov
-            if not np.any(pcov):
-                pcov = np.eye(3) * noise.position_camera_sigma ** 2
-            if p[2] <= factors.MIN_DEPTH_M:
-                continue
-            value, cov = factors.position_camera_measurement(p, pcov)
-            kind = 1
-        rows.append((node, world, kind, value, cov, obs.led_id))
-    if not rows:
-        z2 = np.zeros((0, 2))
-        return LedMeasurements(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64),
-                               z2, np.zeros((0, 2, 2)), z2, np.zeros(0, np.int64))
-    cols = list(zip(*rows, strict=True))
-    node, world, kind = np.array(cols[0], np.int64), np.array(cols[1]), np.array(cols[2], np.int64)
-    value, cov, ids = np.array(cols[3]), np.array(cols[4]), np.array(cols[5], np.int64)
+    """LED measurements of one robot, attached to their nodes (columns of its LED table)."""
+    m = LedTable.of(ro.robot, ro.leds)
+    n = len(m)
+    node = np.searchsorted(stamps_ns, ro.pixel_stamps_ns()).astype(np.int64)
+    ids = m.led_ids.astype(np.int64)
+    world = np.array([scenario.leds[int(i)].position_world_m for i in ids], float).reshape(n, 3)
+    pixels = np.isfinite(m.u) & np.isfinite(m.v)
+    kind = np.where(pixels, 0, 1).astype(np.int64)
+    value = np.zeros((n, 2))
+    cov = np.zeros((n, 2, 2))
+    # Pixels: the message's covariance (zeros = the scenario default) plus a floor: a front
+    # end fitting a clean simulated disk can claim 0.005 px; model errors do not shrink that
+    # far, and such weights make the system ill-conditioned.
+    value[pixels] = np.c_[m.u, m.v][pixels]
+    pix_cov = m.pixel_covariance.reshape(n, 2, 2).copy()
+    default = ~np.any(m.pixel_covariance != 0, axis=1)
+    pix_cov[default] = np.eye(2) * noise.pixel_sigma ** 2
+    cov[pixels] = pix_cov[pixels] + np.eye(2) * noise.pixel_sigma_floor ** 2
+    # No pixels: position_camera (in front of the camera) with its covariance, as normalized
+    # coordinates.
+    keep = pixels.copy()
+    for j in np.flatnonzero(~pixels):
+        p = m.position_camera_m[j]
+        if p[2] <= factors.MIN_DEPTH_M:
+            continue
+        pcov = m.position_covariance[j].reshape(3, 3)
+        if not np.any(pcov):
+            pcov = np.eye(3) * noise.position_camera_sigma ** 2
+        value[j], cov[j] = factors.position_camera_measurement(p, pcov)
+        keep[j] = True
+    node, world, kind, value, cov, ids = (a[keep] for a in (node, world, kind, value, cov, ids))
     foot = footprints_in_base(ro.camera, kind, value, world[:, 2])
     ok = np.all(np.isfinite(foot), axis=1)
     return LedMeasurements(node[ok], world[ok], kind[ok], value[ok], cov[ok], foot[ok], ids[ok])

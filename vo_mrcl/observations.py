@@ -12,6 +12,7 @@ LED observation and 32 per odometry or ground-truth sample.
 from __future__ import annotations
 
 import dataclasses
+import math
 from array import array
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 
 from vo_mrcl.errors import LogError
 from vo_mrcl.estimates import Trajectory
-from vo_mrcl.geometry import FloatArray, interpolate_se2, quat_to_rotation
+from vo_mrcl.geometry import FloatArray, interpolate_se2, quat_to_rotation, yaw_of_quat
 from vo_mrcl.logio import LogReader, topic_for
 from vo_mrcl.records import (
     CameraInfo,
@@ -403,7 +404,8 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
                     _add_led(a, obs, scenario)
         elif isinstance(record, GroundTruth):
             a.gt_ns.append(record.stamp_ns)
-            a.gt.extend(record.pose.tolist())
+            position, q = record.position_m, record.quat_xyzw
+            a.gt.extend((position[0], position[1], yaw_of_quat(*q)))
         if progress is not None and time_range and count - last_report >= 2000:
             last_report = count
             span = max(1, time_range[1] - time_range[0])
@@ -535,16 +537,31 @@ def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
 
 
 def _valid_covariance(values: tuple[float, ...], n: int) -> bool:
-    """All zero (= use the default), or a finite symmetric positive-definite n x n matrix."""
-    c = np.asarray(values, dtype=float)
-    if c.size != n * n or not np.all(np.isfinite(c)):
+    """All zero (= use the default), or a finite symmetric positive-definite n x n matrix
+    (n = 2 or 3; row-major). Plain arithmetic: it runs for every message."""
+    if len(values) != n * n or not all(map(math.isfinite, values)):
         return False
-    if not np.any(c):
+    if not any(values):
         return True
-    c = c.reshape(n, n)
-    if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12 * float(np.max(np.abs(c)))):
+    m = [float(v) for v in values]
+    scale = max(map(abs, m))
+    for i in range(n):
+        for j in range(i):
+            upper, lower = m[i + n * j], m[j + n * i]
+            if abs(upper - lower) > 1e-12 * scale + 1e-6 * min(abs(upper), abs(lower)):
+                return False
+    # Positive definite <=> every pivot of the LDL^T factorization (lower triangle) is > 0.
+    if n == 2:
+        a, b, d = m[0], m[2], m[3]
+        return a > 0 and d - b * b / a > 0
+    a, b, d, c, e, f = m[0], m[3], m[4], m[6], m[7], m[8]
+    if not a > 0:
         return False
-    return bool(np.all(np.linalg.eigvalsh(c) > 0))
+    d2 = d - b * b / a
+    if not d2 > 0:
+        return False
+    e2 = e - c * b / a
+    return f - c * c / a - e2 * e2 / d2 > 0
 
 
 def _sanitized(obs: LedObservation, camera: Camera, a: _Collector) -> LedObservation | None:
