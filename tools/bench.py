@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                "command": "python tools/bench.py " + " ".join(sys.argv[1:] if argv is None
                                                                else argv),
                "machine": machine(), "quick": quick, "repeat": repeat,
-               "noise": bg.BENCH_NOISE, "accuracy": {}, "speed": {}}
+               "noise": bg.SMALL_NOISE, "accuracy": {}, "speed": {}}
     with tempfile.TemporaryDirectory() as tmp:
         cache = args.cache or Path(tmp)
         cache.mkdir(parents=True, exist_ok=True)
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             path = make_log(cache, name, scen, proto, 0, dur, drop, **sim)
             sim_t = time.perf_counter() - t
             obs, read_s = bg.read(path)
-            obs = bg.with_noise(obs)
+            obs = bg.with_noise(obs, bg.SMALL_NOISE)
             log(f"{label}: simulated in {sim_t:.1f} s, read in {read_s:.1f} s "
                 f"({duration_s(obs):.0f} s of log)")
             acc[label] = {"log_s": duration_s(obs), "read_s": read_s,
@@ -227,13 +227,14 @@ def main(argv: list[str] | None = None) -> int:
                 long_obs = obs
         for n in (3, 10):
             obs = bg.with_noise(gs.simulate(gs.scenario(n), gs.moving_paths(n, sim_s),
-                                            wheel_errors=[(0.01, 0.01)] * n))
+                                            wheel_errors=[(0.01, 0.01)] * n), bg.SMALL_NOISE)
             label = f"{n} robots, {sim_s:.0f} s (in-memory)"
             log(label)
             acc[label] = {"log_s": duration_s(obs), "methods": run_methods(obs),
                           "peak_rss_mb": peak_rss_mb()}
         paths = gs.moving_paths(2, sim_s, seed=3)
-        obs = bg.with_noise(gs.simulate(gs.scenario(2), paths, seed=3, wrong_id_fraction=0.08))
+        obs = bg.with_noise(gs.simulate(gs.scenario(2), paths, seed=3, wrong_id_fraction=0.08),
+                            bg.SMALL_NOISE)
         label = f"outliers 8 % wrong IDs, {sim_s:.0f} s (in-memory)"
         log(label)
         acc[label] = {"log_s": duration_s(obs), "methods": run_methods(obs),
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         if not quick:
             log("simulating a 2600 s log for the 50k-pose point")
             p = make_log(cache, "moving_2600", "paper_two_robot.toml", "moving", 0, 2600.0)
-            big = bg.with_noise(bg.read(p)[0])
+            big = bg.with_noise(bg.read(p)[0], bg.SMALL_NOISE)
         scaling = []
         for poses in sizes:
             rate = sum(len(r.frame_stamps_ns) for r in big.robots.values()) / duration_s(big)
@@ -278,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         sp["robot_scaling"] = {"duration_s": fixed, "rows": []}
         for n in (2, 5, 10, 20):
             obs = bg.with_noise(gs.simulate(gs.scenario(n), gs.moving_paths(n, fixed, seed=5),
-                                            seed=5, wheel_errors=[(0.01, 0.01)] * n))
+                                            seed=5, wheel_errors=[(0.01, 0.01)] * n),
+                                bg.SMALL_NOISE)
             row = {"robots": n}
             for m, fn in (("closed-form", lambda o=obs: solve_closed_form(o)),
                           ("graph", lambda o=obs: smooth_graph(o, covariances=False)),

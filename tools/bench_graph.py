@@ -65,9 +65,9 @@ def matched_noise(wheel_noise: float) -> dict[str, float]:
                 odom_sigma_lateral_per_sqrt_m=0.0005)
 
 
-# The static log has no random wheel error (only the 0.5 % radius errors, which the graph
+# Logs without random wheel error (the static one: only the 0.5 % radius errors, which the graph
 # estimates): a small odometry noise model.
-STATIC_NOISE = dict(odom_sigma_xy_floor=1e-5, odom_sigma_yaw_floor=1e-5,
+SMALL_NOISE = dict(odom_sigma_xy_floor=1e-5, odom_sigma_yaw_floor=1e-5,
                     odom_sigma_xy_per_sqrt_m=0.002, odom_sigma_yaw_per_sqrt_m=0.002,
                     odom_sigma_yaw_per_sqrt_rad=0.002, odom_sigma_lateral_per_sqrt_m=0.0005)
 
@@ -285,7 +285,7 @@ def main() -> None:
     args.cache.mkdir(parents=True, exist_ok=True)
     long_s = 240.0 if args.quick else 1200.0
     R: dict = {"machine": machine(), "wheel_noise_per_sqrt_m": WHEEL_NOISE,
-                "noise": {"moving": matched_noise(WHEEL_NOISE), "static": STATIC_NOISE}}
+                "noise": {"moving": matched_noise(WHEEL_NOISE), "static": SMALL_NOISE}}
     t_all = time.perf_counter()
 
     def log(msg: str) -> None:
@@ -296,7 +296,7 @@ def main() -> None:
     p = make_log(args.cache, "static_wheel05", PAPER.read_text(), "static", None,
                  wheel_radius_error_left=0.005, wheel_radius_error_right=-0.005)
     obs, _ = read(p)
-    R["static"] = run_pair(with_noise(obs, STATIC_NOISE))
+    R["static"] = run_pair(with_noise(obs, SMALL_NOISE))
 
     log(f"moving {long_s:.0f} s, 1.5 % odometry scale error")
     long_path = make_log(args.cache, f"moving_{long_s:.0f}_scale15", PAPER.read_text(),
