@@ -283,11 +283,8 @@ class RobotObservations:
 
     def pixel_stamps_ns(self) -> NDArray[np.int64]:
         """:meth:`pixel_stamp_ns` of every observation in ``leds``, (N,) int64, same values."""
-        if isinstance(self.leds, LedTable):
-            stamps, v = self.leds.stamps_ns, self.leds.v
-        else:  # any sequence (tests and tools filter with lists)
-            stamps = np.array([o.stamp_ns for o in self.leds], np.int64)
-            v = np.array([o.v for o in self.leds], float)
+        table = LedTable.of(self.robot, self.leds)  # tests and tools may pass lists
+        stamps, v = table.stamps_ns, table.v
         half = 0.5 * self.camera.exposure_s
         # Same float operations as pixel_stamp_ns, and np.rint rounds half to even as round().
         offset_s = np.where(np.isfinite(v), v * self.camera.row_time_s + half, half)
