@@ -539,15 +539,18 @@ class Problem:
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
 
-        lin = graph.linearize(values)
-        S = lin.sparseJacobian_()
+        # Only the sparse matrix is kept: the linearized graph and the triplets go before the
+        # factorization, which is this step's (and the whole batch's) memory peak.
+        S = graph.linearize(values).sparseJacobian_()
         rows, cols, vals = S[0].astype(np.int64) - 1, S[1].astype(np.int64) - 1, S[2]
+        del S
         n = values.dim()
         m = int(rows.max()) + 1
         is_b = cols == n
         b = np.zeros(m)
         b[rows[is_b]] = vals[is_b]
         A = sp.csc_matrix((vals[~is_b], (rows[~is_b], cols[~is_b])), shape=(m, n))
+        del rows, cols, vals, is_b
         # Calibration columns: odometry rows of robot k come first in its block of factors.
         R = len(tree)
         At_rows, At_cols, At_vals = [], [], []
