@@ -3,15 +3,14 @@ with vo_mrcl's LogReader and, for copied topics, with rosbags' own MCAP reader."
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from tool_modules import load_tool
 
 from vo_mrcl.errors import ScenarioError
 from vo_mrcl.logio import LogReader
@@ -28,15 +27,7 @@ from vo_mrcl.scenario import parse_scenario
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("convert_bag", ROOT / "tools" / "convert_bag.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["convert_bag"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-cb = _load_tool()
+cb = load_tool("convert_bag")
 
 LED_ROS1 = ("std_msgs/Header header\nuint32 led_id\ngeometry_msgs/Point position_world\n"
             "geometry_msgs/Point position_camera\nfloat64 u\nfloat64 v\nfloat64 radius\n"

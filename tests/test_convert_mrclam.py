@@ -6,32 +6,21 @@ scenario's parsed extrinsic) rather than the converter's helpers, so a converter
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from tool_modules import load_tool
 
 from vo_mrcl.logio import LogReader
 from vo_mrcl.records import LedObservation, Odometry, StaticTransform
 from vo_mrcl.scenario import parse_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("convert_mrclam", ROOT / "tools" /
-                                                  "convert_mrclam.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["convert_mrclam"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-cm = _load_tool()
+cm = load_tool("convert_mrclam")
 
 # --- independent helpers ------------------------------------------------------------------------
 

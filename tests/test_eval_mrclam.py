@@ -2,28 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from tool_modules import load_tool
 
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import se2_between, se2_compose
 from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations
 
-ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("eval_mrclam", ROOT / "tools" / "eval_mrclam.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["eval_mrclam"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _observations():
@@ -42,7 +32,7 @@ def _observations():
 
 
 def test_dead_reckoning_with_exact_odometry_is_the_truth():
-    tool = _tool()
+    tool = load_tool("eval_mrclam")
     obs = _observations()
     est = tool.dead_reckoning(obs, step=1)
     tr = est.robots["robot1"].trajectory
@@ -53,7 +43,7 @@ def test_dead_reckoning_with_exact_odometry_is_the_truth():
 
 
 def test_score_of_a_known_offset():
-    tool = _tool()
+    tool = load_tool("eval_mrclam")
     obs = _observations()
     truth = obs.ground_truth["robot1"]
     # Every other second of the log only, 3 cm off in x and 4 cm in y: 5 cm everywhere.
@@ -76,7 +66,7 @@ def test_score_of_a_known_offset():
 
 @pytest.mark.skipif(not REAL_DATA.is_dir(), reason=f"MRCLAM Dataset 6 not found at {REAL_DATA}")
 def test_real_data_short_run(tmp_path):
-    tool = _tool()
+    tool = load_tool("eval_mrclam")
     rc = tool.main(["--data", str(REAL_DATA), "--out", str(tmp_path), "--duration", "20",
                     "--variants", "all", "--methods", "dead-reckoning,ekf,closed-form"])
     assert rc == 0
@@ -91,7 +81,7 @@ def test_real_data_short_run(tmp_path):
 
 
 def test_missing_data_is_a_one_line_error(tmp_path, capsys):
-    tool = _tool()
+    tool = load_tool("eval_mrclam")
     assert tool.main(["--data", str(tmp_path / "nope"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import resource
 import sys
@@ -44,12 +43,11 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import bench_graph as bg  # noqa: E402
 import graph_sim as gs  # noqa: E402
-from machine import machine  # noqa: E402
+from machine import machine, write_results  # noqa: E402
 
 from vo_mrcl.batch import smooth_graph  # noqa: E402
 from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
 from vo_mrcl.ekf import run_ekf  # noqa: E402
-from vo_mrcl.estimates import write_text_atomic  # noqa: E402
 from vo_mrcl.observations import Observations  # noqa: E402
 from vo_mrcl.online import run_online  # noqa: E402
 from vo_mrcl.scenario import load_scenario  # noqa: E402
@@ -297,10 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     sp["peak_rss_mb"] = peak_rss_mb()
     R["total_s"] = time.perf_counter() - t_all
     R["machine"]["loadavg_end"] = os.getloadavg()
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "bench.json", json.dumps(R, indent=1, default=float))
     md = markdown(R)
-    write_text_atomic(args.out / "bench.md", md)
+    write_results(args.out, "bench", R, md)
     print(md)
     log(f"wrote {args.out}/bench.json and .md")
     return 0

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -25,12 +24,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 sys.path.insert(0, str(ROOT / "tools"))
-from machine import machine  # noqa: E402
+from machine import machine, write_results  # noqa: E402
 
 from vo_mrcl.batch import smooth_graph  # noqa: E402
 from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
 from vo_mrcl.estimates import Trajectory  # noqa: E402
-from vo_mrcl.geometry import se2_between  # noqa: E402
+from vo_mrcl.geometry import interpolate_se2, se2_between  # noqa: E402
 from vo_mrcl.graph import build_problem  # noqa: E402
 from vo_mrcl.logio import LogReader  # noqa: E402
 from vo_mrcl.metrics import pose_errors  # noqa: E402
@@ -202,7 +201,6 @@ def nees(est, obs: Observations) -> float:
         if tr.covariances is None or name not in obs.ground_truth:
             continue
         e = pose_errors(tr, obs.ground_truth[name])
-        from vo_mrcl.geometry import interpolate_se2
         truth = interpolate_se2(obs.ground_truth[name].stamps_ns,
                                 obs.ground_truth[name].poses, e.stamps_ns)
         d = tr.poses[e.index, :2] - truth[:, :2]
@@ -263,16 +261,19 @@ def isam2_chain_reference(poses: int = 20000) -> dict:
             "last_1000_p50_ms": 1e3 * float(np.median(a[-1000:]))}
 
 
-def run_pair(obs: Observations) -> dict:
+def run_pair(obs: Observations, minutes: bool = False) -> dict:
     t = time.perf_counter()
     est = smooth_graph(obs)
     t_graph = time.perf_counter() - t
     cf = solve_closed_form(obs)
     g, c = errors_mm(est, obs), errors_mm(cf, obs)
-    return {"graph": g, "closed_form": c, "graph_mean_mm": mean_of(g),
-            "closed_form_mean_mm": mean_of(c), "graph_s": t_graph,
-            "rejected": {n: r.rejected_observations for n, r in est.robots.items()},
-            "calibration": est.info.get("calibration"), "nees": nees(est, obs)}
+    out = {"graph": g, "closed_form": c, "graph_mean_mm": mean_of(g),
+           "closed_form_mean_mm": mean_of(c), "graph_s": t_graph,
+           "rejected": {n: r.rejected_observations for n, r in est.robots.items()},
+           "calibration": est.info.get("calibration"), "nees": nees(est, obs)}
+    if minutes:
+        out["minutes"] = minute_means(est, obs)
+    return out
 
 
 def main() -> None:
@@ -305,8 +306,7 @@ def main() -> None:
     t0 = time.perf_counter()
     obs_long, t_read = read(long_path)
     obs_long = with_noise(obs_long)
-    moving = run_pair(obs_long)
-    moving["minutes"] = minute_means(smooth_graph(obs_long, covariances=False), obs_long)
+    moving = run_pair(obs_long, minutes=True)
     moving["read_s"] = t_read
     moving["batch_total_s_incl_read"] = t_read + moving["graph_s"]
     moving["wall_incl_closed_form_s"] = time.perf_counter() - t0
@@ -424,8 +424,7 @@ def main() -> None:
     R["isam2_chain_reference"] = isam2_chain_reference(6000 if args.quick else 20000)
     R["total_s"] = time.perf_counter() - t_all
     R["machine"]["loadavg_end"] = os.getloadavg()
-    (args.out / "bench_graph.json").write_text(json.dumps(R, indent=1, default=float))
-    (args.out / "bench_graph.md").write_text(markdown(R))
+    write_results(args.out, "bench_graph", R, markdown(R))
     log(f"wrote {args.out}/bench_graph.json and .md")
 
 

@@ -26,8 +26,6 @@ prints the Markdown table. Exit 2 with one line if the dataset is missing.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import json
 import sys
 import tempfile
 import time
@@ -36,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, write_text_atomic
+from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import interpolate_se2, se2_compose, se2_inverse
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import coverage_fraction, pose_errors
@@ -44,21 +42,13 @@ from vo_mrcl.observations import Observations, collect
 from vo_mrcl.scenario import parse_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import machine
+import convert_mrclam
+from machine import machine, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 TIME_BIN_NS = 500_000_000
 METHODS = ("dead-reckoning", "closed-form", "ekf", "graph", "online")
 VARIANTS = {"all": False, "one": True}  # name -> --one-at-a-time
-
-
-def _converter():
-    spec = importlib.util.spec_from_file_location("convert_mrclam",
-                                                  ROOT / "tools" / "convert_mrclam.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["convert_mrclam"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def dead_reckoning(observations: Observations, step: int = 5) -> Estimates:
@@ -197,9 +187,8 @@ def markdown(R: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    conv = _converter()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=conv.DEFAULT_DATA)
+    ap.add_argument("--data", type=Path, default=convert_mrclam.DEFAULT_DATA)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "mrclam_eval")
     ap.add_argument("--duration", type=float, default=None,
                     help="seconds from the common start (default: the whole recording)")
@@ -230,8 +219,8 @@ def main(argv: list[str] | None = None) -> int:
                "command": "python tools/eval_mrclam.py " + " ".join(argv or sys.argv[1:]),
                "machine": machine(), "variants": {}}
     try:
-        dataset = conv.load_dataset(args.data)
-    except conv.ConversionError as err:
+        dataset = convert_mrclam.load_dataset(args.data)
+    except convert_mrclam.ConversionError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
@@ -240,8 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         for variant in variants:
             one = VARIANTS[variant]
             path = folder / f"mrclam6_{variant}.mcap"
-            options = conv.ConversionOptions(duration_s=args.duration, one_at_a_time=one)
-            summary, _ = conv.convert(dataset, path, options, overwrite=True)
+            options = convert_mrclam.ConversionOptions(duration_s=args.duration, one_at_a_time=one)
+            summary, _ = convert_mrclam.convert(dataset, path, options, overwrite=True)
             R["duration_s"] = (summary.end_ns - summary.start_ns) * 1e-9
             log(f"converted {variant} sightings in {summary.seconds:.1f} s -> {path}")
             t0 = time.perf_counter()
@@ -257,10 +246,8 @@ def main(argv: list[str] | None = None) -> int:
                 "sightings": leds, "read_s": read_s,
                 "methods": run_methods(obs, methods, log)}
     R["total_s"] = time.perf_counter() - t_all
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "mrclam_eval.json", json.dumps(R, indent=1, default=float))
     md = markdown(R)
-    write_text_atomic(args.out / "mrclam_eval.md", md)
+    write_results(args.out, "mrclam_eval", R, md)
     print(md)
     log(f"wrote {args.out}/mrclam_eval.json and .md")
     return 0

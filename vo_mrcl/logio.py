@@ -111,7 +111,7 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publis
 _OP_MESSAGE = 0x05
 
 
-def _chunk_messages(chunk: Chunk) -> list[Message]:
+def _parse_chunk(chunk: Chunk) -> list[Message]:
     """The Message records of one chunk, CRC-checked. One struct unpack per message: mcap's
     own chunk reader reads every field through a stream object, several times slower."""
     if chunk.compression == "zstd":
@@ -307,7 +307,7 @@ class LogReader:
             self._file.seek(index.chunk_start_offset + 1 + 8)
             body = io.BytesIO(self._file.read(index.chunk_length - 9))
             chunk = Chunk.read(ReadDataStream(body))
-            return _chunk_messages(chunk)
+            return _parse_chunk(chunk)
         except _DAMAGE as err:
             self.warnings.append(
                 f"{self.path}: chunk at byte {index.chunk_start_offset} "
