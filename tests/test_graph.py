@@ -9,7 +9,7 @@ import graph_sim as gs
 import numpy as np
 import pytest
 
-from vo_mrcl.batch import smooth_graph
+from vo_mrcl.batch import forward_seeds, smooth_graph
 from vo_mrcl.graph import (
     NO_CALIBRATION,
     build_problem,
@@ -158,8 +158,12 @@ def test_wrong_id_outliers_cost_little_accuracy() -> None:
 def test_seed_gate_counts_rejections() -> None:
     sc = gs.scenario(2)
     obs = gs.simulate(sc, gs.moving_paths(2, 20.0, seed=5), seed=5, wrong_id_fraction=0.1)
-    pr = build_problem(obs)
-    assert sum(r.rejected for r in pr.robots.values()) > 0
+    pr = build_problem(obs, forward_seeds(obs))
+    gate = pr.info["seed_gate"]
+    assert gate["rejected"] == sum(r.rejected for r in pr.robots.values()) > 0
+    n = sum(len(r.leds) for r in pr.robots.values())
+    assert gate["accepted"] + gate["accepted_by_id"] + gate["rejected"] == n
+    assert gate["rejected"] < 0.3 * n  # 10 % wrong: the gate does not throw away good data
     assert all(len(odometry_increments(r.odom)) == len(r.stamps_ns) - 1
                for r in pr.robots.values())
 

@@ -17,7 +17,7 @@ import numpy as np
 from vo_mrcl.errors import EstimationError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import FloatArray, interpolate_se2, wrap_angle
-from vo_mrcl.graph import Problem, RobotNodes, build_problem
+from vo_mrcl.graph import Problem, RobotNodes, build_problem, footprint_gate
 from vo_mrcl.observations import Observations
 
 Progress = Callable[[float], None]
@@ -44,6 +44,16 @@ def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
         return {}
     return {name: res.trajectory for name, res in est.robots.items()
             if res.status == "ok" and len(res.trajectory) >= 2}
+
+
+def forward_seeds(observations: Observations) -> dict[str, Trajectory]:
+    """Seeds from a forward pass of the EKF (:mod:`vo_mrcl.ekf`): causal, statistically gated
+    and re-localizing, with the covariance that gates the batch's LED observations."""
+    from vo_mrcl.ekf import solve_ekf
+
+    est = solve_ekf(observations)
+    return {name: res.trajectory for name, res in est.robots.items()
+            if res.status != "unlocalized" and len(res.trajectory)}
 
 
 def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
@@ -120,6 +130,21 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
 
 
+class _IndeterminateError(Exception):
+    """GTSAM found the tree's linear system indeterminate (internal: becomes a status)."""
+
+
+def _solve_or_none(problem: Problem, tree: list[RobotNodes], covariances: bool
+                   ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
+    try:
+        return solve_tree(problem, tree, covariances)
+    except RuntimeError as err:
+        # GTSAM spells it "Indeterminant" in older and "Indeterminate" in newer releases.
+        if "ndetermin" not in str(err):
+            raise EstimationError(f"graph: the optimizer failed ({err})") from err
+        raise _IndeterminateError() from err
+
+
 def unlocalized_reason(r: RobotNodes) -> str:
     """Why ``r`` has no estimate; says so when the outlier gates rejected every LED of it."""
     reason = r.reason or "not solved"
@@ -136,6 +161,8 @@ def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArra
     for name, r in problem.robots.items():
         gaps = r.no_led_intervals(NO_LED_GAP_NS) if len(r.stamps_ns) else np.zeros((0, 2),
                                                                                     np.int64)
+        if name in solved and len(r.leds) and not np.any(r.leds.active):
+            solved = {k: v for k, v in solved.items() if k != name}  # no LED supports it
         if name not in solved:
             out[name] = RobotResult(Trajectory.empty(name), status="unlocalized",
                                     reason=unlocalized_reason(r),
@@ -167,7 +194,7 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     """
     t0 = time.perf_counter()
     cf = closed_form_seeds(observations)
-    problem = build_problem(observations)
+    problem = build_problem(observations, forward_seeds(observations))
     for r in problem.active:
         if r.name in cf:
             P = _seed_at(cf[r.name], r.stamps_ns)
@@ -180,16 +207,27 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     t_build = time.perf_counter()
     solved: dict[str, tuple[FloatArray, FloatArray | None]] = {}
     trees = trees_of(problem)
+    fallback: Problem | None = None
     for i, tree in enumerate(trees):
         try:
-            solved.update(solve_tree(problem, tree, covariances))
-        except RuntimeError as err:
-            # GTSAM spells it "Indeterminant" in older and "Indeterminate" in newer releases.
-            if "ndetermin" not in str(err):
-                raise EstimationError(f"graph: the optimizer failed ({err})") from err
-            for r in tree:
-                r.reason = ("the graph is underdetermined (indeterminant linear system); "
-                            "the LED observations do not fix this robot")
+            solved.update(_solve_or_none(problem, tree, covariances))
+        except _IndeterminateError:
+            # The forward seed can accept observations that contradict the relative poses
+            # (e.g. a robot whose every ID is wrong): fall back to the odometry alignment,
+            # whose footprint gate rejects them.
+            if fallback is None:
+                fallback = build_problem(observations)
+            names = {r.name for r in tree}
+            tree_fb = [r for t in trees_of(fallback) for r in t if r.name in names]
+            footprint_gate(fallback, tree_fb, observations.scenario.solver.gate_distance_m)
+            for r in tree_fb:
+                problem.robots[r.name] = r
+            try:
+                solved.update(_solve_or_none(fallback, tree_fb, covariances))
+            except _IndeterminateError:
+                for r in tree_fb:
+                    r.reason = ("the graph is underdetermined (indeterminant linear system); "
+                                "the LED observations do not fix this robot")
         if progress is not None:
             progress((i + 1) / len(trees))
     t_end = time.perf_counter()
@@ -199,6 +237,6 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
         "poses": int(sum(len(r.stamps_ns) for r in problem.active)),
         "led_factors": int(sum(int(r.leds.active.sum()) for r in problem.active)),
         "calibration": {r.name: [float(v) for v in r.calibration] for r in problem.active},
-        "seed": "closed_form+odometry" if cf else "odometry",
+        "seed": "ekf+closed_form" if cf else "ekf",
     })
     return Estimates("graph", results_from(problem, solved), info)

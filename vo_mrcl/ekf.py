@@ -16,9 +16,10 @@ tree and get their own filter.
 - Update: every LED observation through the graph's measurement model (:mod:`vo_mrcl.factors`:
   pixels, eqs. 1-5, or ``position_camera`` as normalized coordinates), its analytic Jacobian
   moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
-  Innovations whose squared Mahalanobis norm exceeds ``GATE_CHI2`` (chi-square, 2 dof, 99.9 %)
-  are rejected and counted. A robot whose LEDs fail the gate ``RESET_AFTER_REJECTIONS`` times
-  in a row is considered lost: its pose uncertainty is widened by ``RESET_SIGMA`` and its
+  Innovations whose squared Mahalanobis norm exceeds the chi-square quantile of
+  ``[solver] gate_probability`` (2 dof) are rejected and counted. A robot whose LEDs fail the
+  gate ``RESET_AFTER_REJECTIONS`` times in a row is considered lost: its pose uncertainty is
+  widened by ``RESET_SIGMA_PER_M`` per metre travelled since its last accepted LED and its
   correlations dropped (counted in ``info['resets']``).
 - Initialization (how a filter gets the world frame when only single LEDs are seen): until it is
   initialized the tree's LED footprints are mapped through odometry and the initial relative
@@ -40,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vo_mrcl import factors
+from vo_mrcl import factors, gating
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, wrap_angle
 from vo_mrcl.graph import (
@@ -53,7 +54,6 @@ from vo_mrcl.observations import Observations
 from vo_mrcl.scenario import NoiseSettings, odom_frames_in_root
 
 METHOD = "ekf"
-GATE_CHI2 = 13.815510557964274  # chi-square 2 dof, 99.9 %: -2 ln(0.001)
 ODOM_RELATIVE_SIGMA = 0.02  # relative odometry error (distance and turn) added as process noise
 INIT_SPREAD_M = 0.2  # LED positions must span this much before the world frame is fixed
 INIT_MIN_FOOTPRINTS = 6  # ... with at least this many footprints (the residual sets the sigma)
@@ -61,7 +61,9 @@ INIT_SIGMA_XY_MIN = 0.02  # m, floor of the initial alignment's translation sigm
 INIT_SIGMA_YAW_MIN = 0.01  # rad, floor of its yaw sigma
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
 RESET_AFTER_REJECTIONS = 5  # consecutive gated LEDs of a robot: its uncertainty is widened
-RESET_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad added to a lost robot's pose
+RESET_SIGMA_PER_M = (0.1, 0.1, 0.05)  # m, m, rad per metre travelled since its last accepted
+# LED, added to a lost robot's pose: drift that odometry can have built up (a parked robot whose
+# LEDs disagree with everything else is not re-localized onto them)
 NS = 6  # states per robot: x, y, yaw, distance scale error, turn scale error, yaw drift per m
 CALIB_SIGMA = (0.05, 0.01, 0.2)  # prior sigmas: distance scale, turn scale (1), drift (rad/m)
 CALIB_WALK_PER_SQRT_M = (1e-4, 1e-4, 1e-3)  # their random walk per sqrt(m) travelled
@@ -148,6 +150,7 @@ class _Robot:
     cur: int = -1  # node the state refers to (-1: not started)
     rejected: int = 0
     streak: int = 0  # consecutive rejections
+    since_m: float = 0.0  # distance travelled since the last accepted LED
     updates: int = 0
     slot: int = 0  # index of the robot in its tree's state
 
@@ -165,8 +168,9 @@ class EkfResult:
 class _Tree:
     """The filter of one relative-pose tree."""
 
-    def __init__(self, robots: list[_Robot]) -> None:
+    def __init__(self, robots: list[_Robot], gate_chi2: float) -> None:
         self.robots = robots
+        self.gate_chi2 = gate_chi2
         for k, r in enumerate(robots):
             r.slot = k
         n = NS * len(robots)
@@ -269,19 +273,21 @@ class _Tree:
             P[:, k:e] = P[:, k:e] @ F.T
             P[k:k + 3, k:k + 3] += G @ np.diag(r.q_sigma[j] ** 2) @ G.T
             d = float(np.hypot(inc[0], inc[1]))
+            r.since_m += d
             P[k + 3:e, k + 3:e] += np.diag(walk * d)
             r.cur += 1
 
     def widen(self, r: _Robot) -> None:
         """The filter has lost robot ``r`` (its LEDs keep failing the gate, e.g. after a stretch
-        of bad odometry): widen its uncertainty by ``RESET_SIGMA`` and drop its correlations
+        of bad odometry): widen its uncertainty by ``RESET_SIGMA_PER_M`` times the distance it
+        travelled since its last accepted LED and drop its correlations
         (block-diagonal stays positive semi-definite) so its next LEDs pass the gate and do not
         drag the other robots along."""
         k, e = NS * r.slot, NS * (r.slot + 1)
         block = self.P[k:e, k:e].copy()
         self.P[k:e, :] = 0.0
         self.P[:, k:e] = 0.0
-        block[:3, :3] += np.diag(np.square(RESET_SIGMA))
+        block[:3, :3] += np.diag(np.square(np.asarray(RESET_SIGMA_PER_M) * r.since_m))
         self.P[k:e, k:e] = block
         r.streak = 0
         self.resets += 1
@@ -300,11 +306,12 @@ class _Tree:
             S = H @ Pk[k:k + 3] @ H.T + m.cov[j]
             Si = np.linalg.inv(S)
             d2 = float(y @ Si @ y)
-            if not np.isfinite(d2) or d2 > GATE_CHI2:
+            if not np.isfinite(d2) or d2 > self.gate_chi2:
                 r.rejected += 1
                 r.streak += 1
                 continue
             r.streak = 0
+            r.since_m = 0.0
             K = Pk @ H.T @ Si  # (n, 2)
             self.x += K @ y
             self.x[k + 2] = wrap_angle(self.x[k + 2])
@@ -342,7 +349,8 @@ def _robots(observations: Observations) -> dict[str, list[_Robot]]:
 def run_ekf(observations: Observations) -> EkfResult:
     """Run the filter over the observations in time order (see the module docstring)."""
     t_start = time.perf_counter()
-    trees = {root: _Tree(rs) for root, rs in _robots(observations).items()}
+    gate = gating.chi2_threshold(observations.scenario.solver.gate_probability)
+    trees = {root: _Tree(rs, gate) for root, rs in _robots(observations).items()}
     events = []
     for tree in trees.values():
         for r in tree.robots:
@@ -407,7 +415,7 @@ def run_ekf(observations: Observations) -> EkfResult:
     lat = np.asarray(latencies)
     info: dict = {
         "total_s": time.perf_counter() - t_start, "steps": int(lat.size),
-        "gate_chi2": GATE_CHI2, "odom_relative_sigma": ODOM_RELATIVE_SIGMA,
+        "gate_chi2": gate, "odom_relative_sigma": ODOM_RELATIVE_SIGMA,
         "led_updates": {r.name: r.updates for tree in trees.values() for r in tree.robots},
         "rejected": {r.name: r.rejected for tree in trees.values() for r in tree.robots},
         "resets": {root: tree.resets for root, tree in trees.items()},

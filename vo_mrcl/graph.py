@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl import factors
+from vo_mrcl import factors, gating
 from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, se2_inverse, wrap_angle
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
 from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
@@ -355,6 +355,41 @@ def footprint_residuals(r: RobotNodes, poses: FloatArray) -> FloatArray:
     return np.hypot(*(q - m.led_world[:, :2]).T)
 
 
+def seed_on_nodes(r: RobotNodes, traj) -> tuple[FloatArray | None, FloatArray]:
+    """Poses (N, 3) and body covariances (N, 3, 3) of a seed trajectory at ``r``'s nodes. Nodes
+    before the trajectory starts follow its first pose back along the odometry, with unknown
+    (NaN) covariance; ``None`` when the trajectory misses the nodes."""
+    idx = np.searchsorted(r.stamps_ns, traj.stamps_ns)
+    if not len(idx) or np.any(idx >= len(r.stamps_ns)) or \
+            np.any(r.stamps_ns[idx.clip(0, len(r.stamps_ns) - 1)] != traj.stamps_ns):
+        return None, np.zeros(0)
+    P = np.full((len(r.stamps_ns), 3), np.nan)
+    C = np.full((len(r.stamps_ns), 3, 3), np.nan)
+    P[idx] = traj.poses
+    if traj.covariances is not None:
+        c, s = np.cos(traj.poses[:, 2]), np.sin(traj.poses[:, 2])
+        R = np.zeros((len(idx), 3, 3))
+        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+        C[idx] = np.transpose(R, (0, 2, 1)) @ traj.covariances @ R
+    first = int(idx[0])
+    back = se2_between(r.odom[first][None], r.odom[:first])
+    P[:first] = se2_compose(P[first][None], back)
+    missing = ~np.all(np.isfinite(P), axis=1)
+    if np.any(missing):  # a gap inside the trajectory: carry the last pose along the odometry
+        for i in np.flatnonzero(missing):
+            P[i] = se2_compose(P[i - 1], se2_between(r.odom[i - 1], r.odom[i]))
+    return P, C
+
+
+def footprint_gate(problem: Problem, tree: list[RobotNodes], distance_m: float) -> None:
+    """Deactivate LED measurements whose footprint, seen from the seed, lands farther than
+    ``distance_m`` from its LED (the fallback gate when there is no seed covariance)."""
+    for r in tree:
+        if len(r.leds):
+            r.leds.active = footprint_residuals(r, problem.seeds[r.name]) <= distance_m
+            r.rejected = int(np.sum(~r.leds.active))
+
+
 # --- the problem --------------------------------------------------------------------------------
 
 
@@ -495,22 +530,73 @@ class Problem:
         P[idx] = allp[sel]
         return P
 
+    def led_predictions(self, r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]
+                        ) -> FloatArray:
+        """Predicted measurements (M, 2) of LED ``rows`` from ``poses`` (M, 3), one per row:
+        pixels (kind 0) or normalized coordinates (kind 1), vectorized."""
+        m = r.leds
+        cam = self.cameras[r.name]
+        T = cam.T_base_camera
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        d = m.led_world[rows] - np.c_[poses[:, :2], np.zeros(len(rows))]
+        pb = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+        pc = (pb - T[:3, 3]) @ T[:3, :3]
+        return np.where((m.kind[rows] == 0)[:, None], cam.project(pc), pc[:, :2] / pc[:, 2:3])
+
     def whitened_residuals(self, r: RobotNodes, poses: FloatArray) -> FloatArray:
         """Mahalanobis norm (M,) of every LED measurement's error at ``poses`` (vectorized)."""
         m = r.leds
         if not len(m):
             return np.zeros(0)
-        cam = self.cameras[r.name]
-        T = cam.T_base_camera
-        P = poses[m.node]
-        c, s = np.cos(P[:, 2]), np.sin(P[:, 2])
-        d = m.led_world - np.c_[P[:, :2], np.zeros(len(m))]
-        pb = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
-        pc = (pb - T[:3, 3]) @ T[:3, :3]
-        pred = np.where((m.kind == 0)[:, None], cam.project(pc), pc[:, :2] / pc[:, 2:3])
-        e = pred - m.value
+        rows = np.arange(len(m))
+        e = self.led_predictions(r, poses[m.node], rows) - m.value
         sol = np.linalg.solve(m.cov, e[..., None])[..., 0]
         return np.sqrt(np.maximum(np.sum(e * sol, axis=1), 0.0))
+
+    def innovation_test(self, r: RobotNodes, poses: FloatArray, covs_body: FloatArray,
+                        rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Chi-square statistic (M,) of LED ``rows`` against their prediction from ``poses``
+        (M, 3) with body covariances ``covs_body`` (M, 3, 3), whether another map LED is as
+        plausible (M,) (see :mod:`vo_mrcl.gating`), and the Jacobians (M, 2, 3)."""
+        m = r.leds
+
+        def predict(p: FloatArray) -> FloatArray:
+            return self.led_predictions(r, p, rows)
+
+        e = m.value[rows] - predict(poses)
+        H = gating.numerical_jacobian(predict, poses)
+        d2 = gating.mahalanobis2(e, H, covs_body, m.cov[rows])
+        map_xy = self.info.get("map_xy", m.led_world[:, :2])
+        both = gating.footprint_ambiguous(poses, covs_body, m.footprint_base[rows],
+                                          m.led_world[rows, :2], np.asarray(map_xy, float),
+                                          self.gate_threshold)
+        return d2, both, H
+
+    @property
+    def gate_threshold(self) -> float:
+        return gating.chi2_threshold(self.solver.gate_probability)
+
+    def seed_gate(self, r: RobotNodes, covs_body: FloatArray) -> gating.GateCounts:
+        """Initial LED activity of ``r``: the chi-square test at the seed, whose body
+        covariances (N, 3, 3) say how far it may be off (NaN: unknown, accept)."""
+        m = r.leds
+        counts = gating.GateCounts()
+        if not len(m):
+            return counts
+        known = np.all(np.isfinite(covs_body[m.node].reshape(len(m), -1)), axis=1)
+        rows = np.flatnonzero(known)
+        active = np.ones(len(m), bool)
+        if len(rows):
+            node = m.node[rows]
+            d2, both, _ = self.innovation_test(r, self.seeds[r.name][node], covs_body[node], rows)
+            ok = d2 <= self.gate_threshold
+            active[rows] = ok
+            counts.by_id = int(np.sum(ok & both))
+        counts.accepted = int(np.sum(active)) - counts.by_id
+        counts.rejected = int(np.sum(~active))
+        r.leds.active = active
+        r.rejected = counts.rejected
+        return counts
 
     def gate(self, poses: dict[str, FloatArray]) -> int:
         """Deactivate LED measurements whose whitened residual exceeds ``gate_sigma`` at the
@@ -582,9 +668,14 @@ class Problem:
         rhs = At.T @ b - AtA.T @ Y[:, -1] - prior * (theta - theta0)
         return np.linalg.solve(Sch, rhs).reshape(R, NC)
 
-def build_problem(observations: Observations, progress: Progress | None = None,
-                  seeds: dict[str, FloatArray] | None = None) -> Problem:
-    """Nodes, measurements, seeds and observability of every robot (no GTSAM solve)."""
+def build_problem(observations: Observations,
+                  seeds: dict[str, tuple[FloatArray, FloatArray]] | None = None) -> Problem:
+    """Nodes, measurements, seeds and observability of every robot (no GTSAM solve).
+
+    ``seeds`` (robot -> trajectory with world covariances at node times, e.g. from a forward
+    filter) replace the odometry alignment and gate the LED observations by the chi-square test
+    against them; without, every LED observation starts active.
+    """
     sc = observations.scenario
     roots = odom_frames_in_root(sc)
     robots: dict[str, RobotNodes] = {}
@@ -617,19 +708,23 @@ def build_problem(observations: Observations, progress: Progress | None = None,
             continue
         all_seeds.update(seed_tree(tree))
         for r in tree:
+            if r.name in (seeds or {}) and r.name not in all_seeds:
+                all_seeds[r.name] = np.zeros((len(r.stamps_ns), 3))  # set from seeds below
             if r.name not in all_seeds:
                 r.observable = False
                 r.reason = "LED footprints do not fix the odometry frame"
-    if seeds:
-        for name, P in seeds.items():
-            if name in all_seeds and P.shape == all_seeds[name].shape:
-                ok = np.all(np.isfinite(P), axis=1)
-                all_seeds[name][ok] = P[ok]
-    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links)
-    # Gate implausible IDs on the seed: a footprint far from its LED is a wrong ID.
-    for r in problem.active:
-        if len(r.leds):
-            res = footprint_residuals(r, all_seeds[r.name])
-            r.leds.active = res <= sc.solver.gate_distance_m
-            r.rejected = int(np.sum(~r.leds.active))
+    map_xy = np.array([led.position_world_m[:2] for led in sc.leds.values()], float)
+    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links,
+                      info={"map_xy": map_xy})
+    counts = gating.GateCounts()
+    for name, traj in (seeds or {}).items():
+        r = robots.get(name)
+        if r is None or not r.observable:
+            continue
+        P, C = seed_on_nodes(r, traj)
+        if P is None:
+            continue
+        all_seeds[name] = P
+        counts.add(problem.seed_gate(r, C))
+    problem.info["seed_gate"] = counts.as_dict()
     return problem

@@ -138,13 +138,14 @@ class SolverSettings:
 
     robust_kernel: str = "huber"  # huber | cauchy | none
     robust_k: float = 1.345  # kernel width in sigmas
-    gate_sigma: float = 5.0  # reject LED residuals above this many sigmas
+    gate_sigma: float = 5.0  # graph: reject LED residuals above this many sigmas at the solution
+    gate_probability: float = 0.999  # chi-square gate of innovations against their prediction
     node_rate_hz: float = 10.0  # node rate for logs without camera frames
     pairing_tolerance_s: float = 0.05  # closed form: max time between paired observations
     closed_form_timing: str = "image"  # closed form: odometry at the image stamp (paper) | pixel
     closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
     fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
-    gate_distance_m: float = 0.5  # graph: reject LEDs whose footprint is this far from the seed
+    gate_distance_m: float = 0.5  # online, graph fallback: footprint this far from its LED: reject
     calibration_rounds: int = 2  # graph: solve/refit rounds of the odometry calibration (0 = off)
     lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
     online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
@@ -183,6 +184,12 @@ class SimulationSettings:
     # LED dropout: seconds of each ``dropout_period_s`` with no LED visible (0 = none).
     dropout_fraction: float = 0.0
     dropout_period_s: float = 10.0
+    # Excursions: each robot now and then spends excursion_s (min, max) seconds where its camera
+    # sees no LED (away from every LED), on average every excursion_interval_s (0 = none).
+    excursion_interval_s: float = 0.0
+    excursion_s: tuple[float, float] = (30.0, 60.0)
+    # Camera clock offset: LED/image stamps are the true capture time plus this (s).
+    camera_time_offset_s: float = 0.0
     # More image formation (vo_mrcl.render.ImageFormation).
     electrons_per_dn: float = 4.0  # LED shot noise variance = led_dn / electrons_per_dn; 0 = off
     supersampling: int = 4  # sub-samples per pixel and axis for the LED disk's coverage

@@ -28,7 +28,10 @@ follows random waypoints near the LED it sees at the start, or anywhere in ``are
 random cruise speeds; cameras run at ``camera_rate_hz``).
 
 LED dropout: during the last ``dropout_fraction`` of every ``dropout_period_s`` no LED is visible
-(images are taken but show no LED; no ``led`` messages), judged by the image stamp.
+(images are taken but show no LED; no ``led`` messages), judged by the image stamp. Excursions:
+each robot on its own spends stretches of ``excursion_s`` seconds seeing no LED, on average every
+``excursion_interval_s`` (its odometry drifts meanwhile). ``camera_time_offset_s`` shifts every
+image and LED stamp from the true capture time (a camera clock that is off).
 """
 
 from __future__ import annotations
@@ -65,7 +68,8 @@ MAX_ANGULAR_ACCEL_RADPS2 = 3.0
 TURN_RATE_RADPS = 1.2  # cruise turn rate of the point-to-point driver
 PROTOCOLS = ("static", "moving")
 
-_STREAM_PLACEMENT, _STREAM_PLAN, _STREAM_ODOM, _STREAM_PIXELS, _STREAM_IMAGE = range(5)
+_STREAM_PLACEMENT, _STREAM_PLAN, _STREAM_ODOM, _STREAM_PIXELS, _STREAM_IMAGE, _STREAM_AWAY = \
+    range(6)
 
 
 @dataclass(frozen=True)
@@ -472,6 +476,10 @@ def _check_settings(scenario: Scenario, protocol: str, compress: str) -> None:
                   "use wheels or gyro")
     if sim.moving_region not in ("led", "arena"):
         raise bad("moving_region", f"unknown region {sim.moving_region!r}", "use led or arena")
+    lo, hi = sim.excursion_s
+    if sim.excursion_interval_s < 0 or not 0.0 <= lo <= hi:
+        raise bad("excursion_s", f"needs 0 <= min <= max and excursion_interval_s >= 0, got "
+                  f"{sim.excursion_s} and {sim.excursion_interval_s}", "fix the two values")
     for key in ("camera_rate_hz", "odom_rate_hz", "dropout_period_s", "waypoint_radius_m"):
         if getattr(sim, key) <= 0:
             raise bad(key, f"must be > 0, got {getattr(sim, key)}", "give a positive value")
@@ -493,6 +501,26 @@ def _check_settings(scenario: Scenario, protocol: str, compress: str) -> None:
     if compress not in ("", "png", "jpeg"):
         raise LogWriteError(f"compress={compress!r}: unsupported image compression; "
                             "use png, jpeg or '' (raw mono8)")
+
+
+def excursion_windows(sim: SimulationSettings, end_s: float, rng: np.random.Generator
+                      ) -> list[tuple[float, float]]:
+    """One robot's excursions (start, end) in seconds since the start: gaps drawn uniformly
+    in [0.5, 1.5] x ``excursion_interval_s``, durations uniformly in ``excursion_s``."""
+    if sim.excursion_interval_s <= 0.0:
+        return []
+    lo, hi = sim.excursion_s
+    out: list[tuple[float, float]] = []
+    t = sim.start_rest_s + float(rng.uniform(0.5, 1.5)) * sim.excursion_interval_s
+    while t < end_s:
+        d = float(rng.uniform(lo, hi))
+        out.append((t, t + d))
+        t += d + float(rng.uniform(0.5, 1.5)) * sim.excursion_interval_s
+    return out
+
+
+def _in_windows(windows: list[tuple[float, float]], t_s: float) -> bool:
+    return any(a <= t_s < b for a, b in windows)
 
 
 def _in_dropout(sim: SimulationSettings, t_s: float) -> bool:
@@ -607,6 +635,9 @@ def simulate(
         plan.captures_ns[name] = [t for t in frames if t + readout_ns <= end_ns]
 
     start_ns = round(sim.start_time_s * 1e9)
+    camera_offset_ns = round(sim.camera_time_offset_s * 1e9)
+    away = {r.name: excursion_windows(sim, end_ns * 1e-9, _rng(seed, _STREAM_AWAY, i))
+            for i, r in enumerate(scenario.robots)}
     counts: dict[str, int] = {}
 
     def count(topic: str) -> None:
@@ -662,7 +693,8 @@ def simulate(
                 count(f"/{name}/ground_truth")
             else:
                 t_s = t_ns * 1e-9
-                occluded = _in_dropout(sim, t_s)
+                stamp += camera_offset_ns
+                occluded = _in_dropout(sim, t_s) or _in_windows(away[name], t_s)
                 if detections_only:
                     if not occluded:
                         for obs in _detections(scenario, robot, traj, t_s, stamp,

@@ -1,0 +1,102 @@
+"""Statistical gating: chi-square quantiles, innovation statistics, Jacobians, ambiguity, and the
+batch graph on drifting odometry with excursions (no robot lost, good data kept)."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from vo_mrcl import factors, gating
+from vo_mrcl.batch import smooth_graph
+from vo_mrcl.logio import LogReader
+from vo_mrcl.metrics import pose_errors
+from vo_mrcl.observations import collect
+from vo_mrcl.scenario import load_scenario, parse_scenario
+from vo_mrcl.simulate import excursion_windows, simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("p", [0.9, 0.99, 0.999])
+def test_chi2_threshold_matches_scipy(p: float) -> None:
+    assert gating.chi2_threshold(p) == pytest.approx(chi2.ppf(p, 2), rel=1e-12)
+    assert gating.chi2_threshold(p, 3) == pytest.approx(chi2.ppf(p, 3), rel=1e-12)
+    with pytest.raises(ValueError, match="must be in"):
+        gating.chi2_threshold(1.0)
+
+
+def test_mahalanobis_by_hand() -> None:
+    # Pose variance 0.04 in x only, H picks x: S = 0.04 + 0.01 = 0.05 on the first axis.
+    H = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    P = np.diag([0.04, 0.0, 0.0])[None]
+    R = np.eye(2)[None] * 0.01
+    e = np.array([[0.1, 0.2]])
+    assert gating.mahalanobis2(e, H, P, R)[0] == pytest.approx(0.01 / 0.05 + 0.04 / 0.01)
+
+
+def test_numerical_jacobian_matches_the_factor_jacobian() -> None:
+    cam = load_scenario(ROOT / "graphs" / "paper_two_robot.toml").robots[0].camera
+    led = np.array([0.4, 1.9, 2.7])
+    poses = np.array([[0.1, 1.6, 0.3], [0.5, 2.2, -2.0]])
+    H = gating.numerical_jacobian(
+        lambda p: np.stack([factors.project_led(x, cam, led).value for x in p]), poses)
+    for k, x in enumerate(poses):
+        assert np.allclose(H[k], factors.project_led(x, cam, led).H, rtol=1e-5, atol=1e-4)
+
+
+def test_footprint_ambiguity_geometry() -> None:
+    # Footprint predicted at (0, 0); another LED 1 m away along x.
+    pose = np.zeros((1, 3))
+    foot = np.zeros((1, 2))
+    own = np.zeros((1, 2))
+    leds = np.array([[0.0, 0.0], [1.0, 0.0]])
+    tight = np.diag([0.01 ** 2, 0.01 ** 2, 1e-6])[None]
+    wide = np.diag([1.0, 1.0, 1e-6])[None]
+    thr = gating.chi2_threshold(0.999)
+    assert not gating.footprint_ambiguous(pose, tight, foot, own, leds, thr)[0]
+    assert gating.footprint_ambiguous(pose, wide, foot, own, leds, thr)[0]
+
+
+def test_excursion_windows_follow_the_settings() -> None:
+    sc = load_scenario(ROOT / "graphs" / "robust_two_robot.toml")
+    w = excursion_windows(sc.simulation, 1200.0, np.random.default_rng(0))
+    assert len(w) >= 5
+    for a, b in w:
+        assert 30.0 <= b - a <= 60.0
+    gaps = [b0 - a1 for (_, a1), (b0, _) in itertools.pairwise(w)]
+    assert all(60.0 <= g <= 180.0 for g in gaps)
+
+
+@pytest.fixture(scope="module")
+def drifting_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """4 minutes of graphs/robust_two_robot.toml: 1.5 % wheel radius error, 30 % dropouts and
+    a 30-45 s excursion per robot every ~60 s."""
+    sc = load_scenario(ROOT / "graphs" / "robust_two_robot.toml")
+    sim = dataclasses.replace(sc.simulation, excursion_interval_s=60.0,
+                              excursion_s=(30.0, 45.0))
+    path = tmp_path_factory.mktemp("robust") / "drift.mcap"
+    simulate(dataclasses.replace(sc, simulation=sim), path, protocol="moving",
+             duration_s=240.0, seed=4, detections_only=True)
+    return path
+
+
+def test_batch_keeps_every_robot_through_excursions(drifting_log: Path) -> None:
+    reader = LogReader(drifting_log)
+    obs = collect(reader, parse_scenario(reader.scenario_text(), str(drifting_log)))
+    est = smooth_graph(obs, covariances=False)
+    n_led = {n: len(r.leds) for n, r in obs.robots.items()}
+    for name, res in est.robots.items():
+        assert res.status == "ok"
+        e = pose_errors(res.trajectory, obs.ground_truth[name]).horizontal_m
+        assert e.max() < 0.15 and e.mean() < 0.03, (name, e.mean(), e.max())
+        # No wrong IDs in this log: the gates keep (nearly) all of it.
+        assert res.rejected_observations <= 0.02 * n_led[name]
+    gate = est.info["seed_gate"]
+    assert gate["accepted"] + gate["accepted_by_id"] + gate["rejected"] == sum(n_led.values())
+    assert math.isfinite(est.info["total_s"])

@@ -1,0 +1,135 @@
+"""Robustness benchmark: odometry that drifts metres between LEDs, excursions, dropouts.
+
+    python tools/bench_robust.py --out DIR [--cache DIR] [--minutes 20] [--seed 1]
+        [--scenarios two,four] [--methods graph,online,ekf]
+
+Logs: `vo-mrcl simulate` (detection-only) of graphs/robust_two_robot.toml (2 robots, 4 LEDs,
+6 x 4 m) and graphs/robust_four_robot.toml (4 robots, 6 LEDs, 8 x 6 m, relative poses chained
+robot4 -> robot3 -> robot1): robots roam the whole room with a 1.5 % wheel radius error, 30 % of
+the time without LED and 30-60 s excursions away from every LED. The estimators use the
+scenario's default [noise] (what a new user has), not the simulator's noise.
+
+Per method and robot: mean / max horizontal error, status, rejected LED observations; online
+also the per-update latency. Writes OUT/bench_robust.json and .md (atomically) and prints the
+Markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vo_mrcl.batch import smooth_graph
+from vo_mrcl.ekf import run_ekf
+from vo_mrcl.logio import LogReader
+from vo_mrcl.metrics import pose_errors
+from vo_mrcl.observations import Observations, collect
+from vo_mrcl.online import run_online
+from vo_mrcl.scenario import load_scenario, parse_scenario
+from vo_mrcl.simulate import simulate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine, write_results
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = {"two": ROOT / "graphs" / "robust_two_robot.toml",
+             "four": ROOT / "graphs" / "robust_four_robot.toml"}
+
+
+def make_log(cache: Path, name: str, minutes: float, seed: int) -> Path:
+    """The benchmark log of scenario ``name`` (cached by name, length and seed)."""
+    path = cache / f"robust_{name}_{minutes:g}min_seed{seed}.mcap"
+    if not path.exists():
+        sc = load_scenario(SCENARIOS[name])
+        simulate(sc, path, protocol="moving", duration_s=60.0 * minutes, seed=seed,
+                 detections_only=True, overwrite=True)
+    return path
+
+
+def read(path: Path) -> Observations:
+    reader = LogReader(path)
+    return collect(reader, parse_scenario(reader.scenario_text(), str(path)))
+
+
+def score(est, obs: Observations) -> dict[str, dict]:
+    """Per robot: status, mean / max horizontal error (m), rejected observations."""
+    out = {}
+    for name, res in est.robots.items():
+        row: dict = {"status": res.status, "rejected": int(res.rejected_observations)}
+        truth = obs.ground_truth.get(name)
+        if res.status != "unlocalized" and truth is not None and len(res.trajectory):
+            e = pose_errors(res.trajectory, truth).horizontal_m
+            if len(e):
+                row.update(mean_m=float(e.mean()), max_m=float(e.max()),
+                           p90_m=float(np.percentile(e, 90)))
+        out[name] = row
+    return out
+
+
+def run_methods(obs: Observations, methods: list[str]) -> dict[str, dict]:
+    results: dict[str, dict] = {}
+    for method in methods:
+        t = time.perf_counter()
+        extra: dict = {}
+        if method == "graph":
+            est = smooth_graph(obs, covariances=False)
+        elif method == "online":
+            res = run_online(obs, fixed_lag_s=3.0, covariances=False)
+            est = res.smoothed
+            extra["filtered"] = score(res.filtered, obs)
+            lat = res.latencies_s
+            extra.update(latency_p50_ms=float(np.median(lat) * 1e3),
+                         latency_p99_ms=float(np.percentile(lat, 99) * 1e3))
+        elif method == "ekf":
+            est = run_ekf(obs).estimates
+        else:
+            raise SystemExit(f"unknown method {method!r}")
+        results[method] = {"robots": score(est, obs), "seconds": time.perf_counter() - t,
+                           **extra}
+    return results
+
+
+def markdown(R: dict) -> str:
+    lines = ["| scenario | method | robot | status | mean cm | max cm | rejected |",
+             "|---|---|---|---|---|---|---|"]
+    for scen, by_method in R["scenarios"].items():
+        for method, res in by_method.items():
+            for name, row in res["robots"].items():
+                mean = f"{100 * row['mean_m']:.2f}" if "mean_m" in row else "-"
+                mx = f"{100 * row['max_m']:.1f}" if "max_m" in row else "-"
+                lines.append(f"| {scen} | {method} | {name} | {row['status']} | {mean} | {mx} "
+                             f"| {row['rejected']} |")
+            if "latency_p50_ms" in res:
+                lines.append(f"| {scen} | {method} | latency | p50 {res['latency_p50_ms']:.2f} "
+                             f"ms | p99 {res['latency_p99_ms']:.2f} ms | | |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--minutes", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scenarios", default="two,four")
+    ap.add_argument("--methods", default="graph,online,ekf")
+    args = ap.parse_args()
+    cache = args.cache or args.out / "logs"
+    cache.mkdir(parents=True, exist_ok=True)
+    R: dict = {"machine": machine(), "minutes": args.minutes, "seed": args.seed,
+               "scenarios": {}}
+    for name in args.scenarios.split(","):
+        obs = read(make_log(cache, name, args.minutes, args.seed))
+        R["scenarios"][name] = run_methods(obs, args.methods.split(","))
+        print(f"{name}: done", file=sys.stderr)
+    text = markdown(R)
+    write_results(args.out, "bench_robust", R, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
