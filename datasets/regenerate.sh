@@ -46,6 +46,9 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
     run graphs/paper_two_robot.toml out/logs/paper_moving_det.mcap moving 0 1 60 -      # ~0.5 MB, 60 s
     run graphs/paper_two_robot.toml out/logs/paper_moving_dropout_det.mcap moving 0 1 120 0.3
     run graphs/large_room.toml out/logs/large_room_det.mcap moving 0 1 60 -             # 4 robots, 8 LEDs
+    # Robustness (tools/bench_robust.py): drifting odometry, excursions, 30 % dropouts, 20 min.
+    run graphs/robust_two_robot.toml out/logs/robust_two_20min_seed1.mcap moving 1 1 1200 -
+    run graphs/robust_four_robot.toml out/logs/robust_four_20min_seed1.mcap moving 1 1 1200 -
     # Images for front-end benchmarks (low-noise sample settings: ~17 KB per image).
     run graphs/paper_two_robot_sample.toml out/logs/paper_moving_img.mcap moving 0 0 60 -
     # Images with the default (realistic) noise are ~1.05 MB each: 10 s = 210 MB.
