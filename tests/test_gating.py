@@ -100,3 +100,28 @@ def test_batch_keeps_every_robot_through_excursions(drifting_log: Path) -> None:
     gate = est.info["seed_gate"]
     assert gate["accepted"] + gate["accepted_by_id"] + gate["rejected"] == sum(n_led.values())
     assert math.isfinite(est.info["total_s"])
+
+
+def test_contradicting_ids_are_never_a_wrong_ok(tmp_path: Path) -> None:
+    # Every LED robot2 reports claims LED 1 (2 m from the one it sees), with LED 1's position:
+    # robot2's observations agree with each other but contradict T21 and robot1's LED. Whatever
+    # the gates side with, no robot may be reported ok far from the truth.
+    path = tmp_path / "paper.mcap"
+    simulate(load_scenario(ROOT / "graphs" / "paper_two_robot.toml"), path, protocol="moving",
+             seed=3, detections_only=True, duration_s=10.0)
+    reader = LogReader(path)
+    obs = collect(reader, parse_scenario(reader.scenario_text(), str(path)))
+    led1 = tuple(obs.scenario.leds[1].position_world_m)
+    robot2 = obs.robots["robot2"]
+    bad = dataclasses.replace(robot2, leds=[dataclasses.replace(o, led_id=1,
+                                                                position_world_m=led1)
+                                            for o in robot2.leds])
+    obs = dataclasses.replace(obs, robots={**obs.robots, "robot2": bad})
+    est = smooth_graph(obs, covariances=False)
+    for name, res in est.robots.items():
+        if res.status == "ok":
+            e = pose_errors(res.trajectory, obs.ground_truth[name]).horizontal_m
+            assert e.mean() < 0.1, (name, e.mean())
+        else:
+            assert "rejected" in res.reason or "underdetermined" in res.reason, res.reason
+    assert est.robots["robot2"].status == "unlocalized"

@@ -256,6 +256,28 @@ def test_dropout_windows_have_no_led(tmp_path, paper):
     assert len(obs) > 0.6 * sum(summary.capture_count.values())
 
 
+def test_excursions_hide_the_leds_and_the_camera_offset_moves_their_stamps(tmp_path, paper):
+    plain, shifted = tmp_path / "plain.mcap", tmp_path / "shifted.mcap"
+    away = with_sim(paper, excursion_interval_s=6.0, excursion_s=(2.0, 3.0))
+    summary = simulate(away, plain, protocol="moving", duration_s=20.0, detections_only=True,
+                       seed=2)
+    simulate(with_sim(away, camera_time_offset_s=0.1), shifted, protocol="moving",
+             duration_s=20.0, detections_only=True, seed=2)
+    start_ns = round(paper.simulation.start_time_s * 1e9)
+    for robot in paper.robots:
+        windows = summary.excursions_s[robot.name]
+        assert windows and all(2.0 <= b - a <= 3.0 for a, b in windows)
+        t = [(o.stamp_ns - start_ns) * 1e-9 for o in read(plain, LedObservation, robot.name)]
+        assert t and not any(a <= x < b for x in t for a, b in windows)
+    # Same captures, same visibility (judged by the true time); stamps later by 100 ms exactly.
+    a, b = read(plain, LedObservation), read(shifted, LedObservation)
+    assert len(a) == len(b) > 0
+    assert all(y.stamp_ns - x.stamp_ns == 100_000_000 and y.u == x.u
+               for x, y in zip(a, b, strict=True))
+    odometry = [[o.stamp_ns for o in read(p, Odometry)] for p in (plain, shifted)]
+    assert odometry[0] == odometry[1]
+
+
 def test_images_show_the_led_and_dropout_hides_it(tmp_path):
     scenario = small_camera_scenario()
     out = tmp_path / "img.mcap"
@@ -343,6 +365,8 @@ def test_bad_arguments_raise_one_line_errors(tmp_path, paper):
         simulate(paper, tmp_path / "x.mcap", compress="gif")
     with pytest.raises(ScenarioError, match="dropout_fraction"):
         simulate(paper, tmp_path / "x.mcap", dropout_fraction=1.5)
+    with pytest.raises(ScenarioError, match="excursion_s"):
+        simulate(with_sim(paper, excursion_s=(5.0, 1.0)), tmp_path / "x.mcap")
     with pytest.raises(ScenarioError, match="heading_source"):
         simulate(with_sim(paper, heading_source="compass"), tmp_path / "x.mcap")
     assert not (tmp_path / "x.mcap").exists()

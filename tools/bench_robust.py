@@ -23,13 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vo_mrcl.batch import smooth_graph
-from vo_mrcl.ekf import run_ekf
-from vo_mrcl.logio import LogReader
-from vo_mrcl.metrics import pose_errors
-from vo_mrcl.observations import Observations, collect
+from vo_mrcl.metrics import pose_errors, stats_of_errors
+from vo_mrcl.observations import Observations
 from vo_mrcl.online import run_online
-from vo_mrcl.scenario import load_scenario, parse_scenario
+from vo_mrcl.pipeline import estimate, read_observations, resolve_scenario
+from vo_mrcl.scenario import load_scenario
 from vo_mrcl.simulate import simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -50,22 +48,14 @@ def make_log(cache: Path, name: str, minutes: float, seed: int) -> Path:
     return path
 
 
-def read(path: Path) -> Observations:
-    reader = LogReader(path)
-    return collect(reader, parse_scenario(reader.scenario_text(), str(path)))
-
-
 def score(est, obs: Observations) -> dict[str, dict]:
-    """Per robot: status, mean / max horizontal error (m), rejected observations."""
+    """Per robot: status, rejected observations and the error statistics (metres)."""
     out = {}
     for name, res in est.robots.items():
         row: dict = {"status": res.status, "rejected": int(res.rejected_observations)}
         truth = obs.ground_truth.get(name)
-        if res.status != "unlocalized" and truth is not None and len(res.trajectory):
-            e = pose_errors(res.trajectory, truth).horizontal_m
-            if len(e):
-                row.update(mean_m=float(e.mean()), max_m=float(e.max()),
-                           p90_m=float(np.percentile(e, 90)))
+        if res.status != "unlocalized" and truth is not None:
+            row.update(stats_of_errors(pose_errors(res.trajectory, truth)).to_dict())
         out[name] = row
     return out
 
@@ -75,21 +65,16 @@ def run_methods(obs: Observations, methods: list[str]) -> dict[str, dict]:
     for method in methods:
         t = time.perf_counter()
         extra: dict = {}
-        if method == "graph":
-            est = smooth_graph(obs, covariances=False)
-        elif method == "online":
+        if method == "online":
             res = run_online(obs, fixed_lag_s=3.0, covariances=False)
             est = res.smoothed
             extra["filtered"] = score(res.filtered, obs)
-            lat = res.latencies_s
-            extra.update(latency_p50_ms=float(np.median(lat) * 1e3),
-                         latency_p99_ms=float(np.percentile(lat, 99) * 1e3))
-        elif method == "ekf":
-            est = run_ekf(obs).estimates
+            extra.update(latency_p50_ms=float(np.median(res.latencies_s) * 1e3),
+                         latency_p99_ms=float(np.percentile(res.latencies_s, 99) * 1e3))
         else:
-            raise SystemExit(f"unknown method {method!r}")
+            est = estimate(obs, method)
         results[method] = {"robots": score(est, obs), "seconds": time.perf_counter() - t,
-                           **extra}
+                           "info_gate": est.info.get("seed_gate"), **extra}
     return results
 
 
@@ -99,8 +84,8 @@ def markdown(R: dict) -> str:
     for scen, by_method in R["scenarios"].items():
         for method, res in by_method.items():
             for name, row in res["robots"].items():
-                mean = f"{100 * row['mean_m']:.2f}" if "mean_m" in row else "-"
-                mx = f"{100 * row['max_m']:.1f}" if "max_m" in row else "-"
+                mean = f"{100 * row['mean_m']:.2f}" if row.get("mean_m") is not None else "-"
+                mx = f"{100 * row['max_m']:.1f}" if row.get("max_m") is not None else "-"
                 lines.append(f"| {scen} | {method} | {name} | {row['status']} | {mean} | {mx} "
                              f"| {row['rejected']} |")
             if "latency_p50_ms" in res:
@@ -123,7 +108,8 @@ def main() -> None:
     R: dict = {"machine": machine(), "minutes": args.minutes, "seed": args.seed,
                "scenarios": {}}
     for name in args.scenarios.split(","):
-        obs = read(make_log(cache, name, args.minutes, args.seed))
+        path = make_log(cache, name, args.minutes, args.seed)
+        obs, _ = read_observations(path, resolve_scenario(path, None))
         R["scenarios"][name] = run_methods(obs, args.methods.split(","))
         print(f"{name}: done", file=sys.stderr)
     text = markdown(R)

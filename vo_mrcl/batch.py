@@ -1,9 +1,11 @@
 """Batch smoothing (method ``graph``): the full factor graph solved by Levenberg-Marquardt.
 
 Each relative-pose tree of robots is an independent graph (nothing joins trees), so a tree that
-cannot be localized is reported ``unlocalized`` without touching the others. Per tree:
-solve, gate LED residuals above ``gate_sigma`` and refit the odometry calibration, re-solve
-warm-started (``calibration_rounds`` times), then marginal covariances for every pose.
+cannot be localized is reported ``unlocalized`` without touching the others. The seed is a
+forward pass of the EKF; each LED observation starts active if it passes the chi-square gate
+against the seed and its covariance (:mod:`vo_mrcl.gating`). Per tree: solve, re-gate LED
+residuals at ``gate_sigma`` and refit the odometry calibration, re-solve warm-started
+(``calibration_rounds`` times), then marginal covariances for every pose.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ from collections.abc import Callable
 import gtsam
 import numpy as np
 
+from vo_mrcl.ekf import solve_ekf
 from vo_mrcl.errors import EstimationError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
-from vo_mrcl.geometry import FloatArray, interpolate_se2, wrap_angle
-from vo_mrcl.graph import Problem, RobotNodes, build_problem, footprint_gate
+from vo_mrcl.geometry import FloatArray, interpolate_se2, world_covariances, wrap_angle
+from vo_mrcl.graph import Problem, RobotNodes, build_problem, footprint_gate, led_places
 from vo_mrcl.observations import Observations
 
 Progress = Callable[[float], None]
@@ -49,8 +52,6 @@ def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
 def forward_seeds(observations: Observations) -> dict[str, Trajectory]:
     """Seeds from a forward pass of the EKF (:mod:`vo_mrcl.ekf`): causal, statistically gated
     and re-localizing, with the covariance that gates the batch's LED observations."""
-    from vo_mrcl.ekf import solve_ekf
-
     est = solve_ekf(observations)
     return {name: res.trajectory for name, res in est.robots.items()
             if res.status != "unlocalized" and len(res.trajectory)}
@@ -63,14 +64,6 @@ def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
                      np.abs(stamps_ns - traj.stamps_ns[pos - 1]))
     P[gap > CLOSED_FORM_MAX_GAP_NS] = np.nan
     return P
-
-
-def world_covariances(poses: FloatArray, cov_body: FloatArray) -> FloatArray:
-    """Covariances (N, 3, 3) of (x, y, yaw) in world from GTSAM's body-tangent ones."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    R = np.zeros((len(poses), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-    return R @ cov_body @ np.transpose(R, (0, 2, 1))
 
 
 def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -131,18 +124,46 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
 
 
 class _IndeterminateError(Exception):
-    """GTSAM found the tree's linear system indeterminate (internal: becomes a status)."""
+    """The tree's data do not determine it (internal: becomes a status)."""
 
 
-def _solve_or_none(problem: Problem, tree: list[RobotNodes], covariances: bool
-                   ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
+def _solve(problem: Problem, tree: list[RobotNodes], covariances: bool
+           ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
+    """:func:`solve_tree`, raising :class:`_IndeterminateError` when GTSAM finds the system
+    indeterminate or the tree's active LEDs lie at fewer than two places, before or after the
+    solve's own gating (a yaw no LED fixes would otherwise be reported as solved)."""
+    if len(led_places(tree, active_only=True)) < 2:
+        raise _IndeterminateError()
     try:
-        return solve_tree(problem, tree, covariances)
+        solved = solve_tree(problem, tree, covariances)
     except RuntimeError as err:
         # GTSAM spells it "Indeterminant" in older and "Indeterminate" in newer releases.
         if "ndetermin" not in str(err):
             raise EstimationError(f"graph: the optimizer failed ({err})") from err
         raise _IndeterminateError() from err
+    if len(led_places(tree, active_only=True)) < 2:
+        raise _IndeterminateError()
+    return solved
+
+
+def _solve_from_alignment(observations: Observations, problem: Problem, tree: list[RobotNodes],
+                          covariances: bool) -> dict[str, tuple[FloatArray, FloatArray | None]]:
+    """Second chance for a tree the forward seed left undetermined (its gate can side with
+    observations that contradict the relative poses, e.g. a robot whose every ID is wrong):
+    the odometry alignment's seed with the footprint gate. Its robots replace the tree's in
+    ``problem``; a tree still undetermined gets the reason."""
+    names = {r.name for r in tree}
+    fallback = build_problem(observations)
+    tree = [r for r in fallback.robots.values() if r.name in names and r.observable]
+    footprint_gate(fallback, tree, observations.scenario.solver.gate_distance_m)
+    problem.robots.update({r.name: r for r in tree})
+    try:
+        return _solve(fallback, tree, covariances)
+    except _IndeterminateError:
+        for r in tree:
+            r.reason = ("the graph is underdetermined (indeterminant linear system); "
+                        "the LED observations do not fix this robot")
+        return {}
 
 
 def unlocalized_reason(r: RobotNodes) -> str:
@@ -161,9 +182,8 @@ def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArra
     for name, r in problem.robots.items():
         gaps = r.no_led_intervals(NO_LED_GAP_NS) if len(r.stamps_ns) else np.zeros((0, 2),
                                                                                     np.int64)
-        if name in solved and len(r.leds) and not np.any(r.leds.active):
-            solved = {k: v for k, v in solved.items() if k != name}  # no LED supports it
-        if name not in solved:
+        # A robot none of whose LED observations fit the estimate is not localized by them.
+        if name not in solved or (len(r.leds) and not np.any(r.leds.active)):
             out[name] = RobotResult(Trajectory.empty(name), status="unlocalized",
                                     reason=unlocalized_reason(r),
                                     observation_times=len(r.stamps_ns),
@@ -207,27 +227,11 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     t_build = time.perf_counter()
     solved: dict[str, tuple[FloatArray, FloatArray | None]] = {}
     trees = trees_of(problem)
-    fallback: Problem | None = None
     for i, tree in enumerate(trees):
         try:
-            solved.update(_solve_or_none(problem, tree, covariances))
+            solved.update(_solve(problem, tree, covariances))
         except _IndeterminateError:
-            # The forward seed can accept observations that contradict the relative poses
-            # (e.g. a robot whose every ID is wrong): fall back to the odometry alignment,
-            # whose footprint gate rejects them.
-            if fallback is None:
-                fallback = build_problem(observations)
-            names = {r.name for r in tree}
-            tree_fb = [r for t in trees_of(fallback) for r in t if r.name in names]
-            footprint_gate(fallback, tree_fb, observations.scenario.solver.gate_distance_m)
-            for r in tree_fb:
-                problem.robots[r.name] = r
-            try:
-                solved.update(_solve_or_none(fallback, tree_fb, covariances))
-            except _IndeterminateError:
-                for r in tree_fb:
-                    r.reason = ("the graph is underdetermined (indeterminant linear system); "
-                                "the LED observations do not fix this robot")
+            solved.update(_solve_from_alignment(observations, problem, tree, covariances))
         if progress is not None:
             progress((i + 1) / len(trees))
     t_end = time.perf_counter()

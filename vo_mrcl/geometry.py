@@ -103,6 +103,26 @@ def se2_between(T_w_a: ArrayLike, T_w_b: ArrayLike) -> FloatArray:
     return se2_compose(se2_inverse(T_w_a), T_w_b)
 
 
+def _planar_rotations(poses: FloatArray) -> FloatArray:
+    """blockdiag(R(yaw), 1) (N, 3, 3) of poses (N, 3): body tangent (vx, vy, w) to world."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    R = np.zeros((len(poses), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def world_covariances(poses: FloatArray, cov_body: FloatArray) -> FloatArray:
+    """Covariances (N, 3, 3) of (x, y, yaw) in world from GTSAM's body-tangent ones."""
+    R = _planar_rotations(poses)
+    return R @ cov_body @ np.transpose(R, (0, 2, 1))
+
+
+def body_covariances(poses: FloatArray, cov_world: FloatArray) -> FloatArray:
+    """The inverse of :func:`world_covariances`: body-tangent covariances (N, 3, 3)."""
+    R = _planar_rotations(poses)
+    return np.transpose(R, (0, 2, 1)) @ cov_world @ R
+
+
 def se2_transform_points(T_a_b: ArrayLike, p_b: ArrayLike) -> FloatArray:
     """Points (..., 2) in frame b expressed in frame a."""
     a = np.asarray(T_a_b, dtype=float)

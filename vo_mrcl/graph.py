@@ -19,7 +19,8 @@ per metre) is estimated per robot by alternation: solve the C++ graph with the c
 calibration, fit the calibration to the solved increments by linear least squares (the exact
 minimiser of the odometry cost for fixed poses), correct the increments and re-solve.
 
-Seeding: closed-form where :mod:`vo_mrcl.closed_form` gives a pose, elsewhere odometry mapped
+Seeding: a given seed trajectory with its covariance (the batch passes the EKF's forward pass),
+which also gates the LED observations (:meth:`Problem.seed_gate`); without one, odometry mapped
 into the world by a robust 2-D alignment (Procrustes) of LED footprints in sliding windows.
 """
 
@@ -35,7 +36,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vo_mrcl import factors, gating
-from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, se2_inverse, wrap_angle
+from vo_mrcl.estimates import Trajectory
+from vo_mrcl.geometry import (
+    FloatArray,
+    body_covariances,
+    se2_between,
+    se2_compose,
+    se2_inverse,
+    wrap_angle,
+)
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
 from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
 
@@ -355,30 +364,34 @@ def footprint_residuals(r: RobotNodes, poses: FloatArray) -> FloatArray:
     return np.hypot(*(q - m.led_world[:, :2]).T)
 
 
-def seed_on_nodes(r: RobotNodes, traj) -> tuple[FloatArray | None, FloatArray]:
-    """Poses (N, 3) and body covariances (N, 3, 3) of a seed trajectory at ``r``'s nodes. Nodes
-    before the trajectory starts follow its first pose back along the odometry, with unknown
-    (NaN) covariance; ``None`` when the trajectory misses the nodes."""
-    idx = np.searchsorted(r.stamps_ns, traj.stamps_ns)
-    if not len(idx) or np.any(idx >= len(r.stamps_ns)) or \
-            np.any(r.stamps_ns[idx.clip(0, len(r.stamps_ns) - 1)] != traj.stamps_ns):
-        return None, np.zeros(0)
-    P = np.full((len(r.stamps_ns), 3), np.nan)
+def seed_on_nodes(r: RobotNodes, traj: Trajectory) -> tuple[FloatArray, FloatArray] | None:
+    """Poses (N, 3) and body covariances (N, 3, 3) of a seed trajectory at ``r``'s nodes.
+
+    The trajectory (a forward filter's) holds every node from its start on; nodes before it
+    follow its first pose back along the odometry, with unknown (NaN) covariance. ``None`` when
+    the trajectory is not such a suffix of the nodes.
+    """
+    first = len(r.stamps_ns) - len(traj)
+    if not len(traj) or first < 0 or not np.array_equal(r.stamps_ns[first:], traj.stamps_ns):
+        return None
+    P = np.empty((len(r.stamps_ns), 3))
     C = np.full((len(r.stamps_ns), 3, 3), np.nan)
-    P[idx] = traj.poses
+    P[first:] = traj.poses
+    P[:first] = se2_compose(traj.poses[0][None], se2_between(r.odom[first][None],
+                                                            r.odom[:first]))
     if traj.covariances is not None:
-        c, s = np.cos(traj.poses[:, 2]), np.sin(traj.poses[:, 2])
-        R = np.zeros((len(idx), 3, 3))
-        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-        C[idx] = np.transpose(R, (0, 2, 1)) @ traj.covariances @ R
-    first = int(idx[0])
-    back = se2_between(r.odom[first][None], r.odom[:first])
-    P[:first] = se2_compose(P[first][None], back)
-    missing = ~np.all(np.isfinite(P), axis=1)
-    if np.any(missing):  # a gap inside the trajectory: carry the last pose along the odometry
-        for i in np.flatnonzero(missing):
-            P[i] = se2_compose(P[i - 1], se2_between(r.odom[i - 1], r.odom[i]))
+        C[first:] = body_covariances(traj.poses, traj.covariances)
     return P, C
+
+
+def led_places(tree: list[RobotNodes], active_only: bool = False) -> set[tuple[float, float]]:
+    """The distinct LED positions (mm-rounded x, y) a tree's robots observed (or kept active):
+    a tree needs two to fix position and yaw (one LED leaves the yaw about it free)."""
+    out: set[tuple[float, float]] = set()
+    for r in tree:
+        world = r.leds.led_world[r.leds.active] if active_only else r.leds.led_world
+        out.update((float(x), float(y)) for x, y in np.round(world[:, :2], 3))
+    return out
 
 
 def footprint_gate(problem: Problem, tree: list[RobotNodes], distance_m: float) -> None:
@@ -404,6 +417,7 @@ class Problem:
     seeds: dict[str, FloatArray]
     links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)
     info: dict = field(default_factory=dict)
+    map_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (L, 2) every map LED
     _led_cache: dict = field(default_factory=dict)
     _odo_models: dict = field(default_factory=dict)
 
@@ -554,10 +568,10 @@ class Problem:
         return np.sqrt(np.maximum(np.sum(e * sol, axis=1), 0.0))
 
     def innovation_test(self, r: RobotNodes, poses: FloatArray, covs_body: FloatArray,
-                        rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray, FloatArray]:
+                        rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
         """Chi-square statistic (M,) of LED ``rows`` against their prediction from ``poses``
-        (M, 3) with body covariances ``covs_body`` (M, 3, 3), whether another map LED is as
-        plausible (M,) (see :mod:`vo_mrcl.gating`), and the Jacobians (M, 2, 3)."""
+        (M, 3) with body covariances ``covs_body`` (M, 3, 3), and whether another map LED is
+        as plausible (M,) (see :mod:`vo_mrcl.gating`)."""
         m = r.leds
 
         def predict(p: FloatArray) -> FloatArray:
@@ -566,11 +580,10 @@ class Problem:
         e = m.value[rows] - predict(poses)
         H = gating.numerical_jacobian(predict, poses)
         d2 = gating.mahalanobis2(e, H, covs_body, m.cov[rows])
-        map_xy = self.info.get("map_xy", m.led_world[:, :2])
         both = gating.footprint_ambiguous(poses, covs_body, m.footprint_base[rows],
-                                          m.led_world[rows, :2], np.asarray(map_xy, float),
+                                          m.led_world[rows, :2], self.map_xy,
                                           self.gate_threshold)
-        return d2, both, H
+        return d2, both
 
     @property
     def gate_threshold(self) -> float:
@@ -588,7 +601,7 @@ class Problem:
         active = np.ones(len(m), bool)
         if len(rows):
             node = m.node[rows]
-            d2, both, _ = self.innovation_test(r, self.seeds[r.name][node], covs_body[node], rows)
+            d2, both = self.innovation_test(r, self.seeds[r.name][node], covs_body[node], rows)
             ok = d2 <= self.gate_threshold
             active[rows] = ok
             counts.by_id = int(np.sum(ok & both))
@@ -669,7 +682,7 @@ class Problem:
         return np.linalg.solve(Sch, rhs).reshape(R, NC)
 
 def build_problem(observations: Observations,
-                  seeds: dict[str, tuple[FloatArray, FloatArray]] | None = None) -> Problem:
+                  seeds: dict[str, Trajectory] | None = None) -> Problem:
     """Nodes, measurements, seeds and observability of every robot (no GTSAM solve).
 
     ``seeds`` (robot -> trajectory with world covariances at node times, e.g. from a forward
@@ -691,14 +704,15 @@ def build_problem(observations: Observations,
     links = [(r.initial_relative_pose.reference, r.name, r.initial_relative_pose.T_ref_odom,
               np.asarray(r.initial_relative_pose.sigma, float))
              for r in sc.robots if r.initial_relative_pose is not None]
-    # Observability per tree: the relative poses join robots; a tree needs LEDs at two
-    # distinct places to fix position and yaw (one LED leaves the yaw about it free).
+    # Observability per tree (the relative poses join robots): see led_places.
     trees: dict[str, list[RobotNodes]] = {}
     for r in robots.values():
         trees.setdefault(r.root, []).append(r)
+    seeds = seeds or {}
     all_seeds: dict[str, FloatArray] = {}
+    covs: dict[str, FloatArray] = {}
     for tree in trees.values():
-        places = {tuple(np.round(w[:2], 3)) for r in tree for w in r.leds.led_world}
+        places = led_places(tree)
         if len(places) < 2:
             why = ("no LED observation" if not places else
                    "only one LED position seen (yaw about it is unobservable)")
@@ -706,25 +720,22 @@ def build_problem(observations: Observations,
                 r.observable = False
                 r.reason = f"{why} in robots {', '.join(t.name for t in tree)}"
             continue
-        all_seeds.update(seed_tree(tree))
         for r in tree:
-            if r.name in (seeds or {}) and r.name not in all_seeds:
-                all_seeds[r.name] = np.zeros((len(r.stamps_ns), 3))  # set from seeds below
+            given = seed_on_nodes(r, seeds[r.name]) if r.name in seeds else None
+            if given is not None:
+                all_seeds[r.name], covs[r.name] = given
+        if any(r.name not in all_seeds for r in tree):
+            aligned = seed_tree(tree)
+            all_seeds.update({k: v for k, v in aligned.items() if k not in all_seeds})
+        for r in tree:
             if r.name not in all_seeds:
                 r.observable = False
                 r.reason = "LED footprints do not fix the odometry frame"
     map_xy = np.array([led.position_world_m[:2] for led in sc.leds.values()], float)
-    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links,
-                      info={"map_xy": map_xy})
+    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links, map_xy=map_xy)
     counts = gating.GateCounts()
-    for name, traj in (seeds or {}).items():
-        r = robots.get(name)
-        if r is None or not r.observable:
-            continue
-        P, C = seed_on_nodes(r, traj)
-        if P is None:
-            continue
-        all_seeds[name] = P
-        counts.add(problem.seed_gate(r, C))
+    for name, C in covs.items():
+        if robots[name].observable:
+            counts.add(problem.seed_gate(robots[name], C))
     problem.info["seed_gate"] = counts.as_dict()
     return problem

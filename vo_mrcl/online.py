@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from vo_mrcl.batch import marginal_covariances, results_from, world_covariances
+from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
-from vo_mrcl.geometry import FloatArray, se2_compose
+from vo_mrcl.geometry import FloatArray, se2_compose, world_covariances
 from vo_mrcl.graph import (
     LedMeasurements,
     Problem,

@@ -84,6 +84,7 @@ class SimulationSummary:
     start_poses_world: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     true_relative_poses: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     capture_count: dict[str, int] = field(default_factory=dict)  # camera frames per robot
+    excursions_s: dict[str, list[tuple[float, float]]] = field(default_factory=dict)  # per robot
 
 
 # --- motion --------------------------------------------------------------------------------------
@@ -720,5 +721,6 @@ def simulate(
         path=Path(out_path), protocol=protocol, seed=seed, duration_s=end_ns * 1e-9,
         counts=counts, start_poses_world=starts, true_relative_poses=relative,
         capture_count={name: len(frames) for name, frames in plan.captures_ns.items()},
+        excursions_s=away,
     )
 
