@@ -18,9 +18,10 @@ tree and get their own filter.
   moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
   Innovations whose squared Mahalanobis norm exceeds the chi-square quantile of
   ``[solver] gate_probability`` (2 dof) are rejected and counted. A robot whose LEDs fail the
-  gate ``RESET_AFTER_REJECTIONS`` times in a row is considered lost: its pose uncertainty is
-  widened by ``RESET_SIGMA_PER_M`` per metre travelled since its last accepted LED and its
-  correlations dropped (counted in ``info['resets']``).
+  gate ``RESET_AFTER_REJECTIONS`` times in a row after some passed is considered lost: its pose
+  uncertainty is widened by ``RESET_SIGMA`` and its correlations dropped (counted in
+  ``info['resets']``). A robot none of whose LEDs ever passed is not: its LEDs contradict its
+  initial relative pose, and re-localizing onto them would trust them over it.
 - Initialization (how a filter gets the world frame when only single LEDs are seen): until it is
   initialized the tree's LED footprints are mapped through odometry and the initial relative
   poses into the root robot's odom frame; as soon as they cover two LED positions at least
@@ -61,9 +62,7 @@ INIT_SIGMA_XY_MIN = 0.02  # m, floor of the initial alignment's translation sigm
 INIT_SIGMA_YAW_MIN = 0.01  # rad, floor of its yaw sigma
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
 RESET_AFTER_REJECTIONS = 5  # consecutive gated LEDs of a robot: its uncertainty is widened
-RESET_SIGMA_PER_M = (0.1, 0.1, 0.05)  # m, m, rad per metre travelled since its last accepted
-# LED, added to a lost robot's pose: drift that odometry can have built up (a parked robot whose
-# LEDs disagree with everything else is not re-localized onto them)
+RESET_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad added to a lost robot's pose
 NS = 6  # states per robot: x, y, yaw, distance scale error, turn scale error, yaw drift per m
 CALIB_SIGMA = (0.05, 0.01, 0.2)  # prior sigmas: distance scale, turn scale (1), drift (rad/m)
 CALIB_WALK_PER_SQRT_M = (1e-4, 1e-4, 1e-3)  # their random walk per sqrt(m) travelled
@@ -150,7 +149,6 @@ class _Robot:
     cur: int = -1  # node the state refers to (-1: not started)
     rejected: int = 0
     streak: int = 0  # consecutive rejections
-    since_m: float = 0.0  # distance travelled since the last accepted LED
     updates: int = 0
     slot: int = 0  # index of the robot in its tree's state
 
@@ -273,21 +271,19 @@ class _Tree:
             P[:, k:e] = P[:, k:e] @ F.T
             P[k:k + 3, k:k + 3] += G @ np.diag(r.q_sigma[j] ** 2) @ G.T
             d = float(np.hypot(inc[0], inc[1]))
-            r.since_m += d
             P[k + 3:e, k + 3:e] += np.diag(walk * d)
             r.cur += 1
 
     def widen(self, r: _Robot) -> None:
-        """The filter has lost robot ``r`` (its LEDs keep failing the gate, e.g. after a stretch
-        of bad odometry): widen its uncertainty by ``RESET_SIGMA_PER_M`` times the distance it
-        travelled since its last accepted LED and drop its correlations
-        (block-diagonal stays positive semi-definite) so its next LEDs pass the gate and do not
-        drag the other robots along."""
+        """The filter has lost robot ``r`` (its LEDs keep failing the gate after some passed, e.g.
+        after a stretch of bad odometry): widen its uncertainty by ``RESET_SIGMA`` and drop its
+        correlations (block-diagonal stays positive semi-definite) so its next LEDs pass the
+        gate and do not drag the other robots along."""
         k, e = NS * r.slot, NS * (r.slot + 1)
         block = self.P[k:e, k:e].copy()
         self.P[k:e, :] = 0.0
         self.P[:, k:e] = 0.0
-        block[:3, :3] += np.diag(np.square(np.asarray(RESET_SIGMA_PER_M) * r.since_m))
+        block[:3, :3] += np.diag(np.square(RESET_SIGMA))
         self.P[k:e, k:e] = block
         r.streak = 0
         self.resets += 1
@@ -311,7 +307,6 @@ class _Tree:
                 r.streak += 1
                 continue
             r.streak = 0
-            r.since_m = 0.0
             K = Pk @ H.T @ Si  # (n, 2)
             self.x += K @ y
             self.x[k + 2] = wrap_angle(self.x[k + 2])
@@ -382,7 +377,9 @@ def run_ekf(observations: Observations) -> EkfResult:
             tree.propagate(r, i)
             if rows:
                 tree.update(r, i, rows)
-                if r.streak >= RESET_AFTER_REJECTIONS:
+                # Lost is drift after agreement: a robot none of whose LEDs ever agreed with
+                # its initial relative pose has contradicting data, and keeps being gated.
+                if r.streak >= RESET_AFTER_REJECTIONS and r.updates:
                     tree.widen(r)
             k = NS * r.slot
             r.out[i] = tree.x[k:k + 3]
