@@ -8,15 +8,17 @@ import itertools
 import math
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from vo_mrcl import factors, gating
+from vo_mrcl import factors, gating, online
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
+from vo_mrcl.online import run_online
 from vo_mrcl.scenario import load_scenario, parse_scenario
 from vo_mrcl.simulate import excursion_windows, simulate
 
@@ -125,3 +127,28 @@ def test_contradicting_ids_are_never_a_wrong_ok(tmp_path: Path) -> None:
         else:
             assert "rejected" in res.reason or "underdetermined" in res.reason, res.reason
     assert est.robots["robot2"].status == "unlocalized"
+
+
+def test_online_covariance_is_carried_by_gtsams_adjoint() -> None:
+    # x_i = x_{i-1} z: a body error d of x_{i-1} is Ad(z^-1) d at x_i.
+    rng = np.random.default_rng(1)
+    for z in rng.normal(size=(20, 3)):
+        A = online._adjoint_inverse(z)
+        assert np.allclose(A, gtsam.Pose2(*z).inverse().AdjointMap())
+        d = 1e-6 * rng.normal(size=3)
+        moved = gtsam.Pose2(*z).inverse().compose(gtsam.Pose2.Expmap(d)).compose(gtsam.Pose2(*z))
+        assert np.allclose(gtsam.Pose2.Logmap(moved), A @ d, atol=1e-12)
+
+
+def test_online_keeps_every_robot_through_excursions(drifting_log: Path) -> None:
+    # The footprint-distance gate lost robot1 here for good (1.4 m mean, 523 rejected).
+    reader = LogReader(drifting_log)
+    obs = collect(reader, parse_scenario(reader.scenario_text(), str(drifting_log)))
+    res = run_online(obs, fixed_lag_s=3.0, covariances=False)
+    for name, r in res.smoothed.robots.items():
+        e = pose_errors(r.trajectory, obs.ground_truth[name]).horizontal_m
+        assert r.status == "ok" and e.mean() < 0.15 and e.max() < 0.5, (name, e.mean(), e.max())
+        assert r.rejected_observations <= 0.05 * len(obs.robots[name].leds)
+    gate = res.smoothed.info["gate"]
+    assert gate["accepted"] + gate["accepted_by_id"] + gate["rejected"] == \
+        sum(len(r.leds) for r in obs.robots.values())

@@ -1,8 +1,8 @@
 """Online estimation: iSAM2 fed in time order, one update per observation time (all robots).
 
 As a live system would: at each node time the new pose (predicted by odometry from the robot's
-latest estimate), its odometry factor, its LED factors (gated against the prediction: a
-footprint farther than ``gate_distance_m`` from its LED is an implausible ID) and, once a
+latest estimate), its odometry factor, its LED factors (gated against the prediction by the
+chi-square test of :class:`_Gates`, which also re-localizes a lost robot) and, once a
 robot and its reference have both started, its initial relative pose (T21/Q21) go into one
 update. A robot's factors wait until that relative pose joins it to its tree, and a tree's
 until its joined robots have seen LEDs at two places (before that the system is not
@@ -31,7 +31,9 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from numpy.typing import NDArray
 
+from vo_mrcl import gating
 from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.geometry import FloatArray, se2_compose, world_covariances
@@ -66,6 +68,11 @@ TIP_ORDERING = True  # full iSAM2: keep the robots' newest poses last (False: GT
 LAG_MARGIN_S = 0.3  # fixed lag: read a pose this long before it leaves the window
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
 RELINEARIZE_SKIP = 10  # iSAM2: check for relinearization every this many updates
+RESET_AFTER_REJECTIONS = 5  # consecutive gated LEDs of a robot that agreed before: it is lost
+RESET_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad: a robot's pose before its first LED, and what a lost
+# robot's covariance widens by
+NIS_WINDOW = 50  # a robot's last innovations, whose median scales its gate (consistency)
+NIS_CLIP = 100.0  # bounds what one blunder adds to that window
 
 
 def _isam2_params(fixed_lag: bool = False) -> gtsam.ISAM2Params:
@@ -178,6 +185,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         link_factors[child] = f
     odo = {r.name: problem.odometry(r) for r in robots}
     led_rows = {r.name: _rows_by_node(r) for r in robots}
+    gates = _Gates(problem)
     latencies: list[float] = []
     update_ns: list[int] = []
     leaving = {r.name: 0 for r in robots}
@@ -197,24 +205,27 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                 # reference has started and is joined): alone, one LED leaves it undetermined.
                 into = batch if r.name in joined else pending.setdefault(r.name, _Batch())
                 pred = _predict(problem, r, i, latest[r.name], odo[r.name][0])
-                key = r.key(i)
-                into.values.insert(key, gtsam.Pose2(*pred))
-                into.stamps[key] = (r.stamps_ns[i] - t_ref) * 1e-9
-                into.nodes.append((r, i))
                 if i > 0:
                     raw, _, sig = odo[r.name]
                     z = correct_increments(raw[i - 1:i], r.calibration)[0]
                     s = _calibrated_sigmas(raw[i - 1], sig[i - 1],
                                            CALIB_SIGMA_FITTED if r.name in fitted
                                            else CALIB_SIGMA_UNFITTED)
-                    into.graph.add(gtsam.BetweenFactorPose2(
-                        r.key(i - 1), key, gtsam.Pose2(*z), gtsam.noiseModel.Diagonal.Sigmas(s)))
+                    gates.propagate(r, z, s)
                 rows = led_rows[r.name].get(i, [])
-                if rows:
-                    ok = _gate(problem, r, rows, i, pred)
-                    for f in problem.led_factors(r, np.asarray(ok, np.int64)):
-                        into.graph.add(f)
-                    into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
+                ok, back = gates.test(r, rows, pred) if rows else ([], False)
+                if back:
+                    pred = _onto_leds(r, np.asarray(ok, np.int64), pred)
+                if i > 0:
+                    into.graph.add(gtsam.BetweenFactorPose2(
+                        r.key(i - 1), r.key(i), gtsam.Pose2(*z),
+                        gtsam.noiseModel.Diagonal.Sigmas(s)))
+                for f in problem.led_factors(r, np.asarray(ok, np.int64)):
+                    into.graph.add(f)
+                into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
+                into.values.insert(r.key(i), gtsam.Pose2(*pred))
+                into.stamps[r.key(i)] = (r.stamps_ns[i] - t_ref) * 1e-9
+                into.nodes.append((r, i))
                 latest[r.name][i] = pred
                 if i == 0:
                     started.add(r.name)
@@ -319,7 +330,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     info = {"updates": len(latencies), "fixed_lag_s": fixed_lag_s or 0.0,
             "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
             "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
-            "rejected": {r.name: r.rejected for r in robots}}
+            "rejected": {r.name: r.rejected for r in robots},
+            "gate": gates.counts.as_dict(), "relocalizations": dict(gates.resets)}
     lat = np.asarray(latencies)
     if len(lat):
         info.update({"latency_p50_s": float(np.median(lat)),
@@ -455,15 +467,103 @@ def _predict(problem: Problem, r: RobotNodes, i: int, latest: FloatArray, raw: F
     return problem.seeds[r.name][i].copy()
 
 
-def _gate(problem: Problem, r: RobotNodes, rows: list[int], i: int, pred: FloatArray
-          ) -> list[int]:
-    """LED rows of node ``i`` whose footprint lands near their LED from the predicted pose."""
+class _Gates:
+    """Chi-square gating of each robot's LED observations against its prediction
+    (:mod:`vo_mrcl.gating`), and re-localization.
+
+    Each robot's pose covariance (body tangent) is carried along its odometry edges with their
+    sigmas and reduced by its accepted LED observations (information form): a 3 x 3 filter
+    beside the engine, that costs the engine nothing; it starts at a robot's first accepted LED
+    (from ``RESET_SIGMA``), and before it the footprint-distance gate decides. The gate widens by
+    the median of the robot's recent innovation statistics over its expected value, so that a
+    model more confident than the data (noise or drift larger than configured) does not reject
+    good observations. A
+    robot whose LEDs agreed before and then fail the gate ``RESET_AFTER_REJECTIONS`` times in a
+    row is lost (as in :mod:`vo_mrcl.ekf`): its covariance widens by ``RESET_SIGMA``, and the
+    node where its LEDs pass again is re-localized (:meth:`test` says so).
+    """
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self.cov: dict[str, FloatArray] = {}  # from a robot's first accepted LED on
+        self.streak: dict[str, int] = {}
+        self.lost: set[str] = set()
+        self.resets: dict[str, int] = {}
+        self.recent: dict[str, list[float]] = {}  # last NIS_WINDOW innovation statistics
+        self.counts = gating.GateCounts()
+
+    def propagate(self, r: RobotNodes, z: FloatArray, sigmas: FloatArray) -> None:
+        """Carry ``r``'s covariance along the odometry edge (z, sigmas)."""
+        P = self.cov.get(r.name)
+        if P is not None:
+            A = _adjoint_inverse(z)
+            self.cov[r.name] = A @ P @ A.T + np.diag(sigmas ** 2)
+
+    def _passes(self, r: RobotNodes, idx: NDArray[np.int64], pred: FloatArray
+                ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """Which rows pass, and which of those another map LED would explain as well. Before
+        its first accepted LED a robot's prediction comes from the odometry alignment, with no
+        covariance: its footprints must land within ``gate_distance_m`` of their LEDs."""
+        P = self.cov.get(r.name)
+        if P is None:
+            m = r.leds
+            q = se2_compose(pred, np.c_[m.footprint_base[idx], np.zeros(len(idx))])[:, :2]
+            near = np.hypot(*(q - m.led_world[idx, :2]).T) <= self.problem.solver.gate_distance_m
+            return near, np.zeros(len(idx), bool)
+        n = len(idx)
+        d2, both = self.problem.innovation_test(r, np.tile(pred, (n, 1)), np.tile(P, (n, 1, 1)),
+                                                idx)
+        recent = self.recent.setdefault(r.name, [])
+        recent.extend(np.minimum(d2, NIS_CLIP).tolist())
+        del recent[:-NIS_WINDOW]
+        # Consistency from the data: recent innovations larger than their covariance says (the
+        # median of chi-square with 2 dof is 2 ln 2) mean the model is too confident; widen.
+        scale = max(1.0, float(np.median(recent)) / (2.0 * np.log(2.0)))
+        passed = d2 <= self.problem.gate_threshold * scale
+        return passed, passed & both
+
+    def test(self, r: RobotNodes, rows: list[int], pred: FloatArray) -> tuple[list[int], bool]:
+        """The LED rows of a node that pass the gate at its prediction ``pred``, and whether
+        they re-localize ``r`` (it was lost)."""
+        idx = np.asarray(rows, np.int64)
+        n = len(idx)
+        passed, by_id = self._passes(r, idx, pred)
+        self.counts.by_id += int(np.sum(by_id))
+        self.counts.accepted += int(np.sum(passed & ~by_id))
+        self.counts.rejected += int(np.sum(~passed))
+        r.leds.active[idx[~passed]] = False
+        r.rejected += int(np.sum(~passed))
+        if not passed.any():
+            self.streak[r.name] = self.streak.get(r.name, 0) + n
+            if (self.streak[r.name] >= RESET_AFTER_REJECTIONS and r.name in self.cov
+                    and r.name not in self.lost):
+                self.lost.add(r.name)
+                self.resets[r.name] = self.resets.get(r.name, 0) + 1
+                self.cov[r.name] = self.cov[r.name] + np.diag(np.square(RESET_SIGMA))
+            return [], False
+        ok = idx[passed]
+        back = r.name in self.lost
+        self.lost.discard(r.name)
+        self.streak[r.name] = 0
+        H = gating.numerical_jacobian(
+            lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))
+        info = np.einsum("mki,mkl,mlj->ij", H, np.linalg.inv(r.leds.cov[ok]), H)
+        P = self.cov.get(r.name, np.diag(np.square(RESET_SIGMA)))
+        self.cov[r.name] = np.linalg.inv(np.linalg.inv(P) + info)
+        return [int(j) for j in ok], back
+
+
+def _adjoint_inverse(z: FloatArray) -> FloatArray:
+    """Adjoint (3, 3) of the inverse of planar motion ``z``: carries a body-tangent error of
+    the previous pose to the next one (x_i = x_{i-1} z), GTSAM's (vx, vy, w) order."""
+    c, s = np.cos(z[2]), np.sin(z[2])
+    x, y = z[0], z[1]
+    return np.array([[c, s, s * x - c * y], [-s, c, c * x + s * y], [0.0, 0.0, 1.0]])
+
+
+def _onto_leds(r: RobotNodes, rows: NDArray[np.int64], pred: FloatArray) -> FloatArray:
+    """``pred`` translated so that the footprints of LED ``rows`` land on their LEDs."""
     m = r.leds
     q = se2_compose(pred, np.c_[m.footprint_base[rows], np.zeros(len(rows))])[:, :2]
-    res = np.hypot(*(q - m.led_world[rows, :2]).T)
-    ok = [j for j, d in zip(rows, res, strict=True) if d <= problem.solver.gate_distance_m]
-    r.leds.active[[j for j in rows if j not in ok]] = False
-    r.rejected += len(rows) - len(ok)
-    return ok
-
-
+    shift = np.mean(m.led_world[rows, :2] - q, axis=0)
+    return np.array([pred[0] + shift[0], pred[1] + shift[1], pred[2]])
