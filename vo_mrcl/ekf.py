@@ -18,10 +18,10 @@ tree and get their own filter.
   moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
   Innovations whose squared Mahalanobis norm exceeds the chi-square quantile of
   ``[solver] gate_probability`` (2 dof) are rejected and counted. A robot whose LEDs fail the
-  gate ``RESET_AFTER_REJECTIONS`` times in a row after some passed is considered lost: its pose
-  uncertainty is widened by ``RESET_SIGMA`` and its correlations dropped (counted in
-  ``info['resets']``). A robot none of whose LEDs ever passed is not: its LEDs contradict its
-  initial relative pose, and re-localizing onto them would trust them over it.
+  gate ``gating.LOST_AFTER_REJECTIONS`` times in a row after some passed is considered lost:
+  its pose uncertainty is widened by ``gating.RELOCALIZE_SIGMA`` and its correlations dropped
+  (counted in ``info['resets']``). A robot none of whose LEDs ever passed is not: its LEDs
+  contradict its initial relative pose, and re-localizing onto them would trust them over it.
 - Initialization (how a filter gets the world frame when only single LEDs are seen): until it is
   initialized the tree's LED footprints are mapped through odometry and the initial relative
   poses into the root robot's odom frame; as soon as they cover two LED positions at least
@@ -61,8 +61,6 @@ INIT_MIN_FOOTPRINTS = 6  # ... with at least this many footprints (the residual 
 INIT_SIGMA_XY_MIN = 0.02  # m, floor of the initial alignment's translation sigma
 INIT_SIGMA_YAW_MIN = 0.01  # rad, floor of its yaw sigma
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
-RESET_AFTER_REJECTIONS = 5  # consecutive gated LEDs of a robot: its uncertainty is widened
-RESET_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad added to a lost robot's pose
 NS = 6  # states per robot: x, y, yaw, distance scale error, turn scale error, yaw drift per m
 CALIB_SIGMA = (0.05, 0.01, 0.2)  # prior sigmas: distance scale, turn scale (1), drift (rad/m)
 CALIB_WALK_PER_SQRT_M = (1e-4, 1e-4, 1e-3)  # their random walk per sqrt(m) travelled
@@ -276,14 +274,14 @@ class _Tree:
 
     def widen(self, r: _Robot) -> None:
         """The filter has lost robot ``r`` (its LEDs keep failing the gate after some passed, e.g.
-        after a stretch of bad odometry): widen its uncertainty by ``RESET_SIGMA`` and drop its
-        correlations (block-diagonal stays positive semi-definite) so its next LEDs pass the
-        gate and do not drag the other robots along."""
+        after a stretch of bad odometry): widen its uncertainty by ``gating.RELOCALIZE_SIGMA``
+        and drop its correlations (block-diagonal stays positive semi-definite) so its next LEDs
+        pass the gate and do not drag the other robots along."""
         k, e = NS * r.slot, NS * (r.slot + 1)
         block = self.P[k:e, k:e].copy()
         self.P[k:e, :] = 0.0
         self.P[:, k:e] = 0.0
-        block[:3, :3] += np.diag(np.square(RESET_SIGMA))
+        block[:3, :3] += np.diag(np.square(gating.RELOCALIZE_SIGMA))
         self.P[k:e, k:e] = block
         r.streak = 0
         self.resets += 1
@@ -379,7 +377,7 @@ def run_ekf(observations: Observations) -> EkfResult:
                 tree.update(r, i, rows)
                 # Lost is drift after agreement: a robot none of whose LEDs ever agreed with
                 # its initial relative pose has contradicting data, and keeps being gated.
-                if r.streak >= RESET_AFTER_REJECTIONS and r.updates:
+                if r.streak >= gating.LOST_AFTER_REJECTIONS and r.updates:
                     tree.widen(r)
             k = NS * r.slot
             r.out[i] = tree.x[k:k + 3]

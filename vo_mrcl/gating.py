@@ -17,6 +17,11 @@ import numpy as np
 
 from vo_mrcl.geometry import FloatArray, se2_compose
 
+# Re-localization (the EKF and online): a robot whose LEDs agreed before and then fail the gate
+# this many times in a row is lost, and its pose uncertainty widens by RELOCALIZE_SIGMA.
+LOST_AFTER_REJECTIONS = 5
+RELOCALIZE_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad
+
 
 def chi2_threshold(probability: float, dof: int = 2) -> float:
     """Quantile of the chi-square distribution (2 dof in closed form: -2 ln(1 - p))."""

@@ -357,11 +357,17 @@ def seed_tree(robots: list[RobotNodes]) -> dict[str, FloatArray]:
     return out
 
 
+def footprint_misses(r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]) -> FloatArray:
+    """LED minus footprint (M, 2), horizontally, of LED ``rows`` seen from ``poses`` (M, 3)."""
+    m = r.leds
+    q = se2_compose(poses, np.c_[m.footprint_base[rows], np.zeros(len(rows))])[:, :2]
+    return m.led_world[rows, :2] - q
+
+
 def footprint_residuals(r: RobotNodes, poses: FloatArray) -> FloatArray:
     """Horizontal distance (M,) between each LED and its footprint seen from ``poses``."""
-    m = r.leds
-    q = se2_compose(poses[m.node], np.c_[m.footprint_base, np.zeros(len(m))])[:, :2]
-    return np.hypot(*(q - m.led_world[:, :2]).T)
+    rows = np.arange(len(r.leds))
+    return np.hypot(*footprint_misses(r, poses[r.leds.node], rows).T)
 
 
 def seed_on_nodes(r: RobotNodes, traj: Trajectory) -> tuple[FloatArray, FloatArray] | None:

@@ -43,6 +43,7 @@ from vo_mrcl.graph import (
     RobotNodes,
     build_problem,
     correct_increments,
+    footprint_misses,
 )
 from vo_mrcl.observations import Observations
 
@@ -68,9 +69,6 @@ TIP_ORDERING = True  # full iSAM2: keep the robots' newest poses last (False: GT
 LAG_MARGIN_S = 0.3  # fixed lag: read a pose this long before it leaves the window
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
 RELINEARIZE_SKIP = 10  # iSAM2: check for relinearization every this many updates
-RESET_AFTER_REJECTIONS = 5  # consecutive gated LEDs of a robot that agreed before: it is lost
-RESET_SIGMA = (1.0, 1.0, 0.5)  # m, m, rad: a robot's pose before its first LED, and what a lost
-# robot's covariance widens by
 NIS_WINDOW = 50  # a robot's last innovations, whose median scales its gate (consistency)
 NIS_CLIP = 100.0  # bounds what one blunder adds to that window
 
@@ -473,14 +471,12 @@ class _Gates:
 
     Each robot's pose covariance (body tangent) is carried along its odometry edges with their
     sigmas and reduced by its accepted LED observations (information form): a 3 x 3 filter
-    beside the engine, that costs the engine nothing; it starts at a robot's first accepted LED
-    (from ``RESET_SIGMA``), and before it the footprint-distance gate decides. The gate widens by
-    the median of the robot's recent innovation statistics over its expected value, so that a
-    model more confident than the data (noise or drift larger than configured) does not reject
-    good observations. A
-    robot whose LEDs agreed before and then fail the gate ``RESET_AFTER_REJECTIONS`` times in a
-    row is lost (as in :mod:`vo_mrcl.ekf`): its covariance widens by ``RESET_SIGMA``, and the
-    node where its LEDs pass again is re-localized (:meth:`test` says so).
+    beside the engine, that costs the engine nothing. It starts at a robot's first accepted LED
+    (from ``gating.RELOCALIZE_SIGMA``); before it, the footprint-distance gate decides. The gate
+    widens by the median of the robot's recent innovation statistics over its expected value, so
+    a model more confident than the data (noise or drift larger than configured) does not reject
+    good observations. A robot lost as in :mod:`vo_mrcl.ekf` (``gating.LOST_AFTER_REJECTIONS``)
+    gets its covariance widened, and the node where its LEDs pass again is re-localized.
     """
 
     def __init__(self, problem: Problem) -> None:
@@ -506,9 +502,8 @@ class _Gates:
         covariance: its footprints must land within ``gate_distance_m`` of their LEDs."""
         P = self.cov.get(r.name)
         if P is None:
-            m = r.leds
-            q = se2_compose(pred, np.c_[m.footprint_base[idx], np.zeros(len(idx))])[:, :2]
-            near = np.hypot(*(q - m.led_world[idx, :2]).T) <= self.problem.solver.gate_distance_m
+            miss = footprint_misses(r, np.tile(pred, (len(idx), 1)), idx)
+            near = np.hypot(*miss.T) <= self.problem.solver.gate_distance_m
             return near, np.zeros(len(idx), bool)
         n = len(idx)
         d2, both = self.problem.innovation_test(r, np.tile(pred, (n, 1)), np.tile(P, (n, 1, 1)),
@@ -535,11 +530,11 @@ class _Gates:
         r.rejected += int(np.sum(~passed))
         if not passed.any():
             self.streak[r.name] = self.streak.get(r.name, 0) + n
-            if (self.streak[r.name] >= RESET_AFTER_REJECTIONS and r.name in self.cov
+            if (self.streak[r.name] >= gating.LOST_AFTER_REJECTIONS and r.name in self.cov
                     and r.name not in self.lost):
                 self.lost.add(r.name)
                 self.resets[r.name] = self.resets.get(r.name, 0) + 1
-                self.cov[r.name] = self.cov[r.name] + np.diag(np.square(RESET_SIGMA))
+                self.cov[r.name] = self.cov[r.name] + np.diag(np.square(gating.RELOCALIZE_SIGMA))
             return [], False
         ok = idx[passed]
         back = r.name in self.lost
@@ -548,7 +543,7 @@ class _Gates:
         H = gating.numerical_jacobian(
             lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))
         info = np.einsum("mki,mkl,mlj->ij", H, np.linalg.inv(r.leds.cov[ok]), H)
-        P = self.cov.get(r.name, np.diag(np.square(RESET_SIGMA)))
+        P = self.cov.get(r.name, np.diag(np.square(gating.RELOCALIZE_SIGMA)))
         self.cov[r.name] = np.linalg.inv(np.linalg.inv(P) + info)
         return [int(j) for j in ok], back
 
@@ -563,7 +558,5 @@ def _adjoint_inverse(z: FloatArray) -> FloatArray:
 
 def _onto_leds(r: RobotNodes, rows: NDArray[np.int64], pred: FloatArray) -> FloatArray:
     """``pred`` translated so that the footprints of LED ``rows`` land on their LEDs."""
-    m = r.leds
-    q = se2_compose(pred, np.c_[m.footprint_base[rows], np.zeros(len(rows))])[:, :2]
-    shift = np.mean(m.led_world[rows, :2] - q, axis=0)
+    shift = footprint_misses(r, np.tile(pred, (len(rows), 1)), rows).mean(axis=0)
     return np.array([pred[0] + shift[0], pred[1] + shift[1], pred[2]])
