@@ -203,3 +203,27 @@ def test_single_led_robot_is_unlocalized():
     assert "one LED" in res.reason
     assert len(res.trajectory) == 0
     assert res.unsolved_times == res.observation_times > 0
+
+
+def test_propagation_run_is_the_steps_one_by_one():
+    from vo_mrcl.ekf import CALIB_WALK_PER_SQRT_M, propagate_run
+
+    rng = np.random.default_rng(3)
+    state = np.array([1.0, -2.0, 3.0, 0.02, 0.03, -0.1])
+    inc = np.c_[rng.uniform(0.0, 0.05, 7), rng.normal(0, 0.003, 7), rng.normal(0, 0.05, 7)]
+    q = rng.uniform(0.001, 0.01, (7, 3))
+    A = rng.normal(size=(6, 6))
+    P0 = A @ A.T * 1e-3
+    states, covs, Phi = propagate_run(state, inc, q, P0)
+    x, P, chain = state.copy(), P0.copy(), np.eye(6)
+    for j in range(len(inc)):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        x, F = propagate_state(x, inc[j])
+        P = F @ P @ F.T
+        P[:3, :3] += G @ np.diag(q[j] ** 2) @ G.T
+        P[3:, 3:] += np.diag(np.square(CALIB_WALK_PER_SQRT_M) * np.hypot(*inc[j, :2]))
+        chain = F @ chain
+        np.testing.assert_allclose(states[j], x, atol=1e-12)
+        np.testing.assert_allclose(covs[j], P, atol=1e-15)
+    np.testing.assert_allclose(Phi, chain, atol=1e-12)

@@ -194,8 +194,11 @@ def test_estimators_on_mutated_observations_end_in_a_status_or_our_error(
         return
     for est in results:
         for name, result in est.robots.items():
-            assert result.status in ("ok", "unlocalized"), (est.method, name)
-            if result.status == "ok":
+            assert result.status in ("ok", "degraded", "unlocalized"), (est.method, name)
+            if result.status != "unlocalized":
                 assert np.all(np.isfinite(result.trajectory.poses)), (est.method, name)
+                # degraded says where and why
+                assert (result.status == "degraded") == bool(result.reason), (est.method, name)
+                assert (result.status == "degraded") == bool(len(result.degraded_intervals_ns))
             else:
                 assert result.reason and len(result.trajectory) == 0, (est.method, name)

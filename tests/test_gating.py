@@ -147,7 +147,9 @@ def test_online_keeps_every_robot_through_excursions(drifting_log: Path) -> None
     res = run_online(obs, fixed_lag_s=3.0, covariances=False)
     for name, r in res.smoothed.robots.items():
         e = pose_errors(r.trajectory, obs.ground_truth[name]).horizontal_m
-        assert r.status == "ok" and e.mean() < 0.15 and e.max() < 0.5, (name, e.mean(), e.max())
+        assert e.mean() < 0.15 and e.max() < 0.5, (name, e.mean(), e.max())
+        # A filter that had to re-localize a robot says so (its covariance was too confident).
+        assert r.status == "ok" or "re-localized" in r.reason, r.reason
         assert r.rejected_observations <= 0.05 * len(obs.robots[name].leds)
     gate = res.smoothed.info["gate"]
     assert gate["accepted"] + gate["accepted_by_id"] + gate["rejected"] == \

@@ -240,16 +240,42 @@ def test_rosbags_reads_estimates_mcap(written: Path, run: dict) -> None:
         assert log.scenario_text() == run["scenario"].text
 
 
-def test_lazy_path_message_serializes_as_the_dicts(run: dict, tmp_path: Path) -> None:
-    # estimates.mcap writes its Paths lazily (issue 7: ~1.5 KB a pose as dicts).
+def _stamp(stamp_ns: int) -> dict:
+    return {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}
+
+
+def _pose(x: float, y: float, z: float, q: np.ndarray) -> dict:
+    return {"position": {"x": x, "y": y, "z": z},
+            "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
+
+
+@pytest.mark.parametrize("frame_id", ["world", "map1"])
+def test_cdr_encoders_match_the_generic_encoder(run: dict, tmp_path: Path, frame_id: str) -> None:
+    # estimates.mcap is written by struct-based encoders; mcap_ros2's schema-walking encoder
+    # must produce the same bytes from the message dicts (frame ids of two alignments).
+    from vo_mrcl.geometry import yaw_to_quat
+
     traj = run["batch"].robots["robot1"].trajectory
-    path = tmp_path / "paths.mcap"
+    quats = yaw_to_quat(traj.poses[:, 2])
+    poses = [{"header": {"stamp": _stamp(int(t)), "frame_id": frame_id},
+              "pose": _pose(float(p[0]), float(p[1]), traj.z_m, q)}
+             for t, p, q in zip(traj.stamps_ns, traj.poses, quats, strict=True)]
+    end = int(traj.stamps_ns[-1])
+    path = tmp_path / "generic.mcap"
+    ours = list(outputs.pose_payloads(traj, frame_id))[:3]
     with LogWriter(path) as log:
-        log.write_message("/dicts", "nav_msgs/Path", outputs.path_message(traj), 1)
-        log.write_message("/lazy", "nav_msgs/Path", outputs.path_message(traj, lazy=True), 1)
+        log.write_message("/path", "nav_msgs/Path", {
+            "header": {"stamp": _stamp(end), "frame_id": frame_id}, "poses": poses}, 1)
+        for k in range(3):
+            cov = traj.covariances[k] if traj.covariances is not None else None
+            log.write_message(f"/pose{k}", "geometry_msgs/PoseWithCovarianceStamped", {
+                "header": poses[k]["header"], "pose": {"pose": poses[k]["pose"],
+                                                       "covariance": covariance_6x6(cov)}}, 1)
     with LogReader(path) as log:
         data = {channel.topic: message.data for _, channel, message in log.raw_messages()}
-    assert data["/lazy"] == data["/dicts"] and len(data["/lazy"]) > 56 * len(traj) > 0
+    assert data["/path"] == outputs.path_payload(traj, frame_id)
+    assert len(data["/path"]) > 56 * len(traj) > 0
+    assert [data[f"/pose{k}"] for k in range(3)] == ours
 
 
 def test_our_reader_reads_a_rosbags_log(tmp_path: Path) -> None:

@@ -90,7 +90,8 @@ def run_methods(obs: Observations, methods: tuple[str, ...] = METHODS) -> dict:
         row = {"mean_mm": bg.mean_of(errs), "robots": errs, "seconds": seconds,
                "realtime_factor": log_s / seconds if seconds > 0 else float("inf"),
                "rejected": {n: r.rejected_observations for n, r in est.robots.items()},
-               "unlocalized": [n for n, r in est.robots.items() if r.status != "ok"]}
+               "unlocalized": [n for n, r in est.robots.items() if r.status == "unlocalized"],
+               "degraded": [n for n, r in est.robots.items() if r.status == "degraded"]}
         if lat is not None and len(lat):
             ts = (stamps - stamps[0]) * 1e-9
             first, last = lat[ts < 60.0], lat[ts > ts[-1] - 60.0]

@@ -157,7 +157,7 @@ def read(path: Path) -> tuple[Observations, float]:
 def errors_mm(est, obs: Observations) -> dict[str, dict]:
     out = {}
     for name, res in est.robots.items():
-        if res.status != "ok" or name not in obs.ground_truth:
+        if res.status == "unlocalized" or name not in obs.ground_truth:
             out[name] = {"status": res.status}
             continue
         e = pose_errors(res.trajectory, obs.ground_truth[name])

@@ -1,7 +1,7 @@
 """Robustness benchmark: odometry that drifts metres between LEDs, excursions, dropouts.
 
     python tools/bench_robust.py --out DIR [--cache DIR] [--minutes 20] [--seed 1]
-        [--scenarios two,four] [--methods graph,online,ekf]
+        [--scenarios two,four] [--methods graph,online,ekf] [--speed RUNS]
 
 Logs: `vo-mrcl simulate` (detection-only) of graphs/robust_two_robot.toml (2 robots, 4 LEDs,
 6 x 4 m) and graphs/robust_four_robot.toml (4 robots, 6 LEDs, 8 x 6 m, relative poses chained
@@ -10,14 +10,19 @@ the time without LED and 30-60 s excursions away from every LED. The estimators 
 scenario's default [noise] (what a new user has), not the simulator's noise.
 
 Per method and robot: mean / max horizontal error, status, rejected LED observations; online
-also the per-update latency. Writes OUT/bench_robust.json and .md (atomically) and prints the
+also the per-update latency. ``--speed RUNS``: the whole process (``vo-mrcl smooth LOG --out``:
+start-up, reading, estimate, report, figures and outputs) against one Levenberg-Marquardt solve
+of the same problem in GTSAM's built-in factors, interleaved, RUNS times each; medians and
+their ratio. Writes OUT/bench_robust.json and .md (atomically) and prints the
 Markdown.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -31,6 +36,7 @@ from vo_mrcl.scenario import load_scenario
 from vo_mrcl.simulate import simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_graph import cpp_graph_time
 from machine import machine, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,12 +84,32 @@ def run_methods(obs: Observations, methods: list[str]) -> dict[str, dict]:
     return results
 
 
+def whole_process_speed(path: Path, obs: Observations, runs: int) -> dict:
+    """Medians of ``runs`` interleaved whole-process smooths and C++ LM solves, and the ratio."""
+    whole, cpp = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(runs):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "vo_mrcl.cli", "smooth", str(path), "--out",
+                            str(Path(tmp) / "out"), "--force"], check=True,
+                           stdout=subprocess.DEVNULL)
+            whole.append(time.perf_counter() - t)
+            cpp.append(cpp_graph_time(obs))
+    w, c = float(np.median(whole)), float(np.median(cpp))
+    return {"whole_s": whole, "cpp_one_lm_s": cpp, "whole_median_s": w,
+            "cpp_median_s": c, "ratio": w / c}
+
+
 def markdown(R: dict) -> str:
     lines = ["| scenario | method | robot | status | mean cm | max cm | rejected |",
              "|---|---|---|---|---|---|---|"]
     for scen, by_method in R["scenarios"].items():
-        for method, res in by_method.items():
-            for name, row in res["robots"].items():
+        rows_of = [(m, res["robots"]) for m, res in by_method.items()]
+        if "filtered" in by_method.get("online", {}):
+            rows_of.append(("online-filtered", by_method["online"]["filtered"]))
+        for method, robots in rows_of:
+            res = by_method.get(method, {})
+            for name, row in robots.items():
                 mean = f"{100 * row['mean_m']:.2f}" if row.get("mean_m") is not None else "-"
                 mx = f"{100 * row['max_m']:.1f}" if row.get("max_m") is not None else "-"
                 lines.append(f"| {scen} | {method} | {name} | {row['status']} | {mean} | {mx} "
@@ -91,6 +117,9 @@ def markdown(R: dict) -> str:
             if "latency_p50_ms" in res:
                 lines.append(f"| {scen} | {method} | latency | p50 {res['latency_p50_ms']:.2f} "
                              f"ms | p99 {res['latency_p99_ms']:.2f} ms | | |")
+    for scen, sp in R.get("speed", {}).items():
+        lines.append(f"| {scen} | whole process | {sp['whole_median_s']:.2f} s | C++ LM "
+                     f"{sp['cpp_median_s']:.2f} s | ratio {sp['ratio']:.2f} | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -102,6 +131,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenarios", default="two,four")
     ap.add_argument("--methods", default="graph,online,ekf")
+    ap.add_argument("--speed", type=int, default=0, metavar="RUNS",
+                    help="also time the whole process against one C++ LM solve, RUNS times")
     args = ap.parse_args()
     cache = args.cache or args.out / "logs"
     cache.mkdir(parents=True, exist_ok=True)
@@ -110,7 +141,9 @@ def main() -> None:
     for name in args.scenarios.split(","):
         path = make_log(cache, name, args.minutes, args.seed)
         obs, _ = read_observations(path, resolve_scenario(path, None))
-        R["scenarios"][name] = run_methods(obs, args.methods.split(","))
+        R["scenarios"][name] = run_methods(obs, [m for m in args.methods.split(",") if m])
+        if args.speed:
+            R.setdefault("speed", {})[name] = whole_process_speed(path, obs, args.speed)
         print(f"{name}: done", file=sys.stderr)
     text = markdown(R)
     write_results(args.out, "bench_robust", R, text)

@@ -84,7 +84,7 @@ def score(est: Estimates, observations: Observations) -> dict:
         # Bins where Vicon itself has data.
         gt_bins = np.unique((truth.stamps_ns - truth.stamps_ns[0]) // TIME_BIN_NS)
         n_bins = len(gt_bins) if len(span) else 0
-        if res is None or res.status != "ok" or len(res.trajectory) == 0:
+        if res is None or res.status == "unlocalized" or len(res.trajectory) == 0:
             rows[name] = {"status": res.status if res else "missing",
                           "reason": res.reason if res else "", "n": 0, "time_coverage": 0.0}
             bins_total += n_bins
@@ -99,7 +99,7 @@ def score(est: Estimates, observations: Observations) -> dict:
         h = e.horizontal_m
         pooled.append(h)
         rows[name] = _stats(h) | {
-            "status": "ok", "rejected": res.rejected_observations,
+            "status": res.status, "rejected": res.rejected_observations,
             "coverage": coverage_fraction(res.observation_times, res.unsolved_times),
             "time_coverage": len(hit) / n_bins if n_bins else float("nan")}
     h = np.concatenate(pooled) if pooled else np.zeros(0)

@@ -16,11 +16,18 @@ from collections.abc import Callable
 import gtsam
 import numpy as np
 
+from vo_mrcl import health
 from vo_mrcl.ekf import solve_ekf
 from vo_mrcl.errors import EstimationError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import FloatArray, interpolate_se2, world_covariances, wrap_angle
-from vo_mrcl.graph import Problem, RobotNodes, build_problem, footprint_gate, led_places
+from vo_mrcl.graph import (
+    Problem,
+    RobotNodes,
+    build_problem,
+    footprint_gate,
+    led_places,
+)
 from vo_mrcl.observations import Observations
 
 Progress = Callable[[float], None]
@@ -51,8 +58,9 @@ def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
 
 def forward_seeds(observations: Observations) -> dict[str, Trajectory]:
     """Seeds from a forward pass of the EKF (:mod:`vo_mrcl.ekf`): causal, statistically gated
-    and re-localizing, with the covariance that gates the batch's LED observations."""
-    est = solve_ekf(observations)
+    and re-localizing, with the covariance that gates the batch's LED observations (not
+    widened where its LEDs disagree with it: the batch's gate must not let those in)."""
+    est = solve_ekf(observations, health_check=False)
     return {name: res.trajectory for name, res in est.robots.items()
             if res.status != "unlocalized" and len(res.trajectory)}
 
@@ -175,9 +183,11 @@ def unlocalized_reason(r: RobotNodes) -> str:
     return reason
 
 
-def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArray | None]]
+def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArray | None]],
+                 relocalizations: dict[str, list[health.Relocalization]] | None = None
                  ) -> dict[str, RobotResult]:
-    """RobotResults of every robot: solved ones with trajectories, the others unlocalized."""
+    """RobotResults of every robot: solved ones with trajectories (``degraded`` where their LED
+    observations disagree with them, or a filter re-localized them), the others unlocalized."""
     out = {}
     for name, r in problem.robots.items():
         gaps = r.no_led_intervals(NO_LED_GAP_NS) if len(r.stamps_ns) else np.zeros((0, 2),
@@ -193,9 +203,13 @@ def results_from(problem: Problem, solved: dict[str, tuple[FloatArray, FloatArra
         P, C = solved[name]
         P = P.copy()
         P[:, 2] = wrap_angle(P[:, 2])
-        out[name] = RobotResult(Trajectory(name, r.stamps_ns.copy(), P, C), status="ok",
+        spans, C, why = health.degraded(r.stamps_ns, r.leds, P, C,
+                                         (relocalizations or {}).get(name, []))
+        out[name] = RobotResult(Trajectory(name, r.stamps_ns.copy(), P, C),
+                                status="degraded" if len(spans) else "ok", reason=why,
                                 observation_times=len(r.stamps_ns), unsolved_times=0,
-                                rejected_observations=r.rejected, no_led_intervals_ns=gaps)
+                                rejected_observations=r.rejected, no_led_intervals_ns=gaps,
+                                degraded_intervals_ns=spans)
     return out
 
 

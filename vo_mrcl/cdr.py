@@ -1,4 +1,4 @@
-"""Fast CDR decoders for the high-rate messages (odometry, LED observations, ground truth).
+"""Fast CDR decoders and encoders for the high-rate messages (odometry, LED observations, poses).
 
 The generic ros2msg decoder of mcap_ros2 walks the schema for every message, which dominates the
 time to read an hour-long log. For the three message types that arrive at high rate, the layout
@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+
+import numpy as np
 
 from vo_mrcl.geometry import yaw_of_quat
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry, Record
@@ -161,4 +163,36 @@ def encode_pose_stamped(record: GroundTruth, frame_id: str = "world") -> bytes:
     n = _put_header(parts, 0, record.stamp_ns, frame_id)
     _pad_to(parts, n, 8)
     parts.append(struct.pack("<7d", *record.position_m, *record.quat_xyzw))
+    return b"".join(parts)
+
+
+def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[float, ...],
+                                quat_xyzw: tuple[float, ...], covariance: tuple[float, ...]
+                                ) -> bytes:
+    """``geometry_msgs/PoseWithCovarianceStamped``: the estimate messages of an output log."""
+    parts = [_ENCAPSULATION_LE]
+    n = _put_header(parts, 0, stamp_ns, frame_id)
+    _pad_to(parts, n, 8)
+    parts.append(struct.pack("<7d36d", *position_m, *quat_xyzw, *covariance))
+    return b"".join(parts)
+
+
+def encode_path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions_m: np.ndarray,
+                quats_xyzw: np.ndarray) -> bytes:
+    """``nav_msgs/Path`` of N poses (``positions_m`` (N, 3), ``quats_xyzw`` (N, 4)), every
+    PoseStamped in ``frame_id``."""
+    parts = [_ENCAPSULATION_LE]
+    n = _put_header(parts, 0, stamp_ns, frame_id)
+    n = _pad_to(parts, n, 4)
+    parts.append(struct.pack("<I", len(stamps_ns)))
+    n += 4
+    name = frame_id.encode("utf-8") + b"\x00"
+    sec, nanosec = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+    values = np.concatenate([positions_m, quats_xyzw], axis=1).astype("<f8")
+    for k in range(len(stamps_ns)):
+        parts.append(struct.pack("<iII", int(sec[k]), int(nanosec[k]), len(name)))
+        parts.append(name)
+        n = _pad_to(parts, n + 12 + len(name), 8)
+        parts.append(values[k].tobytes())
+        n += 56
     return b"".join(parts)

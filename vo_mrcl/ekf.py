@@ -42,12 +42,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vo_mrcl import factors, gating
+from vo_mrcl import factors, gating, health
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import FloatArray, se2_between, se2_compose, wrap_angle
 from vo_mrcl.graph import (
     LedMeasurements,
     _robust_alignment,
+    footprint_misses,
     led_measurements,
     node_stamps,
 )
@@ -64,6 +65,8 @@ NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are rep
 NS = 6  # states per robot: x, y, yaw, distance scale error, turn scale error, yaw drift per m
 CALIB_SIGMA = (0.05, 0.01, 0.2)  # prior sigmas: distance scale, turn scale (1), drift (rad/m)
 CALIB_WALK_PER_SQRT_M = (1e-4, 1e-4, 1e-3)  # their random walk per sqrt(m) travelled
+_CALIB_WALK_VAR = tuple(w * w for w in CALIB_WALK_PER_SQRT_M)  # variance per m
+_EYE = np.eye(NS)
 
 
 def world_jacobian(H_body: FloatArray, yaw: float) -> FloatArray:
@@ -130,6 +133,49 @@ def process_sigmas(inc: FloatArray, noise: NoiseSettings,
     return np.sqrt(sig ** 2 + extra ** 2)
 
 
+def propagate_run(state: FloatArray, inc: FloatArray, q_sigma: FloatArray, P: FloatArray
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One robot moved along K odometry increments ``inc`` (K, 3) with body sigmas ``q_sigma``
+    (K, 3) from ``state`` (6,) of covariance ``P`` (6, 6): the states (K, 6) and covariances
+    (K, 6, 6) at the K nodes reached, and the transition Phi = F_K ... F_1 (6, 6) that carries
+    the robot's correlations. The steps of :func:`propagate_state`, vectorized over the run."""
+    K = len(inc)
+    s, a, c = float(state[3]), float(state[4]), float(state[5])
+    d = np.hypot(inc[:, 0], inc[:, 1])
+    ux, uy, uw = (1.0 + s) * inc[:, 0], (1.0 + s) * inc[:, 1], (1.0 + a) * inc[:, 2] + c * d
+    yaw = state[2] + np.cumsum(uw)
+    before = yaw - uw  # heading before each step
+    cos, sin = np.cos(before), np.sin(before)
+    dx, dy = cos * ux - sin * uy, sin * ux + cos * uy
+    states = np.empty((K, NS))
+    states[:] = state
+    states[:, 0] += np.cumsum(dx)
+    states[:, 1] += np.cumsum(dy)
+    states[:, 2] = wrap_angle(yaw)
+    F = np.empty((K, NS, NS))
+    F[:] = _EYE
+    F[:, 0, 2], F[:, 1, 2] = -dy, dx
+    F[:, 0, 3] = cos * inc[:, 0] - sin * inc[:, 1]
+    F[:, 1, 3] = sin * inc[:, 0] + cos * inc[:, 1]
+    F[:, 2, 4], F[:, 2, 5] = inc[:, 2], d
+    # Body-frame increment noise R(heading) diag(q^2) R^T; the calibration walks with distance.
+    q2 = np.square(q_sigma)
+    Q = np.zeros((K, NS, NS))
+    Q[:, 0, 0] = cos * cos * q2[:, 0] + sin * sin * q2[:, 1]
+    Q[:, 1, 1] = sin * sin * q2[:, 0] + cos * cos * q2[:, 1]
+    Q[:, 0, 1] = Q[:, 1, 0] = cos * sin * (q2[:, 0] - q2[:, 1])
+    Q[:, 2, 2] = q2[:, 2]
+    for m, w in enumerate(_CALIB_WALK_VAR):
+        Q[:, 3 + m, 3 + m] = w * d
+    covs = np.empty((K, NS, NS))
+    Phi = _EYE
+    for j in range(K):
+        P = F[j] @ P @ F[j].T + Q[j]
+        Phi = F[j] @ Phi
+        covs[j] = P
+    return states, covs, Phi
+
+
 @dataclass
 class _Robot:
     name: str
@@ -145,6 +191,10 @@ class _Robot:
     out: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     out_cov: FloatArray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     cur: int = -1  # node the state refers to (-1: not started)
+    pending: int = -1  # last node reached in time order (propagated at the tree's next update)
+    lost_ns: int | None = None  # when the robot was found lost (until re-localized)
+    lost_var_m2: float = 0.0  # its horizontal position variance (trace) then
+    relocalizations: list[health.Relocalization] = field(default_factory=list)
     rejected: int = 0
     streak: int = 0  # consecutive rejections
     updates: int = 0
@@ -153,8 +203,9 @@ class _Robot:
 
 @dataclass
 class EkfResult:
-    """The estimate and the wall time of every filter step (``latencies_s`` (U,), one per node
-    event after initialization, with ``update_stamps_ns`` (U,) their log times)."""
+    """The estimate and the wall time of every LED update after initialization (``latencies_s``
+    (U,): the tree's propagation to it and the update, with ``update_stamps_ns`` (U,) their log
+    times)."""
 
     estimates: Estimates
     latencies_s: FloatArray
@@ -253,24 +304,21 @@ class _Tree:
     # -- filter steps --
 
     def propagate(self, r: _Robot, i: int) -> None:
-        """Move robot ``r``'s state from its current node to node ``i`` along its odometry."""
-        k = NS * r.slot
-        e = k + NS
-        walk = np.square(CALIB_WALK_PER_SQRT_M)
-        while r.cur < i:
-            j = r.cur
-            inc = r.inc[j]
-            # Body-frame increment noise enters through the heading before the step.
-            c, s = np.cos(self.x[k + 2]), np.sin(self.x[k + 2])
-            G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            self.x[k:e], F = propagate_state(self.x[k:e], inc)
-            P = self.P
-            P[k:e, :] = F @ P[k:e, :]
-            P[:, k:e] = P[:, k:e] @ F.T
-            P[k:k + 3, k:k + 3] += G @ np.diag(r.q_sigma[j] ** 2) @ G.T
-            d = float(np.hypot(inc[0], inc[1]))
-            P[k + 3:e, k + 3:e] += np.diag(walk * d)
-            r.cur += 1
+        """Move robot ``r``'s state from its current node to node ``i`` along its odometry; the
+        nodes passed get their filtered state and covariance as output."""
+        if i <= r.cur:
+            return
+        k, e = NS * r.slot, NS * (r.slot + 1)
+        states, covs, Phi = propagate_run(self.x[k:e], r.inc[r.cur:i], r.q_sigma[r.cur:i],
+                                          self.P[k:e, k:e])
+        P = self.P
+        P[k:e, :] = Phi @ P[k:e, :]
+        P[:, k:e] = P[:, k:e] @ Phi.T
+        P[k:e, k:e] = covs[-1]
+        self.x[k:e] = states[-1]
+        r.out[r.cur + 1:i + 1] = states[:, :3]
+        r.out_cov[r.cur + 1:i + 1] = covs[:, :3, :3]
+        r.cur = i
 
     def widen(self, r: _Robot) -> None:
         """The filter has lost robot ``r`` (its LEDs keep failing the gate after some passed, e.g.
@@ -278,6 +326,8 @@ class _Tree:
         and drop its correlations (block-diagonal stays positive semi-definite) so its next LEDs
         pass the gate and do not drag the other robots along."""
         k, e = NS * r.slot, NS * (r.slot + 1)
+        r.lost_ns = int(r.stamps_ns[r.cur])
+        r.lost_var_m2 = float(np.trace(self.P[k:k + 2, k:k + 2]))
         block = self.P[k:e, k:e].copy()
         self.P[k:e, :] = 0.0
         self.P[:, k:e] = 0.0
@@ -285,6 +335,15 @@ class _Tree:
         self.P[k:e, k:e] = block
         r.streak = 0
         self.resets += 1
+
+    def relocalized(self, r: _Robot, i: int, j: int, pose: FloatArray) -> None:
+        """The first LED ``j`` to pass after ``r`` was lost: record the jump it makes."""
+        jump = float(np.hypot(*footprint_misses(r.leds, pose[None], np.array([j]))[0]))
+        if health.significant_jump(jump, r.lost_var_m2, self.gate_chi2):
+            assert r.lost_ns is not None
+            r.relocalizations.append(
+                health.Relocalization(r.lost_ns, int(r.stamps_ns[i]), jump))
+        r.lost_ns = None
 
     def update(self, r: _Robot, i: int, rows: list[int]) -> None:
         k = NS * r.slot
@@ -295,6 +354,7 @@ class _Tree:
                 y, H = measurement(pose, r.camera, int(m.kind[j]), m.led_world[j], m.value[j])
             except ValueError:  # behind the camera from this pose: cannot be used
                 r.rejected += 1
+                m.active[j] = False
                 continue
             Pk = self.P[:, k:k + 3]  # (n, 3)
             S = H @ Pk[k:k + 3] @ H.T + m.cov[j]
@@ -303,8 +363,11 @@ class _Tree:
             if not np.isfinite(d2) or d2 > self.gate_chi2:
                 r.rejected += 1
                 r.streak += 1
+                m.active[j] = False
                 continue
             r.streak = 0
+            if r.lost_ns is not None:
+                self.relocalized(r, i, j, pose)
             K = Pk @ H.T @ Si  # (n, 2)
             self.x += K @ y
             self.x[k + 2] = wrap_angle(self.x[k + 2])
@@ -339,8 +402,10 @@ def _robots(observations: Observations) -> dict[str, list[_Robot]]:
     return trees
 
 
-def run_ekf(observations: Observations) -> EkfResult:
-    """Run the filter over the observations in time order (see the module docstring)."""
+def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
+    """Run the filter over the observations in time order (see the module docstring).
+    ``health_check``: robots whose LEDs disagree with the estimate over a window are
+    ``degraded``, with their covariance widened there (:mod:`vo_mrcl.health`)."""
     t_start = time.perf_counter()
     gate = gating.chi2_threshold(observations.scenario.solver.gate_probability)
     trees = {root: _Tree(rs, gate) for root, rs in _robots(observations).items()}
@@ -371,19 +436,29 @@ def run_ekf(observations: Observations) -> EkfResult:
                     r.out[i] = tree.x[k:k + 3]
                     r.out_cov[i] = tree.P[k:k + 3, k:k + 3]
                 continue
+            if not rows:
+                r.pending = i
+                continue
+            # Propagation is linear in the other robots' blocks: every robot of the tree is
+            # moved to its latest node only when an LED update needs the joint covariance.
             t0 = time.perf_counter()
+            for other in tree.robots:
+                tree.propagate(other, other.pending)
             tree.propagate(r, i)
-            if rows:
-                tree.update(r, i, rows)
-                # Lost is drift after agreement: a robot none of whose LEDs ever agreed with
-                # its initial relative pose has contradicting data, and keeps being gated.
-                if r.streak >= gating.LOST_AFTER_REJECTIONS and r.updates:
-                    tree.widen(r)
+            tree.update(r, i, rows)
+            # Lost is drift after agreement: a robot none of whose LEDs ever agreed with its
+            # initial relative pose has contradicting data, and keeps being gated.
+            if r.streak >= gating.LOST_AFTER_REJECTIONS and r.updates:
+                tree.widen(r)
             k = NS * r.slot
             r.out[i] = tree.x[k:k + 3]
             r.out_cov[i] = tree.P[k:k + 3, k:k + 3]
             latencies.append(time.perf_counter() - t0)
             update_ns.append(int(t[o]))
+    for tree in trees.values():
+        for r in tree.robots:
+            if tree.ready:
+                tree.propagate(r, r.pending)
     results: dict[str, RobotResult] = {}
     for tree in trees.values():
         places = {tuple(np.round(w[:2], 3)) for r in tree.robots for w in r.leds.led_world}
@@ -400,13 +475,19 @@ def run_ekf(observations: Observations) -> EkfResult:
                     observation_times=len(r.stamps_ns), unsolved_times=len(r.stamps_ns),
                     rejected_observations=r.rejected, no_led_intervals_ns=gaps)
                 continue
+            spans, covs, why = np.zeros((0, 2), np.int64), r.out_cov, ""
+            if health_check:
+                spans, covs, why = health.degraded(r.stamps_ns, r.leds, r.out, r.out_cov,
+                                                   r.relocalizations)
             P = r.out[done].copy()
             P[:, 2] = wrap_angle(P[:, 2])
             results[r.name] = RobotResult(
-                Trajectory(r.name, r.stamps_ns[done].copy(), P, r.out_cov[done].copy()),
+                Trajectory(r.name, r.stamps_ns[done].copy(), P, covs[done].copy()),
+                status="degraded" if len(spans) else "ok", reason=why,
                 observation_times=len(r.stamps_ns),
                 unsolved_times=int(len(r.stamps_ns) - done.sum()),
-                rejected_observations=r.rejected, no_led_intervals_ns=gaps)
+                rejected_observations=r.rejected, no_led_intervals_ns=gaps,
+                degraded_intervals_ns=spans)
     lat = np.asarray(latencies)
     info: dict = {
         "total_s": time.perf_counter() - t_start, "steps": int(lat.size),
@@ -423,9 +504,9 @@ def run_ekf(observations: Observations) -> EkfResult:
     return EkfResult(Estimates(METHOD, results, info), lat, np.asarray(update_ns, np.int64))
 
 
-def solve_ekf(observations: Observations) -> Estimates:
+def solve_ekf(observations: Observations, health_check: bool = True) -> Estimates:
     """The EKF baseline's estimate of every robot (method ``ekf``)."""
-    return run_ekf(observations).estimates
+    return run_ekf(observations, health_check).estimates
 
 
 def _no_led_intervals(r: _Robot) -> np.ndarray:

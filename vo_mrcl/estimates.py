@@ -51,8 +51,10 @@ class Trajectory:
 
 @dataclass
 class RobotResult:
-    """One robot's estimate. ``status``: ``ok``, or ``unlocalized`` when nothing tied the robot
-    to the LED map (then ``trajectory`` is empty and ``reason`` says why)."""
+    """One robot's estimate. ``status``: ``ok``; ``degraded`` when over some spans
+    (``degraded_intervals_ns``) most of its LED observations disagree with the estimate (the
+    covariance there covers the disagreement); ``unlocalized`` when nothing tied the robot to
+    the LED map (then ``trajectory`` is empty). ``reason`` says why."""
 
     trajectory: Trajectory
     status: str = "ok"
@@ -62,6 +64,9 @@ class RobotResult:
     rejected_observations: int = 0
     # Times with no LED seen by this robot (for shading in figures): (K, 2) start/end ns.
     no_led_intervals_ns: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros((0, 2), np.int64))
+    # Times the estimate disagreed with most LED observations: (K, 2) start/end ns.
+    degraded_intervals_ns: NDArray[np.int64] = field(
         default_factory=lambda: np.zeros((0, 2), np.int64))
 
 

@@ -357,9 +357,9 @@ def seed_tree(robots: list[RobotNodes]) -> dict[str, FloatArray]:
     return out
 
 
-def footprint_misses(r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]) -> FloatArray:
+def footprint_misses(m: LedMeasurements, poses: FloatArray, rows: NDArray[np.int64]
+                     ) -> FloatArray:
     """LED minus footprint (M, 2), horizontally, of LED ``rows`` seen from ``poses`` (M, 3)."""
-    m = r.leds
     q = se2_compose(poses, np.c_[m.footprint_base[rows], np.zeros(len(rows))])[:, :2]
     return m.led_world[rows, :2] - q
 
@@ -367,7 +367,7 @@ def footprint_misses(r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]) 
 def footprint_residuals(r: RobotNodes, poses: FloatArray) -> FloatArray:
     """Horizontal distance (M,) between each LED and its footprint seen from ``poses``."""
     rows = np.arange(len(r.leds))
-    return np.hypot(*footprint_misses(r, poses[r.leds.node], rows).T)
+    return np.hypot(*footprint_misses(r.leds, poses[r.leds.node], rows).T)
 
 
 def seed_on_nodes(r: RobotNodes, traj: Trajectory) -> tuple[FloatArray, FloatArray] | None:

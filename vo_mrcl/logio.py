@@ -674,14 +674,18 @@ class LogWriter:
             short, data = "vo_mrcl_msgs/LedObservation", encode_led(record)
         else:
             short, data = "geometry_msgs/PoseStamped", encode_pose_stamped(record)
+        self.write_encoded(topic, short, data, record.stamp_ns)
+
+    def write_encoded(self, topic: str, short_type: str, data: bytes, stamp_ns: int) -> None:
+        """Write a message already encoded as CDR (e.g. by :mod:`vo_mrcl.cdr`)."""
         channel = self._fast_channels.get(topic)
         inner = self._writer._writer  # the underlying mcap.writer.Writer
         try:
             if channel is None:
-                schema = self._schema(short)
+                schema = self._schema(short_type)
                 channel = inner.register_channel(topic, "cdr", schema.id)
                 self._fast_channels[topic] = channel
-            inner.add_message(channel, record.stamp_ns, data, record.stamp_ns)
+            inner.add_message(channel, stamp_ns, data, stamp_ns)
         except OSError as err:
             self.abort()
             raise LogWriteError(f"{self.path}: write failed ({err.strerror}); "

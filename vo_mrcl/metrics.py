@@ -289,7 +289,15 @@ def rest_intervals(truth: Trajectory, radius_m: float = 0.005, yaw_tol_rad: floa
     xy = truth.poses[:, :2]
     yaw = truth.poses[:, 2]
     min_ns = min_duration_s * 1e9
+    # A sample whose successor is already outside starts a one-sample span: skipped at once
+    # when spans need a duration (a moving robot is made of such samples).
+    step_out = np.r_[(np.hypot(*np.diff(xy, axis=0).T) > radius_m)
+                     | (np.abs(wrap_angle(np.diff(yaw))) > yaw_tol_rad), False]
+    starts = np.flatnonzero(~step_out) if min_ns > 0 else np.arange(n)
     while i < n:
+        i = int(starts[np.searchsorted(starts, i)]) if i <= starts[-1] else n
+        if i >= n:
+            break
         # Look ahead in windows that double until a sample leaves the tolerance: linear in
         # the log length overall (scanning xy[i:] at every i was quadratic on hour-long logs).
         width = 64

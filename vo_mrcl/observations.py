@@ -384,7 +384,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         _check_clock(a, record, reader.path)
         if isinstance(record, Odometry):
             pose = (record.x_m, record.y_m, record.yaw_rad)
-            if not np.all(np.isfinite(pose)):
+            if not all(map(math.isfinite, pose)):
                 raise LogError(f"{reader.path}: /{record.robot}/odom at {record.stamp_ns} ns: "
                                "non-finite pose; fix the odometry source")
             a.odom_ns.append(record.stamp_ns)

@@ -33,7 +33,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl import gating
+from vo_mrcl import gating, health
 from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.geometry import FloatArray, se2_compose, world_covariances
@@ -213,7 +213,10 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                 rows = led_rows[r.name].get(i, [])
                 ok, back = gates.test(r, rows, pred) if rows else ([], False)
                 if back:
-                    pred = _onto_leds(r, np.asarray(ok, np.int64), pred)
+                    moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
+                    jump_m = float(np.hypot(*(moved - pred)[:2]))
+                    gates.relocalized(r, int(r.stamps_ns[i]), jump_m)
+                    pred = moved
                 if i > 0:
                     into.graph.add(gtsam.BetweenFactorPose2(
                         r.key(i - 1), r.key(i), gtsam.Pose2(*z),
@@ -335,8 +338,9 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         info.update({"latency_p50_s": float(np.median(lat)),
                      "latency_p99_s": float(np.percentile(lat, 99))})
     return OnlineResult(
-        Estimates("online-filtered", results_from(problem, filt), dict(info)),
-        Estimates("online", results_from(problem, smoothed), info),
+        Estimates("online-filtered", results_from(problem, filt, gates.relocalizations),
+                  dict(info)),
+        Estimates("online", results_from(problem, smoothed, gates.relocalizations), info),
         lat, np.asarray(update_ns, np.int64))
 
 
@@ -483,7 +487,8 @@ class _Gates:
         self.problem = problem
         self.cov: dict[str, FloatArray] = {}  # from a robot's first accepted LED on
         self.streak: dict[str, int] = {}
-        self.lost: set[str] = set()
+        self.lost: dict[str, tuple[int, float]] = {}  # when, and the variance (trace) then
+        self.relocalizations: dict[str, list[health.Relocalization]] = {}
         self.resets: dict[str, int] = {}
         self.recent: dict[str, list[float]] = {}  # last NIS_WINDOW innovation statistics
         self.counts = gating.GateCounts()
@@ -502,7 +507,7 @@ class _Gates:
         covariance: its footprints must land within ``gate_distance_m`` of their LEDs."""
         P = self.cov.get(r.name)
         if P is None:
-            miss = footprint_misses(r, np.tile(pred, (len(idx), 1)), idx)
+            miss = footprint_misses(r.leds, np.tile(pred, (len(idx), 1)), idx)
             near = np.hypot(*miss.T) <= self.problem.solver.gate_distance_m
             return near, np.zeros(len(idx), bool)
         n = len(idx)
@@ -532,13 +537,13 @@ class _Gates:
             self.streak[r.name] = self.streak.get(r.name, 0) + n
             if (self.streak[r.name] >= gating.LOST_AFTER_REJECTIONS and r.name in self.cov
                     and r.name not in self.lost):
-                self.lost.add(r.name)
+                var = float(np.trace(self.cov[r.name][:2, :2]))
+                self.lost[r.name] = (int(r.stamps_ns[r.leds.node[idx[0]]]), var)
                 self.resets[r.name] = self.resets.get(r.name, 0) + 1
                 self.cov[r.name] = self.cov[r.name] + np.diag(np.square(gating.RELOCALIZE_SIGMA))
             return [], False
         ok = idx[passed]
         back = r.name in self.lost
-        self.lost.discard(r.name)
         self.streak[r.name] = 0
         H = gating.numerical_jacobian(
             lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))
@@ -546,6 +551,15 @@ class _Gates:
         P = self.cov.get(r.name, np.diag(np.square(gating.RELOCALIZE_SIGMA)))
         self.cov[r.name] = np.linalg.inv(np.linalg.inv(P) + info)
         return [int(j) for j in ok], back
+
+
+    def relocalized(self, r: RobotNodes, stamp_ns: int, jump_m: float) -> None:
+        """``r``, lost, was moved ``jump_m`` onto its LEDs at ``stamp_ns``: record the jump if
+        it is outside the uncertainty it had when it was lost."""
+        lost_ns, var = self.lost.pop(r.name)
+        if health.significant_jump(jump_m, var, self.problem.gate_threshold):
+            self.relocalizations.setdefault(r.name, []).append(
+                health.Relocalization(lost_ns, stamp_ns, jump_m))
 
 
 def _adjoint_inverse(z: FloatArray) -> FloatArray:
@@ -558,5 +572,5 @@ def _adjoint_inverse(z: FloatArray) -> FloatArray:
 
 def _onto_leds(r: RobotNodes, rows: NDArray[np.int64], pred: FloatArray) -> FloatArray:
     """``pred`` translated so that the footprints of LED ``rows`` land on their LEDs."""
-    shift = footprint_misses(r, np.tile(pred, (len(rows), 1)), rows).mean(axis=0)
+    shift = footprint_misses(r.leds, np.tile(pred, (len(rows), 1)), rows).mean(axis=0)
     return np.array([pred[0] + shift[0], pred[1] + shift[1], pred[2]])

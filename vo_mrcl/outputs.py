@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from vo_mrcl.cdr import encode_path, encode_pose_with_covariance
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, read_tum, write_tum
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
@@ -265,6 +266,8 @@ def _method_json(est: Estimates, folder: str) -> dict[str, Any]:
             "status": r.status, "reason": r.reason, "observation_times": r.observation_times,
             "unsolved_times": r.unsolved_times, "rejected_observations": r.rejected_observations,
             "no_led_intervals_ns": np.asarray(r.no_led_intervals_ns).reshape(-1, 2).tolist(),
+            "degraded_intervals_ns":
+                np.asarray(r.degraded_intervals_ns).reshape(-1, 2).tolist(),
             "z_m": r.trajectory.z_m, "poses": len(r.trajectory),
         } for name, r in est.robots.items()},
     }
@@ -329,78 +332,31 @@ def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
     return [float(v) for v in full.ravel()]
 
 
-def iter_pose_messages(trajectory: Trajectory, frame_id: str = "world"
-                       ) -> Iterator[dict[str, Any]]:
-    """``PoseWithCovarianceStamped`` dicts, one per pose, made as they are consumed."""
+def pose_payloads(trajectory: Trajectory, frame_id: str = "world") -> Iterator[bytes]:
+    """CDR ``PoseWithCovarianceStamped``, one per pose, encoded as they are consumed."""
     if not len(trajectory):
         return
     quats = yaw_to_quat(trajectory.poses[:, 2])
     for i, stamp in enumerate(trajectory.stamps_ns):
         x, y, _ = trajectory.poses[i]
         cov = trajectory.covariances[i] if trajectory.covariances is not None else None
-        yield {"header": {"stamp": _stamp(stamp), "frame_id": frame_id},
-               "pose": {"pose": _pose_dict(x, y, trajectory.z_m, quats[i]),
-                        "covariance": covariance_6x6(cov)}}
+        yield encode_pose_with_covariance(int(stamp), frame_id, (x, y, trajectory.z_m),
+                                          tuple(quats[i]), tuple(covariance_6x6(cov)))
 
 
-def pose_messages(trajectory: Trajectory, frame_id: str = "world") -> list[dict[str, Any]]:
-    """``PoseWithCovarianceStamped`` dicts, one per pose."""
-    return list(iter_pose_messages(trajectory, frame_id))
-
-
-class _PathPoses:
-    """The poses of a ``nav_msgs/Path`` as numbers; each PoseStamped dict is made on access."""
-
-    def __init__(self, trajectory: Trajectory, frame_id: str, max_poses: int | None) -> None:
-        n = len(trajectory)
-        index = np.arange(n)
-        if max_poses is not None and n > max_poses:
-            index = np.unique(np.linspace(0, n - 1, max_poses).round().astype(int))
-        self.trajectory, self.frame_id, self.index = trajectory, frame_id, index
-        self.quats = yaw_to_quat(trajectory.poses[index, 2]) if n else np.zeros((0, 4))
-
-    def header(self, k: int) -> dict[str, Any]:
-        return {"stamp": _stamp(self.trajectory.stamps_ns[self.index[k]]),
-                "frame_id": self.frame_id}
-
-    def pose(self, k: int) -> dict[str, Any]:
-        i, tr = self.index[k], self.trajectory
-        return _pose_dict(tr.poses[i, 0], tr.poses[i, 1], tr.z_m, self.quats[k])
-
-
-class _LazyPoseStamped:
-    """One PoseStamped of a :class:`_PathPoses`: ``header`` and ``pose`` are made when read.
-
-    mcap_ros2 reads a field as ``msg[name]``, else ``getattr(msg, name)``; so a Path of these
-    serializes as the dicts would, at ~100 bytes a pose instead of ~1.5 KB (issue 7)."""
-
-    __slots__ = ("_k", "_poses")
-
-    def __init__(self, poses: _PathPoses, k: int) -> None:
-        self._poses, self._k = poses, k
-
-    @property
-    def header(self) -> dict[str, Any]:
-        return self._poses.header(self._k)
-
-    @property
-    def pose(self) -> dict[str, Any]:
-        return self._poses.pose(self._k)
-
-
-def path_message(trajectory: Trajectory, frame_id: str = "world",
-                 max_poses: int | None = None, lazy: bool = False) -> dict[str, Any]:
-    """A ``nav_msgs/Path`` of the trajectory, stamped at its last pose.
-
-    ``lazy``: the poses are objects whose fields are made when the writer reads them (same
-    message, a fifteenth of the memory); else plain dicts."""
+def path_payload(trajectory: Trajectory, frame_id: str = "world",
+                 max_poses: int | None = None) -> bytes:
+    """CDR ``nav_msgs/Path`` of the trajectory (at most ``max_poses``, evenly spread), stamped
+    at its last pose."""
     n = len(trajectory)
-    path = _PathPoses(trajectory, frame_id, max_poses)
-    poses: list[Any] = [_LazyPoseStamped(path, k) for k in range(len(path.index))]
-    if not lazy:
-        poses = [{"header": p.header, "pose": p.pose} for p in poses]
+    index = np.arange(n)
+    if max_poses is not None and n > max_poses:
+        index = np.unique(np.linspace(0, n - 1, max_poses).round().astype(int))
+    poses = trajectory.poses[index]
+    xyz = np.c_[poses[:, :2], np.full(len(index), trajectory.z_m)]
     end = int(trajectory.stamps_ns[-1]) if n else 0
-    return {"header": {"stamp": _stamp(end), "frame_id": frame_id}, "poses": poses}
+    return encode_path(end, frame_id, trajectory.stamps_ns[index], xyz,
+                       yaw_to_quat(poses[:, 2]).reshape(-1, 4))
 
 
 def led_map_message(scenario: Scenario, stamp_ns: int) -> dict[str, Any]:
@@ -428,8 +384,9 @@ def led_map_message(scenario: Scenario, stamp_ns: int) -> dict[str, Any]:
     return {"markers": markers}
 
 
-# A message dict, or a function making it (called when the message is written).
-MessageOrMaker = dict[str, Any] | Callable[[], dict[str, Any]]
+# A message (a dict, or CDR bytes), or a function making it (called when it is written).
+Payload = dict[str, Any] | bytes
+MessageOrMaker = Payload | Callable[[], Payload]
 
 
 def write_estimates_mcap(
@@ -449,12 +406,12 @@ def write_estimates_mcap(
     # thousands of pose messages, which must not all sit in memory as dicts at once.
     streams: list[Iterator[tuple[int, str, str, MessageOrMaker]]] = []
 
-    def poses(traj: Trajectory, topic: str) -> Iterator[tuple[int, str, str, dict[str, Any]]]:
-        for stamp, msg in zip(traj.stamps_ns, iter_pose_messages(traj), strict=True):
+    def poses(traj: Trajectory, topic: str) -> Iterator[tuple[int, str, str, bytes]]:
+        for stamp, msg in zip(traj.stamps_ns, pose_payloads(traj), strict=True):
             yield int(stamp), topic, "geometry_msgs/PoseWithCovarianceStamped", msg
 
-    def one(stamp_ns: int, topic: str, short: str, make: Callable[[], dict[str, Any]]
-            ) -> Iterator[tuple[int, str, str, Callable[[], dict[str, Any]]]]:
+    def one(stamp_ns: int, topic: str, short: str, make: Callable[[], Payload]
+            ) -> Iterator[tuple[int, str, str, Callable[[], Payload]]]:
         # The message is made when written, not here: heapq.merge takes the first item of
         # every stream up front, and a Path as dicts is ~1.5 KB a pose (issue 7).
         yield int(stamp_ns), topic, short, make
@@ -466,7 +423,7 @@ def write_estimates_mcap(
             if len(traj):
                 streams.append(one(traj.stamps_ns[-1], f"{prefix}/{robot}/path{suffix}",
                                    "nav_msgs/Path",
-                                   lambda traj=traj: path_message(traj, lazy=True)))
+                                   lambda traj=traj: path_payload(traj)))
 
     add_method(methods[0], "", "")
     for est, name in zip(methods[1:], names[1:], strict=False):
@@ -479,8 +436,7 @@ def write_estimates_mcap(
         if len(tr):
             firsts.append(int(tr.stamps_ns[-1]))
             streams.append(one(tr.stamps_ns[-1], f"/{robot}/truth_path", "nav_msgs/Path",
-                               lambda tr=tr: path_message(tr, max_poses=MAX_TRUTH_PATH_POSES,
-                                                          lazy=True)))
+                               lambda tr=tr: path_payload(tr, max_poses=MAX_TRUTH_PATH_POSES)))
     if scenario is not None:
         start = min(firsts, default=0)
         streams.insert(0, one(start, "/led_map", "visualization_msgs/MarkerArray",
@@ -488,8 +444,11 @@ def write_estimates_mcap(
     with LogWriter(path, scenario_text=scenario.text if scenario is not None and scenario.text
                    else None, overwrite=overwrite) as writer:
         for stamp, topic, short, message in heapq.merge(*streams, key=lambda item: item[0]):
-            writer.write_message(topic, short, message() if callable(message) else message,
-                                 stamp)
+            payload = message() if callable(message) else message
+            if isinstance(payload, bytes):
+                writer.write_encoded(topic, short, payload, stamp)
+            else:
+                writer.write_message(topic, short, payload, stamp)
 
 
 # --- reading back ----------------------------------------------------------------------------
@@ -568,7 +527,9 @@ def _load_method(d: Path, entry: dict[str, Any]) -> Estimates:
             unsolved_times=int(info.get("unsolved_times", 0)),
             rejected_observations=int(info.get("rejected_observations", 0)),
             no_led_intervals_ns=np.asarray(info.get("no_led_intervals_ns", []),
-                                           np.int64).reshape(-1, 2))
+                                           np.int64).reshape(-1, 2),
+            degraded_intervals_ns=np.asarray(info.get("degraded_intervals_ns", []),
+                                             np.int64).reshape(-1, 2))
     return Estimates(str(entry.get("method", folder.name)), robots, dict(entry.get("info", {})))
 
 

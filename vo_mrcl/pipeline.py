@@ -191,12 +191,14 @@ def _write(out_dir: Path, results: list[Estimates], observations: Observations,
 def _status_line(out_dir: Path, results: list[Estimates]) -> str:
     parts = []
     for est in results:
-        ok = sum(1 for r in est.robots.values() if r.status == "ok")
+        localized = sum(1 for r in est.robots.values() if r.status != "unlocalized")
+        bad = [name for name, r in est.robots.items() if r.status == "degraded"]
         poses = sum(len(r.trajectory) for r in est.robots.values())
         seconds = est.info.get("total_s")
         took = f" in {seconds:.2f} s" if isinstance(seconds, float) else ""
-        parts.append(f"{est.method}: {poses} poses, {ok}/{len(est.robots)} robots "
-                     f"localized{took}")
+        worse = f" ({', '.join(bad)} degraded: see the report)" if bad else ""
+        parts.append(f"{est.method}: {poses} poses, {localized}/{len(est.robots)} robots "
+                     f"localized{worse}{took}")
     return f"wrote {out_dir}: " + "; ".join(parts)
 
 

@@ -54,6 +54,7 @@ class RobotReport:
     nees_mean: float = float("nan")
     nees_within_95: float = float("nan")
     nees_n: int = 0
+    degraded_intervals_ns: list[list[int]] = field(default_factory=list)
 
 
 @dataclass
@@ -172,7 +173,9 @@ def _score_method(label: str, est: Estimates, truth: Mapping[str, Trajectory]) -
         tr = truth.get(name)
         rep = RobotReport(name, result.status, result.reason, stats_of_errors([], cov),
                           result.observation_times, result.unsolved_times,
-                          result.rejected_observations, len(result.trajectory), tr is not None)
+                          result.rejected_observations, len(result.trajectory), tr is not None,
+                          degraded_intervals_ns=np.asarray(result.degraded_intervals_ns)
+                          .reshape(-1, 2).tolist())
         if tr is not None:
             err = pose_errors(result.trajectory, tr)
             errors[name] = err
@@ -216,6 +219,7 @@ def report_to_json(report: Report) -> dict[str, Any]:
                 "estimates": r.estimates, "observation_times": r.observation_times,
                 "unsolved_times": r.unsolved_times,
                 "rejected_observations": r.rejected_observations,
+                "degraded_intervals_ns": r.degraded_intervals_ns,
                 "stats": r.stats.to_dict(),
                 "nees": {"mean": _finite(r.nees_mean), "within_95": _finite(r.nees_within_95),
                          "n": r.nees_n},
@@ -355,6 +359,16 @@ def _figure(width_in: float, height_in: float) -> Any:
     return fig
 
 
+MAX_PLOTTED_POINTS = 4000  # per curve: more points than pixels only slow the drawing down
+
+
+def _thinned(n: int, max_points: int = MAX_PLOTTED_POINTS) -> np.ndarray:
+    """Indices of at most ``max_points`` of ``n`` samples, evenly spread, first and last kept."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
+
+
 def _save(fig: Any, path: Path) -> Path:
     fig.savefig(path, format="png")
     return path
@@ -373,8 +387,9 @@ def plot_error_distribution(report: Report, path: str | Path) -> Path:
         if not len(e):
             continue
         colour = _METHOD_COLOURS[k % len(_METHOD_COLOURS)]
-        xs = np.sort(e)
-        ys = np.arange(1, len(xs) + 1) / len(xs)
+        keep = _thinned(len(e))
+        xs = np.sort(e)[keep]
+        ys = (keep + 1) / len(e)
         ax_cdf.step(np.r_[0.0, xs], np.r_[0.0, ys], where="post", color=colour,
                     label=f"{label} (p90 {np.percentile(e, 90):.2f} cm)")
         clipped = np.minimum(e, bins[-1])  # the last bin holds the rare larger errors
@@ -430,7 +445,8 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
             tr = (m.truth or {}).get(name)
             if tr is not None and len(tr):
                 # static runs: the moves between points are context, the estimates matter
-                ax.plot(tr.poses[:, 0], tr.poses[:, 1], color="black",
+                line = tr.poses[_thinned(len(tr))]
+                ax.plot(line[:, 0], line[:, 1], color="black",
                         linewidth=0.6 if static else 1.1, alpha=0.5 if static else 1.0,
                         label=f"{name} ground truth", zorder=4,
                         linestyle="-" if k % 2 == 0 else "--")
@@ -438,7 +454,8 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
             if result is None or not len(result.trajectory):
                 continue
             traj = result.trajectory
-            ax.plot(traj.poses[:, 0], traj.poses[:, 1], linestyle="none",
+            dots = traj.poses[_thinned(len(traj))]
+            ax.plot(dots[:, 0], dots[:, 1], linestyle="none",
                     marker=_MARKERS[k % len(_MARKERS)], markersize=3.5 if static else 2.0,
                     color=colour, alpha=0.8 if static else 0.45, label=f"{name} estimate",
                     zorder=5 if static else 2)
@@ -453,7 +470,7 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
         ax.set_aspect("equal", adjustable="box")
         ax.grid(True, alpha=0.3)
         ax.set(xlabel="x (m)", ylabel="y (m)", title=m.label)
-        ax.legend(fontsize=7, loc="best")
+        ax.legend(fontsize=7, loc="upper right")
     for ax in axes[len(report.methods):]:
         ax.set_visible(False)
     title = "Trajectories in world"

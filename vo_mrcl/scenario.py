@@ -13,6 +13,7 @@ defaults are the fields of :class:`NoiseSettings`, :class:`SolverSettings` and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from collections.abc import Mapping
@@ -59,10 +60,12 @@ class Camera:
         """Camera matrix (3, 3)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    @property
+    @functools.cached_property
     def T_base_camera(self) -> FloatArray:
-        """Homogeneous (4, 4) pose of ``camera_optical`` in ``base_footprint``."""
-        return rigid_matrix(self.translation_base_camera_m, self.quat_base_camera_xyzw)
+        """Homogeneous (4, 4) pose of ``camera_optical`` in ``base_footprint`` (read-only)."""
+        T = rigid_matrix(self.translation_base_camera_m, self.quat_base_camera_xyzw)
+        T.setflags(write=False)
+        return T
 
     @property
     def readout_s(self) -> float:
@@ -146,7 +149,7 @@ class SolverSettings:
     closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
     fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
     gate_distance_m: float = 0.5  # online, graph fallback: footprint this far from its LED: reject
-    calibration_rounds: int = 2  # graph: solve/refit rounds of the odometry calibration (0 = off)
+    calibration_rounds: int = 1  # graph: solve/refit rounds of the odometry calibration (0 = off)
     lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
     online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
 

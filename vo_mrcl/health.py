@@ -1,0 +1,111 @@
+"""Is an estimate still consistent with its LED observations? The ``degraded`` status.
+
+A robot whose estimate stops agreeing with its observations (most of them rejected over a
+window) must not be reported ``ok``: the spans are reported, and the covariance there is widened
+to cover the disagreement, so that it says the estimate is uncertain.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vo_mrcl.geometry import FloatArray
+from vo_mrcl.graph import LedMeasurements, footprint_misses
+
+# Within DEGRADED_WINDOW_S around an observation, at least DEGRADED_MIN_OBSERVATIONS LED
+# observations of which more than DEGRADED_REJECTED_SHARE disagree with the estimate.
+DEGRADED_WINDOW_S = 10.0
+DEGRADED_MIN_OBSERVATIONS = 10
+DEGRADED_REJECTED_SHARE = 0.5
+# The covariance of a degraded span grows by this percentile of its rejected observations'
+# footprint misses (per axis): either the estimate or those observations are that far off.
+MISS_PERCENTILE = 90.0
+
+
+def disagreement_spans(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_],
+                       window_s: float = DEGRADED_WINDOW_S,
+                       min_observations: int = DEGRADED_MIN_OBSERVATIONS,
+                       rejected_share: float = DEGRADED_REJECTED_SHARE) -> NDArray[np.int64]:
+    """(K, 2) start/end ns of the spans where a robot's estimate stops agreeing with its LED
+    observations: around each observation (+- half the window) there are at least
+    ``min_observations`` of which more than ``rejected_share`` were rejected. The windows of
+    such observations, merged where less than a window apart, are the spans: an estimate that
+    jumped onto the wrong LED agrees with it in between and disagrees at both ends."""
+    order = np.argsort(stamps_ns, kind="stable")
+    t, ok = np.asarray(stamps_ns, np.int64)[order], np.asarray(accepted, bool)[order]
+    if not len(t):
+        return np.zeros((0, 2), np.int64)
+    half = round(0.5 * window_s * 1e9)
+    lo = np.searchsorted(t, t - half, side="left")
+    hi = np.searchsorted(t, t + half, side="right")
+    rejected = np.r_[0, np.cumsum(~ok)]
+    n, bad = hi - lo, rejected[hi] - rejected[lo]
+    flagged = t[(n >= min_observations) & (bad > rejected_share * n)]
+    if not len(flagged):
+        return np.zeros((0, 2), np.int64)
+    cut = np.flatnonzero(np.diff(flagged) > 4 * half) + 1
+    starts, ends = flagged[np.r_[0, cut]] - half, flagged[np.r_[cut, len(flagged)] - 1] + half
+    return np.stack([np.maximum(starts, t[0]), np.minimum(ends, t[-1])], axis=-1)
+
+
+@dataclass(frozen=True)
+class Relocalization:
+    """A filter found a robot lost (its LEDs kept failing the gate after agreeing) at
+    ``lost_ns`` and re-localized it at ``back_ns`` onto LEDs ``jump_m`` from its estimate:
+    in between, either its odometry or its LEDs were wrong by about that much."""
+
+    lost_ns: int
+    back_ns: int
+    jump_m: float
+
+
+def significant_jump(jump_m: float, var_xy_m2: float, gate_chi2: float) -> bool:
+    """Is a re-localization jump outside the pre-loss position uncertainty (trace ``var_xy``)
+    at the gate's chi-square quantile? Smaller jumps only re-tighten the estimate."""
+    return jump_m ** 2 > gate_chi2 * 0.5 * var_xy_m2
+
+
+def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatArray,
+             covs: FloatArray | None, relocalizations: Sequence[Relocalization] = ()
+             ) -> tuple[NDArray[np.int64], FloatArray | None, str]:
+    """Spans where a robot's estimate disagrees with its LED observations: where most of them
+    (``leds``, ``active`` = accepted) disagree with the estimate ``poses`` (N, 3) at the nodes
+    ``stamps_ns`` (N,) (:func:`disagreement_spans`), and the filters' ``relocalizations``; the
+    world covariances widened there to cover the disagreement (``MISS_PERCENTILE`` of a span's
+    rejected footprint misses, or the jump), and the reason to report."""
+    stamps = stamps_ns[leds.node]
+    spans = disagreement_spans(stamps, leds.active)
+    widened = None if covs is None or not (len(spans) or relocalizations) else covs.copy()
+    parts = []
+    for a, b in spans:
+        rows = np.flatnonzero((stamps >= a) & (stamps <= b) & ~leds.active)
+        miss = np.hypot(*footprint_misses(leds, poses[leds.node[rows]], rows).T)
+        _widen(widened, stamps_ns, a, b, float(np.percentile(miss, MISS_PERCENTILE)))
+        seen = int(np.sum((stamps >= a) & (stamps <= b)))
+        parts.append(f"{(a - stamps_ns[0]) * 1e-9:.1f}-{(b - stamps_ns[0]) * 1e-9:.1f} s "
+                     f"({len(rows)} of {seen} rejected, median miss "
+                     f"{float(np.median(miss)):.2f} m)")
+    for jump in relocalizations:
+        _widen(widened, stamps_ns, jump.lost_ns, jump.back_ns, jump.jump_m)
+        parts.append(f"{(jump.lost_ns - stamps_ns[0]) * 1e-9:.1f}-"
+                     f"{(jump.back_ns - stamps_ns[0]) * 1e-9:.1f} s (lost, re-localized by "
+                     f"{jump.jump_m:.2f} m: its odometry or its LED ids were wrong)")
+    found = [*spans.tolist(), *[[j.lost_ns, j.back_ns] for j in relocalizations]]
+    intervals = np.asarray(sorted(found), np.int64).reshape(-1, 2)
+    if not parts:
+        return intervals, covs, ""
+    more = f" and {len(parts) - 3} more spans" if len(parts) > 3 else ""
+    return intervals, widened, ("LED observations disagree with the estimate at "
+                                + ", ".join(parts[:3]) + more)
+
+
+def _widen(covs: FloatArray | None, stamps_ns: NDArray[np.int64], a: int, b: int,
+           sigma_m: float) -> None:
+    """Add ``sigma_m`` squared to both horizontal variances of the nodes from ``a`` to ``b``."""
+    if covs is not None:
+        inside = (stamps_ns >= a) & (stamps_ns <= b)
+        covs[inside, :2, :2] += np.eye(2) * sigma_m ** 2
