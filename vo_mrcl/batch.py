@@ -1,5 +1,9 @@
 """Batch smoothing (method ``graph``): the full factor graph solved by Levenberg-Marquardt.
 
+With ``[solver] estimate_time_offset`` each camera's clock offset to its odometry is estimated
+first and removed from the LED and frame stamps where significant (:mod:`vo_mrcl.time_offset`;
+reported in ``info['time_offsets']``), so the trajectories are on the odometry's clock.
+
 Each relative-pose tree of robots is an independent graph (nothing joins trees), so a tree that
 cannot be localized is reported ``unlocalized`` without touching the others. The seed is a
 forward pass of the EKF; each LED observation starts active if it passes the chi-square gate
@@ -29,6 +33,7 @@ from vo_mrcl.graph import (
     led_places,
 )
 from vo_mrcl.observations import Observations
+from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 
 Progress = Callable[[float], None]
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
@@ -227,6 +232,9 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     Robots that nothing ties to the LED map get ``status='unlocalized'`` with the reason.
     """
     t0 = time.perf_counter()
+    offsets: dict[str, OffsetEstimate] = {}
+    if observations.scenario.solver.estimate_time_offset:
+        observations, offsets = align_clocks(observations)
     cf = closed_form_seeds(observations)
     problem = build_problem(observations, forward_seeds(observations))
     for r in problem.active:
@@ -256,5 +264,6 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
         "led_factors": int(sum(int(r.leds.active.sum()) for r in problem.active)),
         "calibration": {r.name: [float(v) for v in r.calibration] for r in problem.active},
         "seed": "ekf+closed_form" if cf else "ekf",
+        "time_offsets": {name: e.as_dict() for name, e in offsets.items()},
     })
     return Estimates("graph", results_from(problem, solved), info)

@@ -152,6 +152,7 @@ class SolverSettings:
     calibration_rounds: int = 1  # graph: solve/refit rounds of the odometry calibration (0 = off)
     lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
     online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
+    estimate_time_offset: bool = True  # graph: estimate and remove camera clock offsets
 
 
 @dataclass(frozen=True)
@@ -191,7 +192,8 @@ class SimulationSettings:
     # sees no LED (away from every LED), on average every excursion_interval_s (0 = none).
     excursion_interval_s: float = 0.0
     excursion_s: tuple[float, float] = (30.0, 60.0)
-    # Camera clock offset: LED/image stamps are the true capture time plus this (s).
+    # Camera clock offset: LED/image stamps are the true capture time plus this (s); the
+    # odometry is on the true time. vo_mrcl.time_offset estimates it with the same sign.
     camera_time_offset_s: float = 0.0
     # More image formation (vo_mrcl.render.ImageFormation).
     electrons_per_dn: float = 4.0  # LED shot noise variance = led_dn / electrons_per_dn; 0 = off
