@@ -51,10 +51,10 @@ MAX_ITERATIONS = 20
 CONVERGED_S = 1e-5  # Gauss-Newton stops when its step is below this
 OBSERVABLE_SIGMA_S = 0.01  # a standard deviation above this: the offset is not observable
 # An offset is applied only if it is significant and above the level of noise: at least
-# SIGNIFICANCE standard deviations and MIN_APPLIED_OFFSET_S (a 2 ms shift moves a robot at
-# 0.2 m/s by 0.4 mm; with drifting odometry the estimate itself is off by 1-3 ms).
+# SIGNIFICANCE standard deviations and MIN_APPLIED_OFFSET_S (a 5 ms shift moves a robot at
+# 0.2 m/s by 1 mm; with drifting odometry the estimate itself is off by 1-3 ms).
 SIGNIFICANCE = 3.0
-MIN_APPLIED_OFFSET_S = 0.002
+MIN_APPLIED_OFFSET_S = 0.005
 CHI2_2DOF_MEDIAN = 2.0 * math.log(2.0)
 
 
