@@ -77,7 +77,10 @@ def test_real_data_short_run(tmp_path):
         assert set(m["score"]["robots"]) == {f"robot{k}" for k in range(1, 6)}
     # Over 20 s the EKF with landmarks stays within a metre of Vicon.
     assert methods["ekf"]["score"]["overall"]["mean_m"] < 1.0
-    assert (tmp_path / "mrclam_eval.md").read_text().count("| ekf |") == 1
+    # One row in the error table and one in the per-robot status table.
+    assert (tmp_path / "mrclam_eval.md").read_text().count("| ekf |") == 2
+    ekf = methods["ekf"]["score"]["robots"]
+    assert all(r["nees_per_dof"] is None or r["nees_per_dof"] > 0 for r in ekf.values())
 
 
 def test_missing_data_is_a_one_line_error(tmp_path, capsys):

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vo_mrcl.metrics import pose_errors, stats_of_errors
+from vo_mrcl.metrics import pose_errors, position_nees, stats_of_errors
 from vo_mrcl.observations import Observations
 from vo_mrcl.online import run_online
 from vo_mrcl.pipeline import estimate, read_observations, resolve_scenario
@@ -62,6 +62,9 @@ def score(est, obs: Observations) -> dict[str, dict]:
         truth = obs.ground_truth.get(name)
         if res.status != "unlocalized" and truth is not None:
             row.update(stats_of_errors(pose_errors(res.trajectory, truth)).to_dict())
+            nees = position_nees(res.trajectory, truth).values
+            # Per degree of freedom (2): 1 when the covariance matches the errors.
+            row["nees_per_dof"] = float(np.mean(nees)) / 2.0 if len(nees) else None
         out[name] = row
     return out
 
@@ -101,8 +104,8 @@ def whole_process_speed(path: Path, obs: Observations, runs: int) -> dict:
 
 
 def markdown(R: dict) -> str:
-    lines = ["| scenario | method | robot | status | mean cm | max cm | rejected |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| scenario | method | robot | status | mean cm | max cm | rejected | NEES/dof |",
+             "|---|---|---|---|---|---|---|---|"]
     for scen, by_method in R["scenarios"].items():
         rows_of = [(m, res["robots"]) for m, res in by_method.items()]
         if "filtered" in by_method.get("online", {}):
@@ -112,14 +115,15 @@ def markdown(R: dict) -> str:
             for name, row in robots.items():
                 mean = f"{100 * row['mean_m']:.2f}" if row.get("mean_m") is not None else "-"
                 mx = f"{100 * row['max_m']:.1f}" if row.get("max_m") is not None else "-"
+                nees = f"{row['nees_per_dof']:.2f}" if row.get("nees_per_dof") else "-"
                 lines.append(f"| {scen} | {method} | {name} | {row['status']} | {mean} | {mx} "
-                             f"| {row['rejected']} |")
+                             f"| {row['rejected']} | {nees} |")
             if "latency_p50_ms" in res:
                 lines.append(f"| {scen} | {method} | latency | p50 {res['latency_p50_ms']:.2f} "
-                             f"ms | p99 {res['latency_p99_ms']:.2f} ms | | |")
+                             f"ms | p99 {res['latency_p99_ms']:.2f} ms | | | |")
     for scen, sp in R.get("speed", {}).items():
         lines.append(f"| {scen} | whole process | {sp['whole_median_s']:.2f} s | C++ LM "
-                     f"{sp['cpp_median_s']:.2f} s | ratio {sp['ratio']:.2f} | | |")
+                     f"{sp['cpp_median_s']:.2f} s | ratio {sp['ratio']:.2f} | | | |")
     return "\n".join(lines) + "\n"
 
 

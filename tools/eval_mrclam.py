@@ -37,7 +37,7 @@ import numpy as np
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import interpolate_se2, se2_compose, se2_inverse
 from vo_mrcl.logio import LogReader
-from vo_mrcl.metrics import coverage_fraction, pose_errors
+from vo_mrcl.metrics import coverage_fraction, pose_errors, position_nees
 from vo_mrcl.observations import Observations, collect
 from vo_mrcl.scenario import parse_scenario
 
@@ -98,8 +98,11 @@ def score(est: Estimates, observations: Observations) -> dict:
         times_solved += res.observation_times - res.unsolved_times
         h = e.horizontal_m
         pooled.append(h)
+        nees = position_nees(res.trajectory, truth).values
         rows[name] = _stats(h) | {
             "status": res.status, "rejected": res.rejected_observations,
+            # NEES of the horizontal position per degree of freedom (1: consistent)
+            "nees_per_dof": float(np.mean(nees)) / 2.0 if len(nees) else None,
             "coverage": coverage_fraction(res.observation_times, res.unsolved_times),
             "time_coverage": len(hit) / n_bins if n_bins else float("nan")}
     h = np.concatenate(pooled) if pooled else np.zeros(0)
@@ -182,6 +185,17 @@ def markdown(R: dict) -> str:
             L.append(f"| {method} | {ov['mean_m']:.3f} | {ov['median_m']:.3f} | "
                      f"{ov['rmse_m']:.3f} | {ov['time_coverage']:.2f} | " + " | ".join(cells)
                      + f" | {m['seconds']:.1f} |")
+        L += ["", "Per robot: status, rejected sightings, horizontal NEES per degree of freedom "
+              "(1 = consistent; - = no covariance).", "",
+              "| method | " + " | ".join(robots) + " |", "|---|" + "---|" * len(robots)]
+        for method, m in v["methods"].items():
+            cells = []
+            for n in robots:
+                r = m["score"]["robots"].get(n, {})
+                nees = r.get("nees_per_dof")
+                cells.append(f"{r.get('status', '-')}, {r.get('rejected', '-')}, "
+                             + (f"{nees:.2f}" if nees is not None else "-"))
+            L.append(f"| {method} | " + " | ".join(cells) + " |")
         L.append("")
     return "\n".join(L)
 

@@ -32,6 +32,7 @@ from vo_mrcl.graph import (
     footprint_gate,
     led_places,
 )
+from vo_mrcl.noise_scale import noise_scales
 from vo_mrcl.observations import Observations
 from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 
@@ -80,9 +81,11 @@ def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
 
 
 def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         robots: list[RobotNodes]) -> dict[str, FloatArray]:
+                         robots: list[RobotNodes], marginals: gtsam.Marginals | None = None
+                         ) -> dict[str, FloatArray]:
     """Body-frame marginal covariances (N, 3, 3) of every pose, from one Bayes tree."""
-    marginals = gtsam.Marginals(graph, values)
+    if marginals is None:
+        marginals = gtsam.Marginals(graph, values)
     out = {}
     for r in robots:
         out[r.name] = np.stack([marginals.marginalCovariance(k) for k in r.keys])
@@ -129,10 +132,13 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     covs: dict[str, FloatArray] = {}
     if covariances:
         t = time.perf_counter()
-        body = marginal_covariances(graph, values, tree)
+        marginals = gtsam.Marginals(graph, values)
+        body = marginal_covariances(graph, values, tree, marginals)
         covs = {name: world_covariances(poses[name], c) for name, c in body.items()}
         problem.info.setdefault("marginals_s", 0.0)
         problem.info["marginals_s"] += time.perf_counter() - t
+        problem.info.setdefault("noise_scales", {}).update(
+            noise_scales(sub, tree, values, marginals, body))
     return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
 
 

@@ -84,13 +84,16 @@ class Estimates:
 
 def format_tum(trajectory: Trajectory) -> str:
     """TUM text of a trajectory: one ``t x y z qx qy qz qw`` line per pose."""
-    lines = []
-    quats = yaw_to_quat(trajectory.poses[:, 2]) if len(trajectory) else np.zeros((0, 4))
-    for stamp, pose, q in zip(trajectory.stamps_ns, trajectory.poses, quats, strict=True):
-        sec, nsec = divmod(int(stamp), 1_000_000_000)
-        lines.append(f"{sec}.{nsec:09d} {pose[0]:.9f} {pose[1]:.9f} {trajectory.z_m:.9f} "
-                     f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
-    return "\n".join(lines) + ("\n" if lines else "")
+    if not len(trajectory):
+        return ""
+    quats = yaw_to_quat(trajectory.poses[:, 2])
+    sec, nsec = np.divmod(trajectory.stamps_ns.astype(np.int64), 1_000_000_000)
+    z = np.full(len(trajectory), float(trajectory.z_m))
+    # Plain Python numbers format several times faster than numpy scalars.
+    rows = zip(sec.tolist(), nsec.tolist(), trajectory.poses[:, 0].tolist(),
+               trajectory.poses[:, 1].tolist(), z.tolist(), *quats.T.tolist(), strict=True)
+    line = "%d.%09d %.9f %.9f %.9f %.9f %.9f %.9f %.9f"
+    return "\n".join(line % row for row in rows) + "\n"
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

@@ -228,6 +228,9 @@ def report_to_json(report: Report) -> dict[str, Any]:
             "label": m.label, "method": m.method, "overall": m.overall.to_dict(),
             "rejected_observations": m.rejected_observations, "robots": robots,
         }
+        for key in ("noise_scales", "time_offsets"):  # estimated from the data, where made
+            if key in m.info:
+                entry[key] = m.info[key]
         if m.rest_points:
             entry["rest_points"] = {
                 name: [{"index": p.index, "position_m": [float(v) for v in p.position_m],
