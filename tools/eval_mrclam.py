@@ -101,8 +101,10 @@ def score(est: Estimates, observations: Observations) -> dict:
         nees = position_nees(res.trajectory, truth).values
         rows[name] = _stats(h) | {
             "status": res.status, "rejected": res.rejected_observations,
+            "sightings": len(observations.robots[name].leds),
             # NEES of the horizontal position per degree of freedom (1: consistent)
             "nees_per_dof": float(np.mean(nees)) / 2.0 if len(nees) else None,
+            "degraded_s": float(np.sum(np.diff(res.degraded_intervals_ns, axis=1))) * 1e-9,
             "coverage": coverage_fraction(res.observation_times, res.unsolved_times),
             "time_coverage": len(hit) / n_bins if n_bins else float("nan")}
     h = np.concatenate(pooled) if pooled else np.zeros(0)
@@ -140,7 +142,7 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
                          "step_p99_ms": 1e3 * float(np.percentile(r.latencies_s, 99))}
         elif method == "graph":
             from vo_mrcl.batch import smooth_graph
-            ests = [smooth_graph(observations, covariances=False)]
+            ests = [smooth_graph(observations)]
         elif method == "online":
             from vo_mrcl.online import run_online
             r = run_online(observations, fixed_lag_s=3.0, covariances=False)
@@ -156,7 +158,9 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
             label = "online (fixed lag 3 s)" if est.method == "online" else (
                 "online-filtered (fixed lag 3 s)" if est.method == "online-filtered"
                 else est.method)
-            out[label] = {"score": score(est, observations), "seconds": seconds, **extra}
+            out[label] = {"score": score(est, observations), "seconds": seconds, **extra,
+                          **{k: est.info[k] for k in ("noise_scales", "time_offsets")
+                             if k in est.info}}
             ov = out[label]["score"]["overall"]
             log(f"  {label}: mean {ov['mean_m']:.3f} m, rmse {ov['rmse_m']:.3f} m, "
                 f"time coverage {ov['time_coverage']:.2f} ({seconds:.1f} s)")
@@ -185,15 +189,18 @@ def markdown(R: dict) -> str:
             L.append(f"| {method} | {ov['mean_m']:.3f} | {ov['median_m']:.3f} | "
                      f"{ov['rmse_m']:.3f} | {ov['time_coverage']:.2f} | " + " | ".join(cells)
                      + f" | {m['seconds']:.1f} |")
-        L += ["", "Per robot: status, rejected sightings, horizontal NEES per degree of freedom "
-              "(1 = consistent; - = no covariance).", "",
+        L += ["", "Per robot: status (degraded: for how long), rejected sightings, horizontal "
+              "NEES per degree of freedom (1 = consistent; - = no covariance).", "",
               "| method | " + " | ".join(robots) + " |", "|---|" + "---|" * len(robots)]
         for method, m in v["methods"].items():
             cells = []
             for n in robots:
                 r = m["score"]["robots"].get(n, {})
                 nees = r.get("nees_per_dof")
-                cells.append(f"{r.get('status', '-')}, {r.get('rejected', '-')}, "
+                status = r.get("status", "-")
+                if status == "degraded":
+                    status += f" {r['degraded_s']:.0f} s"
+                cells.append(f"{status}, {r.get('rejected', '-')}, "
                              + (f"{nees:.2f}" if nees is not None else "-"))
             L.append(f"| {method} | " + " | ".join(cells) + " |")
         L.append("")

@@ -31,7 +31,7 @@ MIN_REDUNDANCY = 0.2
 MIN_FACTORS = 30  # fewer usable factors than this: no estimate
 # Factors per robot evaluated, evenly spread: a joint marginal of two poses costs ~10 ms, and a
 # few hundred dof already give the scale within ~10 %.
-LED_SAMPLE = 1000
+LED_SAMPLE = 400
 ODOMETRY_SAMPLE = 80
 CAP_PROBABILITY = 0.999  # residuals beyond this quantile count as at it
 ROUNDS = 5
