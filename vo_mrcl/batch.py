@@ -231,16 +231,10 @@ def trees_of(problem: Problem) -> list[list[RobotNodes]]:
     return list(trees.values())
 
 
-def smooth_graph(observations: Observations, *, progress: Progress | None = None,
-                 covariances: bool = True) -> Estimates:
-    """Batch factor-graph estimate of every robot (method ``graph``).
-
-    Robots that nothing ties to the LED map get ``status='unlocalized'`` with the reason.
-    """
-    t0 = time.perf_counter()
-    offsets: dict[str, OffsetEstimate] = {}
-    if observations.scenario.solver.estimate_time_offset:
-        observations, offsets = align_clocks(observations)
+def seeded_problem(observations: Observations) -> Problem:
+    """The problem of method ``graph`` before any solve: seeded by the EKF's forward pass (whose
+    covariance gates the LED observations), with the closed-form poses where they agree with it
+    (within ``CLOSED_FORM_AGREE_M``)."""
     cf = closed_form_seeds(observations)
     problem = build_problem(observations, forward_seeds(observations))
     for r in problem.active:
@@ -252,7 +246,15 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
             own[agree] = P[agree]
             problem.info["closed_form_seeded_nodes"] = \
                 problem.info.get("closed_form_seeded_nodes", 0) + int(agree.sum())
-    t_build = time.perf_counter()
+    problem.info["seed"] = "ekf+closed_form" if cf else "ekf"
+    return problem
+
+
+def solve_problem(observations: Observations, problem: Problem, *,
+                  progress: Progress | None = None, covariances: bool = True) -> Estimates:
+    """Solve every tree of a :func:`seeded_problem` (gating and calibrating as it goes: the
+    robots' LED activity and calibration in ``problem`` are the final ones afterwards)."""
+    t0 = time.perf_counter()
     solved: dict[str, tuple[FloatArray, FloatArray | None]] = {}
     trees = trees_of(problem)
     for i, tree in enumerate(trees):
@@ -262,14 +264,29 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
             solved.update(_solve_from_alignment(observations, problem, tree, covariances))
         if progress is not None:
             progress((i + 1) / len(trees))
-    t_end = time.perf_counter()
     info = dict(problem.info)
     info.update({
-        "build_s": t_build - t0, "solve_s": t_end - t_build, "total_s": t_end - t0,
+        "solve_s": time.perf_counter() - t0,
         "poses": int(sum(len(r.stamps_ns) for r in problem.active)),
         "led_factors": int(sum(int(r.leds.active.sum()) for r in problem.active)),
         "calibration": {r.name: [float(v) for v in r.calibration] for r in problem.active},
-        "seed": "ekf+closed_form" if cf else "ekf",
-        "time_offsets": {name: e.as_dict() for name, e in offsets.items()},
     })
     return Estimates("graph", results_from(problem, solved), info)
+
+
+def smooth_graph(observations: Observations, *, progress: Progress | None = None,
+                 covariances: bool = True) -> Estimates:
+    """Batch factor-graph estimate of every robot (method ``graph``).
+
+    Robots that nothing ties to the LED map get ``status='unlocalized'`` with the reason.
+    """
+    t0 = time.perf_counter()
+    offsets: dict[str, OffsetEstimate] = {}
+    if observations.scenario.solver.estimate_time_offset:
+        observations, offsets = align_clocks(observations)
+    problem = seeded_problem(observations)
+    t_build = time.perf_counter()
+    est = solve_problem(observations, problem, progress=progress, covariances=covariances)
+    est.info.update({"build_s": t_build - t0, "total_s": time.perf_counter() - t0,
+                     "time_offsets": {name: e.as_dict() for name, e in offsets.items()}})
+    return est
