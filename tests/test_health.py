@@ -128,3 +128,18 @@ def test_clean_logs_are_never_degraded(seed: int) -> None:
     obs = gs.simulate(sc, gs.moving_paths(2, 40.0, seed=seed), seed=seed, dropout_fraction=0.3)
     for est in (smooth_graph(obs, covariances=False), solve_ekf(obs)):
         assert {r.status for r in est.robots.values()} == {"ok"}, est.method
+
+
+@pytest.mark.parametrize("seed", [7, 8, 9])
+def test_the_smoother_is_never_worse_than_the_filter(seed: int) -> None:
+    # The same data, in time order or all at once: the batch graph's mean error is at most the
+    # online filter's (what was known at each time), robot by robot.
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 40.0, seed=seed), seed=seed, dropout_fraction=0.3,
+                      wheel_errors=[(0.01, -0.005), (-0.004, 0.008)])
+    batch = smooth_graph(obs, covariances=False)
+    filtered = run_online(obs, fixed_lag_s=3.0, covariances=False).filtered
+    for name in obs.robots:
+        b = pose_errors(batch.robots[name].trajectory, obs.ground_truth[name]).horizontal_m
+        f = pose_errors(filtered.robots[name].trajectory, obs.ground_truth[name]).horizontal_m
+        assert b.mean() <= f.mean(), (name, b.mean(), f.mean())
