@@ -121,7 +121,10 @@ class LedTable(Sequence[LedObservation]):
         for a in arrays:
             a.flags.writeable = False
         self.robot = robot
-        self.stamps_ns, self.led_ids, self.values, self.frame_index = arrays
+        self.stamps_ns: NDArray[np.int64] = arrays[0]
+        self.led_ids: NDArray[np.int64] = arrays[1]
+        self.values: FloatArray = arrays[2]
+        self.frame_index: NDArray[np.int32] = arrays[3]
         self.frame_ids = tuple(frame_ids)
 
     @classmethod

@@ -203,7 +203,7 @@ def sighting_segments(ro: RobotObservations, scenario: Scenario) -> Segments:
     seg = np.unique(seg[count[seg] >= 2], return_inverse=True)[1].astype(np.int64)
     C = footprint_covariances(ro, m.kind[keep], m.value[keep], m.cov[keep],
                               m.led_world[keep, 2])
-    weight = np.linalg.inv(C + np.eye(2) * MODEL_SIGMA_M ** 2)
+    weight = np.asarray(np.linalg.inv(C + np.eye(2) * MODEL_SIGMA_M ** 2), np.float64)
     return Segments(t[keep], m.footprint_base[keep], weight, seg, np.bincount(seg))
 
 
