@@ -29,9 +29,9 @@ def chi2_threshold(probability: float, dof: int = 2) -> float:
         raise ValueError(f"gate probability {probability} must be in (0, 1)")
     if dof == 2:
         return -2.0 * math.log1p(-probability)
-    from scipy.stats import chi2
+    from scipy.special import gammaincinv  # scipy.stats takes a second to import
 
-    return float(chi2.ppf(probability, dof))
+    return 2.0 * float(gammaincinv(0.5 * dof, probability))
 
 
 def mahalanobis2(e: FloatArray, H: FloatArray, P: FloatArray, R: FloatArray) -> FloatArray:

@@ -22,8 +22,8 @@ import math
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
+from vo_mrcl.gating import chi2_threshold
 from vo_mrcl.geometry import FloatArray
 from vo_mrcl.graph import Problem, RobotNodes
 
@@ -50,8 +50,8 @@ def robust_scale(chi2_values: FloatArray, leverage: FloatArray, dof: int) -> flo
     if int(keep.sum()) < MIN_FACTORS:
         return None
     q, red = q[keep], dof - h[keep]
-    s2 = float(np.median(q / red * dof)) / float(chi2.ppf(0.5, dof))
-    cap = float(chi2.ppf(CAP_PROBABILITY, dof))
+    s2 = float(np.median(q / red * dof)) / chi2_threshold(0.5, dof)
+    cap = chi2_threshold(CAP_PROBABILITY, dof)
     for _ in range(ROUNDS):
         s2 = float(np.sum(np.minimum(q, cap * s2 * red / dof)) / np.sum(red))
     return math.sqrt(s2)
