@@ -116,10 +116,17 @@ def test_filters_report_a_robot_whose_leds_never_agree(clean: Observations, meth
     bad = wrong_ids_between(clean, "robot2", 10.0, 1e9)
     est = solve_ekf(bad) if method == "ekf" else run_online(bad, fixed_lag_s=3.0).smoothed
     for name, res in est.robots.items():
-        e = pose_errors(res.trajectory, bad.ground_truth[name]).horizontal_m
+        e = pose_errors(res.trajectory, bad.ground_truth[name])
         if res.status == "ok":
-            assert e.max() < 0.1, (method, name, e.max())
+            assert e.horizontal_m.max() < 0.1, (method, name, e.horizontal_m.max())
+        # It only ever sees its own LED (under the wrong id) again: no LED elsewhere confirms
+        # the re-localization, so the span lasts to the end and covers every wrong estimate.
+        outside = np.ones(len(e.stamps_ns), bool)
+        for a, b in res.degraded_intervals_ns:
+            outside &= (e.stamps_ns < a) | (e.stamps_ns > b)
+        assert e.horizontal_m[outside].max() < 0.1, (method, name)
     assert est.robots["robot1"].status == "ok"
+    assert "never confirmed" in est.robots["robot2"].reason
 
 
 @pytest.mark.parametrize("seed", [0, 1, 3, 4])

@@ -338,11 +338,14 @@ class _Tree:
 
     def relocalized(self, r: _Robot, i: int, j: int, pose: FloatArray) -> None:
         """The first LED ``j`` to pass after ``r`` was lost: record the jump it makes."""
-        jump = float(np.hypot(*footprint_misses(r.leds, pose[None], np.array([j]))[0]))
-        if health.significant_jump(jump, r.lost_var_m2, self.gate_chi2):
+        jump = _miss(r, pose, j)
+        tolerance = health.jump_tolerance(r.lost_var_m2, self.gate_chi2)
+        if jump > tolerance:
             assert r.lost_ns is not None
-            r.relocalizations.append(
-                health.Relocalization(r.lost_ns, int(r.stamps_ns[i]), jump))
+            place = r.leds.led_world[j, :2]
+            health.add_relocalization(r.relocalizations, health.Relocalization(
+                r.lost_ns, int(r.stamps_ns[i]), jump, (float(place[0]), float(place[1])),
+                tolerance))
         r.lost_ns = None
 
     def update(self, r: _Robot, i: int, rows: list[int]) -> None:
@@ -368,6 +371,10 @@ class _Tree:
             r.streak = 0
             if r.lost_ns is not None:
                 self.relocalized(r, i, j, pose)
+            else:
+                health.track_relocalizations(r.relocalizations, int(r.stamps_ns[i]),
+                                             m.led_world[j, None, :2],
+                                             np.array([_miss(r, pose, j)]))
             K = Pk @ H.T @ Si  # (n, 2)
             self.x += K @ y
             self.x[k + 2] = wrap_angle(self.x[k + 2])
@@ -376,6 +383,11 @@ class _Tree:
             r.updates += 1
             # Other robots' yaws moved too.
             self.x[2::NS] = wrap_angle(self.x[2::NS])
+
+
+def _miss(r: _Robot, pose: FloatArray, j: int) -> float:
+    """Horizontal distance (m) between LED ``j`` and its footprint seen from ``pose``."""
+    return float(np.hypot(*footprint_misses(r.leds, pose[None], np.array([j]))[0]))
 
 
 def _robots(observations: Observations) -> dict[str, list[_Robot]]:

@@ -7,6 +7,7 @@ to cover the disagreement, so that it says the estimate is uncertain.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -24,6 +25,7 @@ DEGRADED_REJECTED_SHARE = 0.5
 # The covariance of a degraded span grows by this percentile of its rejected observations'
 # footprint misses (per axis): either the estimate or those observations are that far off.
 MISS_PERCENTILE = 90.0
+SAME_PLACE_M = 0.05  # LEDs closer than this are one place
 
 
 def disagreement_spans(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_],
@@ -52,21 +54,65 @@ def disagreement_spans(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_]
     return np.stack([np.maximum(starts, t[0]), np.minimum(ends, t[-1])], axis=-1)
 
 
-@dataclass(frozen=True)
+@dataclass
 class Relocalization:
     """A filter found a robot lost (its LEDs kept failing the gate after agreeing) at
-    ``lost_ns`` and re-localized it at ``back_ns`` onto LEDs ``jump_m`` from its estimate:
-    in between, either its odometry or its LEDs were wrong by about that much."""
+    ``lost_ns`` and re-localized it at ``back_ns`` onto the LED at ``place_xy``, ``jump_m``
+    from its estimate: either its odometry or those LEDs were wrong by about that much. Until
+    an LED at another place agrees with it (``end_ns``, or the robot's next loss), the
+    estimate rests on them alone: consistently wrong ids would look the same."""
 
     lost_ns: int
     back_ns: int
     jump_m: float
+    place_xy: tuple[float, float]
+    tolerance_m: float  # the robot's position uncertainty when it was lost, at the gate
+    end_ns: int | None = None  # None: never confirmed
 
 
-def significant_jump(jump_m: float, var_xy_m2: float, gate_chi2: float) -> bool:
-    """Is a re-localization jump outside the pre-loss position uncertainty (trace ``var_xy``)
-    at the gate's chi-square quantile? Smaller jumps only re-tighten the estimate."""
-    return jump_m ** 2 > gate_chi2 * 0.5 * var_xy_m2
+def track_relocalizations(history: list[Relocalization], stamp_ns: int, places_xy: FloatArray,
+                          misses_m: FloatArray) -> None:
+    """Accepted LED observations of a robot at ``stamp_ns`` (their LED positions (K, 2) and
+    footprint misses (K,) before the update) confirm its open re-localization if one is at
+    another place and agrees within the uncertainty the robot had before it was lost (right
+    after the re-localization its covariance is wide enough to let a wrong one pass)."""
+    if history and history[-1].end_ns is None:
+        last = history[-1]
+        far = np.hypot(*(np.asarray(places_xy) - last.place_xy).T) > SAME_PLACE_M
+        if np.any(far & (np.asarray(misses_m) <= last.tolerance_m)):
+            last.end_ns = stamp_ns
+
+
+def add_relocalization(history: list[Relocalization], jump: Relocalization) -> None:
+    """Record a new re-localization; an open one before it ends where this loss began. (A
+    robot lost again before any confirmation stays unconfirmed: the smaller jumps its widened
+    covariance allows are not recorded, and do not end the span.)"""
+    if history and history[-1].end_ns is None:
+        history[-1].end_ns = jump.lost_ns
+    history.append(jump)
+
+
+def smoothed_back(jump: Relocalization, stamps_ns: NDArray[np.int64], smoothed_xy: FloatArray,
+                  filtered_xy: FloatArray) -> Relocalization:
+    """The re-localization as seen by a smoother: it also moved the poses just before the
+    loss (as far back as its window reaches), so the span starts at the first of the
+    contiguous nodes before ``lost_ns`` whose smoothed position left the filtered one by more
+    than the tolerance."""
+    before = np.flatnonzero(stamps_ns < jump.lost_ns)
+    moved = np.hypot(*(smoothed_xy[before] - filtered_xy[before]).T) > jump.tolerance_m
+    k = len(before)
+    while k > 0 and moved[k - 1]:
+        k -= 1
+    if k == len(before):
+        return jump
+    return dataclasses.replace(jump, lost_ns=int(stamps_ns[before[k]]))
+
+
+def jump_tolerance(var_xy_m2: float, gate_chi2: float) -> float:
+    """The distance a re-localization may move a robot within its pre-loss position
+    uncertainty (trace ``var_xy``) at the gate's chi-square quantile; farther is a jump,
+    nearer only re-tightens the estimate."""
+    return float(np.sqrt(gate_chi2 * 0.5 * var_xy_m2))
 
 
 def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatArray,
@@ -89,12 +135,17 @@ def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatAr
         parts.append(f"{(a - stamps_ns[0]) * 1e-9:.1f}-{(b - stamps_ns[0]) * 1e-9:.1f} s "
                      f"({len(rows)} of {seen} rejected, median miss "
                      f"{float(np.median(miss)):.2f} m)")
-    for jump in relocalizations:
-        _widen(widened, stamps_ns, jump.lost_ns, jump.back_ns, jump.jump_m)
+    ends = [int(j.end_ns if j.end_ns is not None else stamps_ns[-1]) for j in relocalizations]
+    for jump, end in zip(relocalizations, ends, strict=True):
+        _widen(widened, stamps_ns, jump.lost_ns, end, jump.jump_m)
+        confirmed = ("until an LED elsewhere agreed" if jump.end_ns is not None
+                     else "never confirmed by an LED elsewhere")
         parts.append(f"{(jump.lost_ns - stamps_ns[0]) * 1e-9:.1f}-"
-                     f"{(jump.back_ns - stamps_ns[0]) * 1e-9:.1f} s (lost, re-localized by "
-                     f"{jump.jump_m:.2f} m: its odometry or its LED ids were wrong)")
-    found = [*spans.tolist(), *[[j.lost_ns, j.back_ns] for j in relocalizations]]
+                     f"{(end - stamps_ns[0]) * 1e-9:.1f} s (lost, re-localized by "
+                     f"{jump.jump_m:.2f} m at {(jump.back_ns - stamps_ns[0]) * 1e-9:.1f} s, "
+                     f"{confirmed}: its odometry or its LED ids were wrong)")
+    found = [*spans.tolist(), *[[j.lost_ns, e] for j, e in zip(relocalizations, ends,
+                                                               strict=True)]]
     intervals = np.asarray(sorted(found), np.int64).reshape(-1, 2)
     if not parts:
         return intervals, covs, ""

@@ -215,7 +215,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                 if back:
                     moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
                     jump_m = float(np.hypot(*(moved - pred)[:2]))
-                    gates.relocalized(r, int(r.stamps_ns[i]), jump_m)
+                    gates.relocalized(r, int(r.stamps_ns[i]), jump_m,
+                                      r.leds.led_world[ok[0], :2])
                     pred = moved
                 if i > 0:
                     into.graph.add(gtsam.BetweenFactorPose2(
@@ -304,6 +305,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     smoothed: dict[str, tuple[FloatArray, FloatArray | None]] = {}
     filt: dict[str, tuple[FloatArray, FloatArray | None]] = {}
     body_covs: dict[str, FloatArray] = {}
+    smoothed_jumps: dict[str, list[health.Relocalization]] = {}
     if smoothed_values is not None and engine.lag is None and covariances:
         live_robots = [r for r in robots if tree_of[r.name] in live]
         try:
@@ -328,6 +330,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         missing = ~np.all(np.isfinite(F), axis=1)
         F[missing] = P[missing]
         filt[r.name] = (F, None)
+        smoothed_jumps[r.name] = [health.smoothed_back(j, r.stamps_ns, P[:, :2], F[:, :2])
+                                  for j in gates.relocalizations.get(r.name, [])]
     info = {"updates": len(latencies), "fixed_lag_s": fixed_lag_s or 0.0,
             "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
             "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
@@ -340,7 +344,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     return OnlineResult(
         Estimates("online-filtered", results_from(problem, filt, gates.relocalizations),
                   dict(info)),
-        Estimates("online", results_from(problem, smoothed, gates.relocalizations), info),
+        Estimates("online", results_from(problem, smoothed, smoothed_jumps), info),
         lat, np.asarray(update_ns, np.int64))
 
 
@@ -544,6 +548,11 @@ class _Gates:
             return [], False
         ok = idx[passed]
         back = r.name in self.lost
+        if not back:
+            miss = footprint_misses(r.leds, np.tile(pred, (len(ok), 1)), ok)
+            health.track_relocalizations(self.relocalizations.get(r.name, []),
+                                         int(r.stamps_ns[r.leds.node[ok[0]]]),
+                                         r.leds.led_world[ok, :2], np.hypot(*miss.T))
         self.streak[r.name] = 0
         H = gating.numerical_jacobian(
             lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))
@@ -553,13 +562,17 @@ class _Gates:
         return [int(j) for j in ok], back
 
 
-    def relocalized(self, r: RobotNodes, stamp_ns: int, jump_m: float) -> None:
-        """``r``, lost, was moved ``jump_m`` onto its LEDs at ``stamp_ns``: record the jump if
-        it is outside the uncertainty it had when it was lost."""
+    def relocalized(self, r: RobotNodes, stamp_ns: int, jump_m: float,
+                    place_xy: FloatArray) -> None:
+        """``r``, lost, was moved ``jump_m`` onto the LED at ``place_xy`` at ``stamp_ns``:
+        record the jump if it is outside the uncertainty it had when it was lost."""
         lost_ns, var = self.lost.pop(r.name)
-        if health.significant_jump(jump_m, var, self.problem.gate_threshold):
-            self.relocalizations.setdefault(r.name, []).append(
-                health.Relocalization(lost_ns, stamp_ns, jump_m))
+        tolerance = health.jump_tolerance(var, self.problem.gate_threshold)
+        if jump_m > tolerance:
+            health.add_relocalization(self.relocalizations.setdefault(r.name, []),
+                                      health.Relocalization(
+                                          lost_ns, stamp_ns, jump_m,
+                                          (float(place_xy[0]), float(place_xy[1])), tolerance))
 
 
 def _adjoint_inverse(z: FloatArray) -> FloatArray:
