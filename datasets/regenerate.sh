@@ -49,6 +49,8 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
     # Robustness (tools/bench_robust.py): drifting odometry, excursions, 30 % dropouts, 20 min.
     run graphs/robust_two_robot.toml out/logs/robust_two_20min_seed1.mcap moving 1 1 1200 -
     run graphs/robust_four_robot.toml out/logs/robust_four_20min_seed1.mcap moving 1 1 1200 -
+    # tools/bench_time_offset.py (robust_two_robot.toml, 10 min, with and without a 100 ms camera
+    # clock offset) and tools/bench_gnc.py (wrong-ID logs) simulate their logs from seeds.
     # Images for front-end benchmarks (low-noise sample settings: ~17 KB per image).
     run graphs/paper_two_robot_sample.toml out/logs/paper_moving_img.mcap moving 0 0 60 -
     # Images with the default (realistic) noise are ~1.05 MB each: 10 s = 210 MB.
