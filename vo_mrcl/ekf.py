@@ -12,7 +12,9 @@ tree and get their own filter.
 - Propagation: each robot's odometry increment between consecutive node times (eqs. 6-8),
   corrected by (s, a, c) (:func:`propagate_state`), with the graph's sigmas
   (:func:`vo_mrcl.factors.odometry_sigmas`, from ``[noise]``) plus a relative term
-  ``ODOM_RELATIVE_SIGMA`` for what the calibration terms do not model.
+  ``ODOM_RELATIVE_SIGMA`` for what the calibration terms do not model. The nodes between two
+  LED updates of a tree are propagated at once (:func:`propagate_run`): the other robots'
+  blocks only need to be current when an update uses the joint covariance.
 - Update: every LED observation through the graph's measurement model (:mod:`vo_mrcl.factors`:
   pixels, eqs. 1-5, or ``position_camera`` as normalized coordinates), its analytic Jacobian
   moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
@@ -22,6 +24,8 @@ tree and get their own filter.
   its pose uncertainty is widened by ``gating.RELOCALIZE_SIGMA`` and its correlations dropped
   (counted in ``info['resets']``). A robot none of whose LEDs ever passed is not: its LEDs
   contradict its initial relative pose, and re-localizing onto them would trust them over it.
+  A re-localization that moves the robot beyond its pre-loss uncertainty makes it
+  ``degraded`` (:mod:`vo_mrcl.health`) until an LED at another place agrees with it.
 - Initialization (how a filter gets the world frame when only single LEDs are seen): until it is
   initialized the tree's LED footprints are mapped through odometry and the initial relative
   poses into the root robot's odom frame; as soon as they cover two LED positions at least
@@ -106,7 +110,7 @@ def propagate_state(state: FloatArray, inc: FloatArray) -> tuple[FloatArray, Flo
     the (6, 6) Jacobian. The increment is corrected by the calibration states: translation
     scaled by (1 + s), turn scaled by (1 + a) plus c times the distance (wheel radius and
     separation errors to first order, as the graph's calibration); s, a, c are constant (their
-    random walk is process noise)."""
+    random walk is process noise). The per-step model that :func:`propagate_run` vectorizes."""
     d = float(np.hypot(inc[0], inc[1]))
     s, a, c = float(state[3]), float(state[4]), float(state[5])
     u = np.array([(1.0 + s) * inc[0], (1.0 + s) * inc[1], (1.0 + a) * inc[2] + c * d])

@@ -484,7 +484,9 @@ class _Gates:
     widens by the median of the robot's recent innovation statistics over its expected value, so
     a model more confident than the data (noise or drift larger than configured) does not reject
     good observations. A robot lost as in :mod:`vo_mrcl.ekf` (``gating.LOST_AFTER_REJECTIONS``)
-    gets its covariance widened, and the node where its LEDs pass again is re-localized.
+    gets its covariance widened, and the node where its LEDs pass again is re-localized; a jump
+    beyond its pre-loss uncertainty is recorded (``relocalizations``, the ``degraded`` status of
+    :mod:`vo_mrcl.health`) until an LED at another place agrees with it.
     """
 
     def __init__(self, problem: Problem) -> None:
