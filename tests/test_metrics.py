@@ -249,3 +249,14 @@ def test_metrics_and_report_never_import_an_estimator() -> None:
             "       if m in sys.modules]\n"
             "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_spread_sample_keeps_the_ends_and_spreads_evenly() -> None:
+    from vo_mrcl.metrics import spread_sample
+
+    assert spread_sample(5, 10).tolist() == [0, 1, 2, 3, 4]
+    assert spread_sample(5, None).tolist() == [0, 1, 2, 3, 4]
+    assert spread_sample(11, 3).tolist() == [0, 5, 10]
+    k = spread_sample(100_000, 4000)
+    assert len(k) == 4000 and k[0] == 0 and k[-1] == 99_999 and np.all(np.diff(k) > 0)
+    assert np.ptp(np.diff(k)) <= 1  # even: gaps differ by at most one sample

@@ -190,15 +190,13 @@ class _Robot:
     camera: object
     T_root_odom: FloatArray
     link_sigma: FloatArray
+    log: health.RelocalizationLog  # its losses and re-localizations
     inc: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     q_sigma: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     out: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     out_cov: FloatArray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     cur: int = -1  # node the state refers to (-1: not started)
     pending: int = -1  # last node reached in time order (propagated at the tree's next update)
-    lost_ns: int | None = None  # when the robot was found lost (until re-localized)
-    lost_var_m2: float = 0.0  # its horizontal position variance (trace) then
-    relocalizations: list[health.Relocalization] = field(default_factory=list)
     rejected: int = 0
     streak: int = 0  # consecutive rejections
     updates: int = 0
@@ -232,7 +230,6 @@ class _Tree:
         self.dst: list[FloatArray] = []  # their LEDs in world
         self.places: set[tuple[float, float]] = set()
         self.init_ns: int | None = None
-        self.resets = 0
 
     # -- initialization --
 
@@ -330,27 +327,13 @@ class _Tree:
         and drop its correlations (block-diagonal stays positive semi-definite) so its next LEDs
         pass the gate and do not drag the other robots along."""
         k, e = NS * r.slot, NS * (r.slot + 1)
-        r.lost_ns = int(r.stamps_ns[r.cur])
-        r.lost_var_m2 = float(np.trace(self.P[k:k + 2, k:k + 2]))
+        r.log.lose(int(r.stamps_ns[r.cur]), float(np.trace(self.P[k:k + 2, k:k + 2])))
         block = self.P[k:e, k:e].copy()
         self.P[k:e, :] = 0.0
         self.P[:, k:e] = 0.0
         block[:3, :3] += np.diag(np.square(gating.RELOCALIZE_SIGMA))
         self.P[k:e, k:e] = block
         r.streak = 0
-        self.resets += 1
-
-    def relocalized(self, r: _Robot, i: int, j: int, pose: FloatArray) -> None:
-        """The first LED ``j`` to pass after ``r`` was lost: record the jump it makes."""
-        jump = _miss(r, pose, j)
-        tolerance = health.jump_tolerance(r.lost_var_m2, self.gate_chi2)
-        if jump > tolerance:
-            assert r.lost_ns is not None
-            place = r.leds.led_world[j, :2]
-            health.add_relocalization(r.relocalizations, health.Relocalization(
-                r.lost_ns, int(r.stamps_ns[i]), jump, (float(place[0]), float(place[1])),
-                tolerance))
-        r.lost_ns = None
 
     def update(self, r: _Robot, i: int, rows: list[int]) -> None:
         k = NS * r.slot
@@ -373,12 +356,11 @@ class _Tree:
                 m.active[j] = False
                 continue
             r.streak = 0
-            if r.lost_ns is not None:
-                self.relocalized(r, i, j, pose)
-            else:
-                health.track_relocalizations(r.relocalizations, int(r.stamps_ns[i]),
-                                             m.led_world[j, None, :2],
-                                             np.array([_miss(r, pose, j)]))
+            if r.log.lost:
+                r.log.relocalize(int(r.stamps_ns[i]), _miss(r, pose, j), m.led_world[j, :2])
+            elif r.log.awaiting_confirmation:
+                r.log.confirm(int(r.stamps_ns[i]), m.led_world[j, None, :2],
+                              np.array([_miss(r, pose, j)]))
             K = Pk @ H.T @ Si  # (n, 2)
             self.x += K @ y
             self.x[k + 2] = wrap_angle(self.x[k + 2])
@@ -394,7 +376,7 @@ def _miss(r: _Robot, pose: FloatArray, j: int) -> float:
     return float(np.hypot(*footprint_misses(r.leds, pose[None], np.array([j]))[0]))
 
 
-def _robots(observations: Observations) -> dict[str, list[_Robot]]:
+def _robots(observations: Observations, gate_chi2: float) -> dict[str, list[_Robot]]:
     sc = observations.scenario
     roots = odom_frames_in_root(sc)
     trees: dict[str, list[_Robot]] = {}
@@ -409,7 +391,8 @@ def _robots(observations: Observations) -> dict[str, list[_Robot]]:
         for j, nd in enumerate(leds.node):
             rows.setdefault(int(nd), []).append(j)
         root, T_root_odom, sigma = roots[robot.name]
-        r = _Robot(robot.name, stamps, odom, leds, rows, ro.camera, T_root_odom, sigma)
+        r = _Robot(robot.name, stamps, odom, leds, rows, ro.camera, T_root_odom, sigma,
+                   health.RelocalizationLog(gate_chi2))
         r.inc = se2_between(odom[:-1], odom[1:]) if len(odom) > 1 else np.zeros((0, 3))
         r.q_sigma = process_sigmas(r.inc, sc.noise)
         r.out = np.full((len(stamps), 3), np.nan)
@@ -424,7 +407,7 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
     ``degraded``, with their covariance widened there (:mod:`vo_mrcl.health`)."""
     t_start = time.perf_counter()
     gate = gating.chi2_threshold(observations.scenario.solver.gate_probability)
-    trees = {root: _Tree(rs, gate) for root, rs in _robots(observations).items()}
+    trees = {root: _Tree(rs, gate) for root, rs in _robots(observations, gate).items()}
     events = []
     for tree in trees.values():
         for r in tree.robots:
@@ -494,7 +477,7 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
             spans, covs, why = np.zeros((0, 2), np.int64), r.out_cov, ""
             if health_check:
                 spans, covs, why = health.degraded(r.stamps_ns, r.leds, r.out, r.out_cov,
-                                                   r.relocalizations)
+                                                   r.log.history)
             P = r.out[done].copy()
             P[:, 2] = wrap_angle(P[:, 2])
             results[r.name] = RobotResult(
@@ -510,7 +493,7 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
         "gate_chi2": gate, "odom_relative_sigma": ODOM_RELATIVE_SIGMA,
         "led_updates": {r.name: r.updates for tree in trees.values() for r in tree.robots},
         "rejected": {r.name: r.rejected for tree in trees.values() for r in tree.robots},
-        "resets": {root: tree.resets for root, tree in trees.items()},
+        "resets": {root: sum(r.log.losses for r in tree.robots) for root, tree in trees.items()},
         "initialized_ns": {root: tree.init_ns for root, tree in trees.items()},
         "poses": int(sum(len(res.trajectory) for res in results.values())),
     }

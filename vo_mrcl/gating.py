@@ -92,4 +92,3 @@ class GateCounts:
     def as_dict(self) -> dict[str, int]:
         return {"accepted": self.accepted, "accepted_by_id": self.by_id,
                 "rejected": self.rejected}
-

@@ -474,8 +474,10 @@ class Problem:
         sig = factors.odometry_sigmas(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], self.noise)
         return raw, corr, sig
 
-    def odometry_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
-        """Between factors of consecutive nodes (increment i joins nodes i and i + 1)."""
+    def odometry_factors(self, r: RobotNodes, increments: NDArray[np.int64] | None = None
+                         ) -> list[gtsam.NonlinearFactor]:
+        """Between factors of consecutive nodes (increment i joins nodes i and i + 1): all of
+        them, or those of the given ``increments``."""
         _, corr, sig = self.odometry(r)
         models = self._odo_models.get(r.name)
         if models is None:  # sigmas do not depend on the calibration: build them once
@@ -483,8 +485,9 @@ class Problem:
                                                  for s in sig]
         base = (r.index + 1) << ROBOT_KEY_SHIFT
         Between, Pose2 = gtsam.BetweenFactorPose2, gtsam.Pose2
-        return [Between(base | i, base | (i + 1), Pose2(c[0], c[1], c[2]), m)
-                for i, (c, m) in enumerate(zip(corr.tolist(), models, strict=True))]
+        which = range(len(corr)) if increments is None else [int(i) for i in increments]
+        rows = corr.tolist()
+        return [Between(base | i, base | (i + 1), Pose2(*rows[i]), models[i]) for i in which]
 
     def cached_led_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
         """:meth:`led_factors` of the active rows, rebuilt only when gating changed them."""

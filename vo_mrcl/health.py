@@ -1,15 +1,16 @@
 """Is an estimate still consistent with its LED observations? The ``degraded`` status.
 
 A robot whose estimate stops agreeing with its observations (most of them rejected over a
-window) must not be reported ``ok``: the spans are reported, and the covariance there is widened
-to cover the disagreement, so that it says the estimate is uncertain.
+window, or a filter re-localized it by more than its uncertainty allowed) must not be reported
+``ok``: the spans are reported, and the covariance there is widened to cover the disagreement,
+so that it says the estimate is uncertain.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,29 +68,65 @@ class Relocalization:
     jump_m: float
     place_xy: tuple[float, float]
     tolerance_m: float  # the robot's position uncertainty when it was lost, at the gate
-    end_ns: int | None = None  # None: never confirmed
+    end_ns: int | None = None  # None: never confirmed (see RelocalizationLog)
 
 
-def track_relocalizations(history: list[Relocalization], stamp_ns: int, places_xy: FloatArray,
-                          misses_m: FloatArray) -> None:
-    """Accepted LED observations of a robot at ``stamp_ns`` (their LED positions (K, 2) and
-    footprint misses (K,) before the update) confirm its open re-localization if one is at
-    another place and agrees within the uncertainty the robot had before it was lost (right
-    after the re-localization its covariance is wide enough to let a wrong one pass)."""
-    if history and history[-1].end_ns is None:
-        last = history[-1]
+def jump_tolerance(var_xy_m2: float, gate_chi2: float) -> float:
+    """The distance a re-localization may move a robot within its pre-loss position
+    uncertainty (trace ``var_xy``) at the gate's chi-square quantile; farther is a jump,
+    nearer only re-tightens the estimate."""
+    return float(np.sqrt(gate_chi2 * 0.5 * var_xy_m2))
+
+
+@dataclass
+class RelocalizationLog:
+    """One robot's losses and re-localizations in a filter (the EKF, online), and whether an
+    LED at another place has confirmed the last one yet.
+
+    ``lose`` when its LEDs keep failing the gate (with its horizontal position variance then);
+    ``relocalize`` at the first LED that passes again (a jump beyond the pre-loss uncertainty
+    at the gate is recorded: :func:`jump_tolerance`); ``confirm`` with later accepted LEDs
+    while ``awaiting_confirmation``: one at another place, agreeing within that uncertainty,
+    ends the span (right after a re-localization the covariance is wide enough to let a wrong
+    one pass). A robot lost again before any confirmation stays unconfirmed: the smaller jumps
+    its widened covariance allows are not recorded and do not end the span."""
+
+    gate_chi2: float
+    history: list[Relocalization] = field(default_factory=list)
+    losses: int = 0
+    _lost: tuple[int, float] | None = field(default=None, init=False)  # (ns, var) while lost
+
+    @property
+    def lost(self) -> bool:
+        return self._lost is not None
+
+    def lose(self, stamp_ns: int, var_xy_m2: float) -> None:
+        self._lost = (stamp_ns, var_xy_m2)
+        self.losses += 1
+
+    def relocalize(self, stamp_ns: int, jump_m: float, place_xy: FloatArray) -> None:
+        assert self._lost is not None
+        lost_ns, var = self._lost
+        self._lost = None
+        tolerance = jump_tolerance(var, self.gate_chi2)
+        if jump_m <= tolerance:
+            return
+        if self.awaiting_confirmation:
+            self.history[-1].end_ns = lost_ns
+        self.history.append(Relocalization(lost_ns, stamp_ns, jump_m,
+                                           (float(place_xy[0]), float(place_xy[1])), tolerance))
+
+    @property
+    def awaiting_confirmation(self) -> bool:
+        return bool(self.history) and self.history[-1].end_ns is None
+
+    def confirm(self, stamp_ns: int, places_xy: FloatArray, misses_m: FloatArray) -> None:
+        """Accepted LEDs at ``stamp_ns``: their positions (K, 2) and footprint misses (K,)
+        before the update."""
+        last = self.history[-1]
         far = np.hypot(*(np.asarray(places_xy) - last.place_xy).T) > SAME_PLACE_M
         if np.any(far & (np.asarray(misses_m) <= last.tolerance_m)):
             last.end_ns = stamp_ns
-
-
-def add_relocalization(history: list[Relocalization], jump: Relocalization) -> None:
-    """Record a new re-localization; an open one before it ends where this loss began. (A
-    robot lost again before any confirmation stays unconfirmed: the smaller jumps its widened
-    covariance allows are not recorded, and do not end the span.)"""
-    if history and history[-1].end_ns is None:
-        history[-1].end_ns = jump.lost_ns
-    history.append(jump)
 
 
 def smoothed_back(jump: Relocalization, stamps_ns: NDArray[np.int64], smoothed_xy: FloatArray,
@@ -106,13 +143,6 @@ def smoothed_back(jump: Relocalization, stamps_ns: NDArray[np.int64], smoothed_x
     if k == len(before):
         return jump
     return dataclasses.replace(jump, lost_ns=int(stamps_ns[before[k]]))
-
-
-def jump_tolerance(var_xy_m2: float, gate_chi2: float) -> float:
-    """The distance a re-localization may move a robot within its pre-loss position
-    uncertainty (trace ``var_xy``) at the gate's chi-square quantile; farther is a jump,
-    nearer only re-tightens the estimate."""
-    return float(np.sqrt(gate_chi2 * 0.5 * var_xy_m2))
 
 
 def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatArray,

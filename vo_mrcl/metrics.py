@@ -47,6 +47,14 @@ def pose_errors(estimate: Trajectory, truth: Trajectory) -> Errors:
     return Errors(estimate.robot, t[keep], horizontal, yaw, keep)
 
 
+def spread_sample(n: int, at_most: int | None) -> NDArray[np.int64]:
+    """Indices of at most ``at_most`` of ``n`` samples, evenly spread with the first and the
+    last kept (all of them when ``at_most`` is None or not smaller than ``n``)."""
+    if at_most is None or n <= at_most:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, at_most).round().astype(np.int64))
+
+
 # --- summary statistics ----------------------------------------------------------------------
 
 NORMAL_975 = 1.959963984540054  # standard normal quantile at 0.975

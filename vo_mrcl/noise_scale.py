@@ -26,6 +26,7 @@ import numpy as np
 from vo_mrcl.gating import chi2_threshold
 from vo_mrcl.geometry import FloatArray
 from vo_mrcl.graph import Problem, RobotNodes
+from vo_mrcl.metrics import spread_sample
 
 MIN_REDUNDANCY = 0.2
 MIN_FACTORS = 30  # fewer usable factors than this: no estimate
@@ -57,13 +58,6 @@ def robust_scale(chi2_values: FloatArray, leverage: FloatArray, dof: int) -> flo
     return math.sqrt(s2)
 
 
-def _even(items: np.ndarray, n: int) -> np.ndarray:
-    """At most ``n`` of ``items``, evenly spread."""
-    if len(items) <= n:
-        return items
-    return items[np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))]
-
-
 def _statistics(factor: gtsam.NonlinearFactor, values: gtsam.Values, cov: FloatArray
                 ) -> tuple[float, float]:
     """Squared whitened residual and leverage of one Gaussian factor at ``values`` with the
@@ -77,7 +71,8 @@ def led_scale(problem: Problem, r: RobotNodes, values: gtsam.Values, covs_body: 
               ) -> float | None:
     """Scale of robot ``r``'s LED measurement noise, from its active LED factors (without the
     robust kernel) and its poses' marginal covariances (N, 3, 3)."""
-    rows = _even(np.flatnonzero(r.leds.active), LED_SAMPLE)
+    active = np.flatnonzero(r.leds.active)
+    rows = active[spread_sample(len(active), LED_SAMPLE)]
     if not len(rows):
         return None
     plain = problem.led_factors(r, rows, robust=False)
@@ -95,19 +90,18 @@ def odometry_scale(problem: Problem, r: RobotNodes, values: gtsam.Values,
                    marginals: gtsam.Marginals) -> float | None:
     """Scale of robot ``r``'s odometry noise, from an even sample of its odometry factors into
     LED nodes and the joint marginals of their two poses."""
-    factors = problem.odometry_factors(r)
-    if not factors:
-        return None
     # Edges into nodes with an LED: the ones the estimate does not absorb entirely (choosing
     # factors by their redundancy does not bias the scale).
     into_led = np.unique(r.leds.node[r.leds.active]) - 1
-    pick = _even(into_led[(into_led >= 0) & (into_led < len(factors))], ODOMETRY_SAMPLE)
+    into_led = into_led[(into_led >= 0) & (into_led < len(r.stamps_ns) - 1)]
+    pick = into_led[spread_sample(len(into_led), ODOMETRY_SAMPLE)]
     stats = []
-    for i in pick:
-        f = factors[int(i)]
+    for f in problem.odometry_factors(r, pick):
         keys = gtsam.KeyVector(list(f.keys()))
         cov = marginals.jointMarginalCovariance(keys).fullMatrix()
         stats.append(_statistics(f, values, cov))
+    if not stats:
+        return None
     q, h = np.asarray(stats).T
     return robust_scale(q, h, 3)
 

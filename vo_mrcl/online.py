@@ -215,8 +215,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                 if back:
                     moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
                     jump_m = float(np.hypot(*(moved - pred)[:2]))
-                    gates.relocalized(r, int(r.stamps_ns[i]), jump_m,
-                                      r.leds.led_world[ok[0], :2])
+                    gates.logs[r.name].relocalize(int(r.stamps_ns[i]), jump_m,
+                                                  r.leds.led_world[ok[0], :2])
                     pred = moved
                 if i > 0:
                     into.graph.add(gtsam.BetweenFactorPose2(
@@ -331,19 +331,20 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         F[missing] = P[missing]
         filt[r.name] = (F, None)
         smoothed_jumps[r.name] = [health.smoothed_back(j, r.stamps_ns, P[:, :2], F[:, :2])
-                                  for j in gates.relocalizations.get(r.name, [])]
+                                  for j in gates.logs[r.name].history]
     info = {"updates": len(latencies), "fixed_lag_s": fixed_lag_s or 0.0,
             "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
             "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
             "rejected": {r.name: r.rejected for r in robots},
-            "gate": gates.counts.as_dict(), "relocalizations": dict(gates.resets)}
+            "gate": gates.counts.as_dict(),
+            "resets": {name: log.losses for name, log in gates.logs.items() if log.losses}}
     lat = np.asarray(latencies)
     if len(lat):
         info.update({"latency_p50_s": float(np.median(lat)),
                      "latency_p99_s": float(np.percentile(lat, 99))})
     return OnlineResult(
-        Estimates("online-filtered", results_from(problem, filt, gates.relocalizations),
-                  dict(info)),
+        Estimates("online-filtered", results_from(problem, filt, {
+            name: log.history for name, log in gates.logs.items()}), dict(info)),
         Estimates("online", results_from(problem, smoothed, smoothed_jumps), info),
         lat, np.asarray(update_ns, np.int64))
 
@@ -484,18 +485,17 @@ class _Gates:
     widens by the median of the robot's recent innovation statistics over its expected value, so
     a model more confident than the data (noise or drift larger than configured) does not reject
     good observations. A robot lost as in :mod:`vo_mrcl.ekf` (``gating.LOST_AFTER_REJECTIONS``)
-    gets its covariance widened, and the node where its LEDs pass again is re-localized; a jump
-    beyond its pre-loss uncertainty is recorded (``relocalizations``, the ``degraded`` status of
-    :mod:`vo_mrcl.health`) until an LED at another place agrees with it.
+    gets its covariance widened, and the node where its LEDs pass again is re-localized; its
+    ``logs`` (:class:`vo_mrcl.health.RelocalizationLog`) keep the jumps for the ``degraded``
+    status.
     """
 
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
         self.cov: dict[str, FloatArray] = {}  # from a robot's first accepted LED on
         self.streak: dict[str, int] = {}
-        self.lost: dict[str, tuple[int, float]] = {}  # when, and the variance (trace) then
-        self.relocalizations: dict[str, list[health.Relocalization]] = {}
-        self.resets: dict[str, int] = {}
+        self.logs = {r.name: health.RelocalizationLog(problem.gate_threshold)
+                     for r in problem.robots.values()}
         self.recent: dict[str, list[float]] = {}  # last NIS_WINDOW innovation statistics
         self.counts = gating.GateCounts()
 
@@ -541,20 +541,20 @@ class _Gates:
         r.rejected += int(np.sum(~passed))
         if not passed.any():
             self.streak[r.name] = self.streak.get(r.name, 0) + n
+            log = self.logs[r.name]
             if (self.streak[r.name] >= gating.LOST_AFTER_REJECTIONS and r.name in self.cov
-                    and r.name not in self.lost):
-                var = float(np.trace(self.cov[r.name][:2, :2]))
-                self.lost[r.name] = (int(r.stamps_ns[r.leds.node[idx[0]]]), var)
-                self.resets[r.name] = self.resets.get(r.name, 0) + 1
+                    and not log.lost):
+                log.lose(int(r.stamps_ns[r.leds.node[idx[0]]]),
+                         float(np.trace(self.cov[r.name][:2, :2])))
                 self.cov[r.name] = self.cov[r.name] + np.diag(np.square(gating.RELOCALIZE_SIGMA))
             return [], False
         ok = idx[passed]
-        back = r.name in self.lost
-        if not back:
+        log = self.logs[r.name]
+        back = log.lost
+        if log.awaiting_confirmation and not back:
             miss = footprint_misses(r.leds, np.tile(pred, (len(ok), 1)), ok)
-            health.track_relocalizations(self.relocalizations.get(r.name, []),
-                                         int(r.stamps_ns[r.leds.node[ok[0]]]),
-                                         r.leds.led_world[ok, :2], np.hypot(*miss.T))
+            log.confirm(int(r.stamps_ns[r.leds.node[ok[0]]]), r.leds.led_world[ok, :2],
+                        np.hypot(*miss.T))
         self.streak[r.name] = 0
         H = gating.numerical_jacobian(
             lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))
@@ -562,19 +562,6 @@ class _Gates:
         P = self.cov.get(r.name, np.diag(np.square(gating.RELOCALIZE_SIGMA)))
         self.cov[r.name] = np.linalg.inv(np.linalg.inv(P) + info)
         return [int(j) for j in ok], back
-
-
-    def relocalized(self, r: RobotNodes, stamp_ns: int, jump_m: float,
-                    place_xy: FloatArray) -> None:
-        """``r``, lost, was moved ``jump_m`` onto the LED at ``place_xy`` at ``stamp_ns``:
-        record the jump if it is outside the uncertainty it had when it was lost."""
-        lost_ns, var = self.lost.pop(r.name)
-        tolerance = health.jump_tolerance(var, self.problem.gate_threshold)
-        if jump_m > tolerance:
-            health.add_relocalization(self.relocalizations.setdefault(r.name, []),
-                                      health.Relocalization(
-                                          lost_ns, stamp_ns, jump_m,
-                                          (float(place_xy[0]), float(place_xy[1])), tolerance))
 
 
 def _adjoint_inverse(z: FloatArray) -> FloatArray:

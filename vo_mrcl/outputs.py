@@ -43,7 +43,7 @@ from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, read_tum, write_tum
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
 from vo_mrcl.logio import LogWriter
-from vo_mrcl.metrics import pose_errors
+from vo_mrcl.metrics import pose_errors, spread_sample
 from vo_mrcl.report import Report, build_report, report_to_json, write_figures
 from vo_mrcl.scenario import Scenario, parse_scenario
 
@@ -349,9 +349,7 @@ def path_payload(trajectory: Trajectory, frame_id: str = "world",
     """CDR ``nav_msgs/Path`` of the trajectory (at most ``max_poses``, evenly spread), stamped
     at its last pose."""
     n = len(trajectory)
-    index = np.arange(n)
-    if max_poses is not None and n > max_poses:
-        index = np.unique(np.linspace(0, n - 1, max_poses).round().astype(int))
+    index = spread_sample(n, max_poses)
     poses = trajectory.poses[index]
     xyz = np.c_[poses[:, :2], np.full(len(index), trajectory.z_m)]
     end = int(trajectory.stamps_ns[-1]) if n else 0

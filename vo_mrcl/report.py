@@ -29,6 +29,7 @@ from vo_mrcl.metrics import (
     pose_errors,
     position_nees,
     rest_points,
+    spread_sample,
     stats_of_errors,
 )
 from vo_mrcl.scenario import Scenario
@@ -365,13 +366,6 @@ def _figure(width_in: float, height_in: float) -> Any:
 MAX_PLOTTED_POINTS = 4000  # per curve: more points than pixels only slow the drawing down
 
 
-def _thinned(n: int, max_points: int = MAX_PLOTTED_POINTS) -> np.ndarray:
-    """Indices of at most ``max_points`` of ``n`` samples, evenly spread, first and last kept."""
-    if n <= max_points:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
-
-
 def _save(fig: Any, path: Path) -> Path:
     fig.savefig(path, format="png")
     return path
@@ -390,7 +384,7 @@ def plot_error_distribution(report: Report, path: str | Path) -> Path:
         if not len(e):
             continue
         colour = _METHOD_COLOURS[k % len(_METHOD_COLOURS)]
-        keep = _thinned(len(e))
+        keep = spread_sample(len(e), MAX_PLOTTED_POINTS)
         xs = np.sort(e)[keep]
         ys = (keep + 1) / len(e)
         ax_cdf.step(np.r_[0.0, xs], np.r_[0.0, ys], where="post", color=colour,
@@ -448,7 +442,7 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
             tr = (m.truth or {}).get(name)
             if tr is not None and len(tr):
                 # static runs: the moves between points are context, the estimates matter
-                line = tr.poses[_thinned(len(tr))]
+                line = tr.poses[spread_sample(len(tr), MAX_PLOTTED_POINTS)]
                 ax.plot(line[:, 0], line[:, 1], color="black",
                         linewidth=0.6 if static else 1.1, alpha=0.5 if static else 1.0,
                         label=f"{name} ground truth", zorder=4,
@@ -457,7 +451,7 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
             if result is None or not len(result.trajectory):
                 continue
             traj = result.trajectory
-            dots = traj.poses[_thinned(len(traj))]
+            dots = traj.poses[spread_sample(len(traj), MAX_PLOTTED_POINTS)]
             ax.plot(dots[:, 0], dots[:, 1], linestyle="none",
                     marker=_MARKERS[k % len(_MARKERS)], markersize=3.5 if static else 2.0,
                     color=colour, alpha=0.8 if static else 0.45, label=f"{name} estimate",
