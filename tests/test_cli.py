@@ -38,6 +38,10 @@ def test_every_command_has_help_with_an_example() -> None:
         result = runner.invoke(app, [command, "--help"])
         assert result.exit_code == 0
         assert "Example:" in result.output and "vo-mrcl " + command in result.output
+    for command in ("bag", "mrclam"):
+        result = runner.invoke(app, ["convert", command, "--help"])
+        assert result.exit_code == 0
+        assert "Example:" in result.output and "vo-mrcl convert " + command in result.output
 
 
 def test_user_errors_exit_2_with_one_line(tmp_path: Path) -> None:

@@ -1,5 +1,6 @@
-"""tools/convert_bag.py: small ROS 1 and rosbag2 bags written with rosbags, converted, read back
-with vo_mrcl's LogReader and, for copied topics, with rosbags' own MCAP reader."""
+"""vo_mrcl.convert.bag and ``vo-mrcl convert bag``: small ROS 1 and rosbag2 bags written with
+rosbags, converted, read back with vo_mrcl's LogReader and, for copied topics, with rosbags' own
+MCAP reader."""
 
 from __future__ import annotations
 
@@ -10,9 +11,11 @@ import cv2
 import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-from tool_modules import load_tool
+from typer.testing import CliRunner
 
-from vo_mrcl.errors import ScenarioError
+from vo_mrcl.cli import app
+from vo_mrcl.convert import bag as cb
+from vo_mrcl.errors import ConversionError, ScenarioError
 from vo_mrcl.logio import LogReader
 from vo_mrcl.records import (
     CameraInfo,
@@ -25,9 +28,6 @@ from vo_mrcl.records import (
 from vo_mrcl.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-cb = load_tool("convert_bag")
 
 LED_ROS1 = ("std_msgs/Header header\nuint32 led_id\ngeometry_msgs/Point position_world\n"
             "geometry_msgs/Point position_camera\nfloat64 u\nfloat64 v\nfloat64 radius\n"
@@ -218,7 +218,8 @@ def test_ros1_bag(tmp_path: Path) -> None:
     args = [str(bag), "--out", str(out), "--scenario", str(scenario)]
     for m in MAP:
         args += ["--map", m]
-    assert cb.main(args) == 0
+    result = CliRunner().invoke(app, ["--quiet", "convert", "bag", *args])
+    assert result.exit_code == 0, result.output
     summary = cb.convert_bag([bag], tmp_path / "again.mcap", cb.parse_mappings(MAP), SCENARIO)
     assert summary.skipped == {"/foo": "my_msgs/msg/Foo"}
     _check_log(out, summary, foo_copied=False)
@@ -238,16 +239,28 @@ def test_rosbag2(tmp_path: Path, storage: str) -> None:
 def test_errors(tmp_path: Path) -> None:
     bag = tmp_path / "in.bag"
     write_ros1(bag, n=1)
-    with pytest.raises(cb.BagError, match="remap it with --map"):
+    with pytest.raises(ConversionError, match="remap it with --map"):
         cb.convert_bag([bag], tmp_path / "x.mcap", {"/chatter": "/robot1/odom"})
     assert not (tmp_path / "x.mcap").exists()
-    with pytest.raises(cb.BagError, match="no such bag"):
+    with pytest.raises(ConversionError, match="no such bag"):
         cb.convert_bag([tmp_path / "missing.bag"], tmp_path / "y.mcap")
     (tmp_path / "x.toml").write_text("")
-    with pytest.raises(cb.BagError, match=r"not a \.bag file"):
+    with pytest.raises(ConversionError, match=r"not a \.bag file"):
         cb.convert_bag([tmp_path / "x.toml"], tmp_path / "y.mcap")
-    with pytest.raises(cb.BagError, match="/old/topic=/new/topic"):
+    with pytest.raises(ConversionError, match="/old/topic=/new/topic"):
         cb.parse_mappings(["chatter=/x"])
     with pytest.raises(ScenarioError, match="camera"):
         cb.convert_bag([bag], tmp_path / "z.mcap", scenario_text="[camera]\n")
-    assert cb.main([str(tmp_path / "missing.bag"), "--out", str(tmp_path / "o.mcap")]) == 2
+
+
+def test_cli_error_is_one_line_exit_2(tmp_path: Path) -> None:
+    missing = tmp_path / "missing.bag"
+    result = CliRunner().invoke(app, ["--quiet", "convert", "bag", str(missing), "--out",
+                                      str(tmp_path / "o.mcap"), "--map", "/a=/b"])
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(missing) in lines[0] and "no such bag" in lines[0]
+    assert "Traceback" not in result.output and not (tmp_path / "o.mcap").exists()
+    result = CliRunner().invoke(app, ["--quiet", "convert", "bag", str(missing), "--out",
+                                      str(tmp_path / "o.mcap"), "--map", "chatter=/x"])
+    assert result.exit_code == 2 and "--map 'chatter=/x'" in result.output

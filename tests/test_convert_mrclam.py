@@ -1,4 +1,5 @@
-"""tools/convert_mrclam.py: a synthetic MRCLAM folder with known geometry, and the real Dataset 6.
+"""vo_mrcl.convert.mrclam and ``vo-mrcl convert mrclam``: a synthetic MRCLAM folder with known
+geometry, and the real Dataset 6.
 
 The checks use their own arithmetic (complex-number arcs, np.interp of the raw files, the
 scenario's parsed extrinsic) rather than the converter's helpers, so a converter bug shows.
@@ -11,16 +12,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tool_modules import load_tool
+from typer.testing import CliRunner
 
+from vo_mrcl.cli import app
+from vo_mrcl.convert import mrclam as cm
+from vo_mrcl.errors import ConversionError
 from vo_mrcl.logio import LogReader
 from vo_mrcl.records import LedObservation, Odometry, StaticTransform
 from vo_mrcl.scenario import parse_scenario
 
 REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
-
-
-cm = load_tool("convert_mrclam")
 
 # --- independent helpers ------------------------------------------------------------------------
 
@@ -290,14 +291,45 @@ def test_synthetic_one_at_a_time_keeps_the_closest_every_half_second(synthetic, 
 
 
 def test_bad_inputs_give_one_line_errors(tmp_path) -> None:
-    with pytest.raises(cm.ConversionError, match="no such dataset folder"):
+    with pytest.raises(ConversionError, match="no such dataset folder"):
         cm.load_dataset(tmp_path / "nope")
     (tmp_path / "d").mkdir()
-    with pytest.raises(cm.ConversionError, match=r"Barcodes\.dat: missing"):
+    with pytest.raises(ConversionError, match=r"Barcodes\.dat: missing"):
         cm.load_dataset(tmp_path / "d")
-    with pytest.raises(cm.ConversionError, match="--robots"):
+    with pytest.raises(ConversionError, match="--robots"):
         cm.parse_robots("1,7")
-    assert cm.main(["--data", str(tmp_path / "nope"), "--out", str(tmp_path / "x.mcap")]) == 2
+    with pytest.raises(ConversionError, match="--odom-rate"):
+        cm.check_options(cm.ConversionOptions(odom_rate_hz=-1.0))
+    with pytest.raises(ConversionError, match="--relative-sigma"):
+        cm.parse_relative_sigma("0.01,0.01")
+
+
+def test_cli_error_is_one_line_exit_2(tmp_path) -> None:
+    runner = CliRunner()
+    nope = tmp_path / "nope"
+    result = runner.invoke(app, ["--quiet", "convert", "mrclam", "--data", str(nope), "--out",
+                                 str(tmp_path / "x.mcap")])
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(nope) in lines[0] and "--data" in lines[0]
+    assert "Traceback" not in result.output and not (tmp_path / "x.mcap").exists()
+    result = runner.invoke(app, ["--quiet", "convert", "mrclam", "--data", str(nope), "--out",
+                                 str(tmp_path / "x.mcap"), "--start", "-1"])
+    assert result.exit_code == 2 and "--start must be >= 0" in result.output
+
+
+def test_cli_writes_the_log_and_the_scenario(synthetic, tmp_path) -> None:
+    folder, _, _, text, _ = synthetic
+    out, scenario_out = tmp_path / "cli.mcap", tmp_path / "cli.toml"
+    args = ["--quiet", "convert", "mrclam", "--data", str(folder), "--robots", "1,2", "--out",
+            str(out), "--scenario-out", str(scenario_out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert f"wrote {out} and {scenario_out}" in result.output
+    assert scenario_out.read_text() == read_log(out)[0] == text
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "already exists; pass --force" in again.output
+    assert CliRunner().invoke(app, [*args, "--force"]).exit_code == 0
 
 
 # --- the real Dataset 6 --------------------------------------------------------------------------

@@ -3,7 +3,7 @@
     python tools/eval_mrclam.py [--data DIR] [--out out/mrclam_eval] [--duration S]
         [--variants all,one] [--methods closed-form,ekf,graph,online,dead-reckoning]
 
-The dataset is converted with tools/convert_mrclam.py (all sightings, and ``--one-at-a-time``)
+The dataset is converted with vo_mrcl.convert.mrclam (all sightings, and ``--one-at-a-time``)
 into a temporary folder (``--keep DIR`` keeps the logs there), read back through the log reader
 and every method is run on the same observations:
 
@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vo_mrcl.convert import mrclam as convert_mrclam
+from vo_mrcl.errors import ConversionError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import interpolate_se2, se2_compose, se2_inverse
 from vo_mrcl.logio import LogReader
@@ -42,7 +44,6 @@ from vo_mrcl.observations import Observations, collect
 from vo_mrcl.scenario import parse_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import convert_mrclam
 from machine import machine, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -241,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                "machine": machine(), "variants": {}}
     try:
         dataset = convert_mrclam.load_dataset(args.data)
-    except convert_mrclam.ConversionError as err:
+    except ConversionError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:

@@ -313,6 +313,83 @@ def report(
     _run(job)
 
 
+convert_app = typer.Typer(no_args_is_help=True,
+                          help="Convert recordings made elsewhere into vo_mrcl logs.")
+app.add_typer(convert_app, name="convert")
+
+
+@convert_app.command("bag")
+def convert_bag(
+    inputs: Annotated[list[Path], typer.Argument(
+        help="A rosbag2 folder, or one or more ROS 1 .bag files (merged).")],
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    maps: Annotated[list[str] | None, typer.Option(
+        "--map", metavar="/OLD=/NEW", help="Rename a topic (exact names; repeatable).")] = None,
+    scenario: Annotated[Path | None, typer.Option(
+        "--scenario", "-s", help="Scenario TOML to embed as scenario.toml.")] = None,
+    force: ForceOpt = False,
+) -> None:
+    """Convert a ROS 1 bag or a rosbag2 folder (sqlite3 or mcap) into a vo_mrcl log.
+
+    Example: vo-mrcl convert bag run.bag --out run.mcap --map /odom=/robot1/odom
+    """
+    from vo_mrcl.convert import bag
+
+    def job() -> None:
+        text = None
+        if scenario is not None:
+            from vo_mrcl.scenario import load_scenario
+
+            text = load_scenario(scenario).text
+        summary = bag.convert_bag(inputs, out_path, bag.parse_mappings(maps or []), text,
+                                  overwrite=force)
+        out.print(bag.format_summary(summary), markup=False, highlight=False)
+        out.print(f"wrote {out_path}", markup=False, highlight=False)
+
+    _run(job)
+
+
+@convert_app.command("mrclam")
+def convert_mrclam(
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    data: Annotated[Path | None, typer.Option(
+        help="MRCLAM dataset folder [default: ../shared/data/mrclam6 beside the repository]")
+    ] = None,
+    one_at_a_time: Annotated[bool, typer.Option(
+        "--one-at-a-time", help="Keep at most one sighting per robot per 0.5 s (the closest).")
+    ] = False,
+    robots: Annotated[str, typer.Option(help="Robot numbers, e.g. 1,2,3.")] = "1,2,3,4,5",
+    start: Annotated[float, typer.Option(help="Seconds after the common start.")] = 0.0,
+    duration: Annotated[float | None, typer.Option(help="Seconds [default: all].")] = None,
+    odom_rate: Annotated[float, typer.Option(
+        "--odom-rate", help="Odometry grid rate in Hz; 0 = the raw sample times.")] = 50.0,
+    relative_sigma: Annotated[str, typer.Option(
+        "--relative-sigma", help="1-sigma x,y (m), yaw (rad) of the initial relative poses.")
+    ] = "0.01,0.01,0.01",
+    scenario_out: Annotated[Path | None, typer.Option(
+        "--scenario-out", help="Also write the scenario TOML here (e.g. graphs/mrclam6.toml).")
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
+) -> None:
+    """Convert UTIAS MRCLAM Dataset 6 into a vo_mrcl log (and its scenario).
+
+    Example: vo-mrcl convert mrclam --out slice.mcap --robots 1,2,3 --start 100 --duration 60
+    """
+    from vo_mrcl.convert import mrclam
+
+    def job() -> None:
+        options = mrclam.ConversionOptions(
+            start_s=start, duration_s=duration, one_at_a_time=one_at_a_time,
+            odom_rate_hz=odom_rate, relative_sigma=mrclam.parse_relative_sigma(relative_sigma))
+        summary, _ = mrclam.convert_mrclam(data or mrclam.DEFAULT_DATA, out_path, robots,
+                                           options, scenario_out, overwrite=force)
+        out.print(mrclam.format_summary(summary), markup=False, highlight=False)
+        out.print(f"wrote {out_path}" + (f" and {scenario_out}" if scenario_out else ""),
+                  highlight=False)
+
+    _run(job)
+
+
 def main() -> None:
     """Console-script entry point (typer exits with the command's code; usage errors exit 2)."""
     app()

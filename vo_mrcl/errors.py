@@ -28,5 +28,9 @@ class FrontEndError(VoMrclError):
     """An image cannot be processed (wrong size or encoding for the scenario's camera)."""
 
 
+class ConversionError(VoMrclError):
+    """A bag, a dataset folder or a converter option cannot be turned into a vo_mrcl log."""
+
+
 class EstimationError(VoMrclError):
     """The estimator cannot produce a result for the given data (e.g. nothing observable)."""

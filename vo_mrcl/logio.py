@@ -434,7 +434,7 @@ class _Bounded:
 def _open_log(path: Path) -> IO[bytes]:
     if path.is_dir():
         raise LogError(f"{path}: is a directory; give an .mcap file "
-                       "(convert rosbag2 folders with tools/convert_bag.py)")
+                       "(convert rosbag2 folders with vo-mrcl convert bag)")
     try:
         handle = open(path, "rb")  # noqa: SIM115 - owned by LogReader
     except FileNotFoundError as err:

@@ -1,12 +1,9 @@
 """Convert a ROS 1 ``.bag`` or a rosbag2 folder (sqlite3 or mcap storage) into a vo_mrcl log.
 
-    python tools/convert_bag.py INPUT [INPUT ...] --out LOG.mcap
-        [--map /old=/new ...] [--scenario FILE] [--force]
-
-INPUT is one rosbag2 folder (the one holding ``metadata.yaml``) or one or more ROS 1 ``.bag``
-files (split bags are merged). ``--map /old=/new`` renames a topic (repeat it; exact names);
-``--scenario FILE`` embeds a scenario as the log's ``scenario.toml`` attachment (it is parsed
-first, so a broken scenario is refused). Exit status 2 with a one-line message on bad input.
+Behind ``vo-mrcl convert bag INPUT [INPUT ...] --out LOG.mcap [--map /old=/new ...]
+[--scenario FILE] [--force]``. INPUT is one rosbag2 folder (the one holding ``metadata.yaml``)
+or one or more ROS 1 ``.bag`` files (split bags are merged). Needs the ``rosbags`` package
+(``pip install 'vo-mrcl[bag]'``).
 
 How topics are converted (after renaming):
 
@@ -25,13 +22,11 @@ How topics are converted (after renaming):
   A ROS 1 type the ROS 2 Humble typestore does not know is skipped and listed.
 
 The output is read back by ``vo_mrcl.logio.LogReader`` (and by rosbags, ros2 bag, Foxglove).
-See tools/README.md.
+See docs/convert.md.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -41,7 +36,7 @@ from typing import Any
 
 from mcap.records import Channel, Message, Schema
 
-from vo_mrcl.errors import VoMrclError
+from vo_mrcl.errors import ConversionError
 from vo_mrcl.logio import LogWriter, parse_topic, to_records
 from vo_mrcl.records import (
     CameraInfo,
@@ -67,12 +62,10 @@ RECORD_TYPES: dict[str, type] = {
 }
 
 
-class BagError(VoMrclError):
-    """The bag or the options cannot be converted (one-line message)."""
-
-
 @dataclass
 class BagSummary:
+    """What a conversion wrote, copied and skipped, for the command's closing summary."""
+
     messages: Counter = field(default_factory=Counter)  # output topic -> messages written
     converted: set[str] = field(default_factory=set)  # output topics written as records
     copied: set[str] = field(default_factory=set)  # output topics copied as ROS 2 messages
@@ -87,9 +80,9 @@ def parse_mappings(items: Sequence[str]) -> dict[str, str]:
     for item in items:
         old, sep, new = item.partition("=")
         if not sep or not old.startswith("/") or not new.startswith("/") or len(new) < 2:
-            raise BagError(f"--map {item!r}: write it as /old/topic=/new/topic")
+            raise ConversionError(f"--map {item!r}: write it as /old/topic=/new/topic")
         if old in out and out[old] != new:
-            raise BagError(f"--map {item!r}: {old} is already mapped to {out[old]}")
+            raise ConversionError(f"--map {item!r}: {old} is already mapped to {out[old]}")
         out[old] = new
     return out
 
@@ -172,22 +165,32 @@ def _open_reader(inputs: Sequence[Path], ros2: Any) -> Any:
     paths = [Path(p) for p in inputs]
     for p in paths:
         if not p.exists():
-            raise BagError(f"{p}: no such bag; give a ROS 1 .bag file or a rosbag2 folder")
+            raise ConversionError(f"{p}: no such bag; give a ROS 1 .bag file or a rosbag2 folder")
         if p.is_file() and p.suffix != ".bag":
-            raise BagError(f"{p}: not a .bag file; give a ROS 1 .bag or a rosbag2 folder "
+            raise ConversionError(f"{p}: not a .bag file; give a ROS 1 .bag or a rosbag2 folder "
                            "(the folder that holds metadata.yaml)")
     if len(paths) > 1 and any(p.is_dir() for p in paths):
-        raise BagError("give one rosbag2 folder, or one or more ROS 1 .bag files, not a mix")
+        raise ConversionError("give one rosbag2 folder, or one or more ROS 1 .bag files, not a mix")
     try:
         return AnyReader(paths, default_typestore=ros2)
     except Exception as err:  # rosbags raises its own error types per format
-        raise BagError(f"{', '.join(map(str, paths))}: cannot read the bag ({err}); give a "
+        raise ConversionError(f"{', '.join(map(str, paths))}: cannot read the bag ({err}); give a "
                        "complete ROS 1 .bag or rosbag2 folder") from err
+
+
+def _require_rosbags() -> None:
+    """Fail with the install command when the optional ``rosbags`` package is missing."""
+    try:
+        import rosbags  # noqa: F401
+    except ImportError as err:
+        raise ConversionError("reading bags needs the rosbags package; install it with "
+                              "pip install 'vo-mrcl[bag]'") from err
 
 
 def convert_bag(inputs: Sequence[Path], out_path: Path, mapping: dict[str, str] | None = None,
                 scenario_text: str | None = None, overwrite: bool = False) -> BagSummary:
     """Convert the bag(s) ``inputs`` into the vo_mrcl log ``out_path`` (written atomically)."""
+    _require_rosbags()
     from rosbags.highlevel import AnyReaderError
 
     started = time.perf_counter()
@@ -200,7 +203,7 @@ def convert_bag(inputs: Sequence[Path], out_path: Path, mapping: dict[str, str] 
     try:
         reader.open()
     except (AnyReaderError, OSError, ValueError) as err:
-        raise BagError(f"{', '.join(map(str, inputs))}: cannot open the bag ({err}); "
+        raise ConversionError(f"{', '.join(map(str, inputs))}: cannot open the bag ({err}); "
                        "check it is a complete ROS 1 bag or rosbag2 folder") from err
     try:
         in_topics = {c.topic for c in reader.connections}
@@ -214,9 +217,9 @@ def convert_bag(inputs: Sequence[Path], out_path: Path, mapping: dict[str, str] 
                 compressed_ok = (c.msgtype == "sensor_msgs/msg/CompressedImage") == \
                     topic.endswith("/compressed")
                 if want is not kind or (kind is Image and not compressed_ok):
-                    raise BagError(f"{c.topic}: type {c.msgtype} cannot go on contract topic "
-                                   f"{topic} (needs {ros_type}); remap it with --map "
-                                   f"{c.topic}=/other/name")
+                    raise ConversionError(
+                        f"{c.topic}: type {c.msgtype} cannot go on contract topic {topic} "
+                        f"(needs {ros_type}); remap it with --map {c.topic}=/other/name")
             plan[c.id] = (topic, kind, robot)
         with LogWriter(out_path, scenario_text=scenario_text, overwrite=overwrite) as log:
             copier = _Copier(log, reader, ros2)
@@ -237,7 +240,7 @@ def convert_bag(inputs: Sequence[Path], out_path: Path, mapping: dict[str, str] 
                     msg = reader.deserialize(raw, connection.msgtype)
                     records = to_records(kind, robot, topic, msg)
                 except (AnyReaderError, AttributeError, TypeError, ValueError) as err:
-                    raise BagError(f"{connection.topic} at bag time {stamp_ns} ns: cannot "
+                    raise ConversionError(f"{connection.topic} at bag time {stamp_ns} ns: cannot "
                                    f"decode {connection.msgtype} ({err}); the message does "
                                    "not match its definition") from err
                 if kind is StaticTransform:
@@ -255,6 +258,7 @@ def convert_bag(inputs: Sequence[Path], out_path: Path, mapping: dict[str, str] 
 
 
 def format_summary(summary: BagSummary) -> str:
+    """The conversion's per-topic counts, skipped types and unused ``--map`` entries as text."""
     lines = [f"converted in {summary.seconds:.1f} s; messages per output topic:"]
     for topic, n in sorted(summary.messages.items()):
         how = "record" if topic in summary.converted else "copied"
@@ -265,33 +269,3 @@ def format_summary(summary: BagSummary) -> str:
     if summary.unused_maps:
         lines.append(f"--map for topics not in the bag: {', '.join(summary.unused_maps)}")
     return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("inputs", nargs="+", type=Path,
-                        help="a rosbag2 folder, or ROS 1 .bag file(s)")
-    parser.add_argument("--out", type=Path, required=True, help="output log (.mcap)")
-    parser.add_argument("--map", action="append", default=[], metavar="/OLD=/NEW",
-                        help="rename a topic (repeatable)")
-    parser.add_argument("--scenario", type=Path, default=None,
-                        help="scenario TOML to embed as scenario.toml")
-    parser.add_argument("--force", action="store_true", help="overwrite --out")
-    args = parser.parse_args(argv)
-    try:
-        text = None
-        if args.scenario is not None:
-            from vo_mrcl.scenario import load_scenario
-            text = load_scenario(args.scenario).text
-        summary = convert_bag(args.inputs, args.out, parse_mappings(args.map), text,
-                              overwrite=args.force)
-    except VoMrclError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(format_summary(summary))
-    print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,12 +1,11 @@
-"""Convert UTIAS MRCLAM Dataset 6 (real recordings) into a vo_mrcl log (issues 8 and 6).
+"""Convert UTIAS MRCLAM Dataset 6 (real recordings) into a vo_mrcl log.
 
-    python tools/convert_mrclam.py [--data DIR] --out LOG.mcap [--one-at-a-time]
-        [--robots 1,2,3,4,5] [--start S --duration D] [--scenario-out graphs/mrclam6.toml]
-        [--odom-rate 50] [--relative-sigma 0.01,0.01,0.01] [--force]
-
-``--data`` defaults to ``../shared/data/mrclam6`` (relative to the repository). ``--start`` is in
-seconds after the common start (the first instant at which every selected robot has odometry
-and ground truth); ``--duration`` limits the log length (default: to the end of the data).
+Behind ``vo-mrcl convert mrclam [--data DIR] --out LOG.mcap [--one-at-a-time]
+[--robots 1,2,3,4,5] [--start S --duration D] [--scenario-out graphs/mrclam6.toml]
+[--odom-rate 50] [--relative-sigma 0.01,0.01,0.01] [--force]``. ``--data`` defaults to
+``../shared/data/mrclam6`` next to the repository checkout. ``--start`` is in seconds after the
+common start (the first instant at which every selected robot has odometry and ground truth);
+``--duration`` limits the log length (default: to the end of the data).
 
 What the log holds (contract: docs/log-format.md):
 
@@ -53,10 +52,8 @@ the robots are moving at the start (contract rule 12 asks for rest; the data can
 
 from __future__ import annotations
 
-import argparse
 import heapq
 import math
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -66,7 +63,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl.errors import VoMrclError
+from vo_mrcl.errors import ConversionError
 from vo_mrcl.geometry import (
     FloatArray,
     interpolate_se2,
@@ -78,7 +75,8 @@ from vo_mrcl.geometry import (
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry, Record, StaticTransform
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
+# ../shared/data/mrclam6 beside the repository checkout (vo_mrcl/convert/ is two down).
+DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "mrclam6"
 ROBOT_SUBJECTS = (1, 2, 3, 4, 5)  # subjects 1-5 are robots, 6-20 landmarks (Barcodes.dat)
 LANDMARK_HEIGHT_M = 1.0  # virtual ceiling height of every landmark (see the module docstring)
 TUBE_RADIUS_M = 0.05  # nominal landmark tube radius (unused by position_camera estimators)
@@ -90,10 +88,6 @@ GT_MAX_GAP_S = 0.1  # ground truth brackets wider than this are treated as missi
 MAD_TO_SIGMA = 1.4826  # std of a Gaussian from its median absolute deviation
 DEFAULT_ODOM_RATE_HZ = 50.0
 DEFAULT_RELATIVE_SIGMA = (0.01, 0.01, 0.01)
-
-
-class ConversionError(VoMrclError):
-    """The dataset folder or the options cannot be converted (one-line message)."""
 
 
 # --- reading the dataset ----------------------------------------------------------------------
@@ -119,6 +113,8 @@ class RobotData:
 
 @dataclass(frozen=True)
 class Dataset:
+    """The robots' files, the barcode table and the landmark map of one dataset folder."""
+
     robots: dict[int, RobotData]  # by subject number, in the order asked for
     barcode_subject: dict[int, int]  # barcode -> subject
     landmarks: dict[int, tuple[float, float]]  # subject -> (x, y) in world
@@ -355,6 +351,8 @@ def one_at_a_time(stamps_ns: NDArray[np.int64], range_m: FloatArray,
 
 @dataclass
 class ConversionSummary:
+    """What a conversion wrote and estimated, for the command's closing summary."""
+
     start_ns: int
     end_ns: int
     messages: Counter = field(default_factory=Counter)  # topic -> count
@@ -368,6 +366,8 @@ class ConversionSummary:
 
 @dataclass(frozen=True)
 class ConversionOptions:
+    """The ``convert mrclam`` options that shape the log (see the module docstring)."""
+
     start_s: float = 0.0  # after the common start
     duration_s: float | None = None
     one_at_a_time: bool = False
@@ -389,7 +389,7 @@ def scenario_text(dataset: Dataset, summary: ConversionSummary,
                   options: ConversionOptions) -> str:
     """The scenario TOML of a conversion (map, camera, robots, relative poses, notes)."""
     lines = [
-        "# UTIAS MRCLAM Dataset 6 converted by tools/convert_mrclam.py (see its docstring).",
+        "# UTIAS MRCLAM Dataset 6 converted by vo-mrcl convert mrclam (vo_mrcl/convert/mrclam.py).",
         "# Range/bearing sightings become position_camera points on a virtual ceiling",
         f"# {LANDMARK_HEIGHT_M} m above an upward camera at the base origin; LED ids are the",
         "# landmark subject numbers (6-20); radius and frequency are nominal placeholders.",
@@ -579,10 +579,11 @@ def _topic(record: Record) -> str:
     return f"/{record.robot}/{kind}"
 
 
-# --- command line ---------------------------------------------------------------------------------
+# --- option values and the whole job (the CLI's ``convert mrclam``) -------------------------------
 
 
 def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
+    """``n`` positive comma-separated numbers of option ``flag``."""
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -593,6 +594,7 @@ def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
 
 
 def parse_robots(text: str) -> list[int]:
+    """``--robots`` text such as ``1,2,3`` as distinct MRCLAM robot subjects (1-5)."""
     try:
         subjects = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
@@ -604,7 +606,43 @@ def parse_robots(text: str) -> list[int]:
     return subjects
 
 
+def parse_relative_sigma(text: str) -> tuple[float, float, float]:
+    """``--relative-sigma`` text ``x,y,yaw`` (m, m, rad) as three positive numbers."""
+    x, y, yaw = _floats(text, 3, "--relative-sigma")
+    return x, y, yaw
+
+
+def check_options(options: ConversionOptions) -> None:
+    """Refuse option values no conversion can use (one line naming the option)."""
+    if options.start_s < 0 or (options.duration_s is not None and options.duration_s <= 0):
+        raise ConversionError("--start must be >= 0 and --duration > 0")
+    if options.odom_rate_hz < 0:
+        raise ConversionError("--odom-rate must be >= 0 (0 = raw sample times)")
+
+
+def convert_mrclam(data_dir: Path, out_path: Path, robots: str = "1,2,3,4,5",
+                   options: ConversionOptions = ConversionOptions(),
+                   scenario_out: Path | None = None,
+                   overwrite: bool = False) -> tuple[ConversionSummary, str]:
+    """Check the options, read the dataset, write the log and (optionally) the scenario file.
+
+    ``robots`` is the ``--robots`` text; ``scenario_out`` receives the embedded scenario TOML
+    (written atomically, refused if it exists unless ``overwrite``).
+    """
+    from vo_mrcl.estimates import write_text_atomic
+
+    check_options(options)
+    if scenario_out is not None and scenario_out.exists() and not overwrite:
+        raise ConversionError(f"{scenario_out}: already exists; pass --force")
+    dataset = load_dataset(data_dir, parse_robots(robots))
+    summary, text = convert(dataset, out_path, options, overwrite=overwrite)
+    if scenario_out is not None:
+        write_text_atomic(scenario_out, text)
+    return summary, text
+
+
 def format_summary(summary: ConversionSummary) -> str:
+    """Counts, noise estimates and initial relative poses of a conversion as text."""
     lines = [f"log {summary.start_ns} .. {summary.end_ns} ns "
              f"({(summary.end_ns - summary.start_ns) * 1e-9:.1f} s), "
              f"converted in {summary.seconds:.1f} s"]
@@ -624,50 +662,3 @@ def format_summary(summary: ConversionSummary) -> str:
     for name, T in summary.relative_poses.items():
         lines.append(f"  {name}: {T[0]:+.4f}, {T[1]:+.4f}, {T[2]:+.4f}")
     return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="MRCLAM dataset folder")
-    parser.add_argument("--out", type=Path, required=True, help="output log (.mcap)")
-    parser.add_argument("--one-at-a-time", action="store_true",
-                        help="keep at most one sighting per robot per 0.5 s (the closest)")
-    parser.add_argument("--robots", default="1,2,3,4,5", help="robot numbers, e.g. 1,2,3")
-    parser.add_argument("--start", type=float, default=0.0,
-                        help="seconds after the common start (default 0)")
-    parser.add_argument("--duration", type=float, default=None, help="seconds (default: all)")
-    parser.add_argument("--odom-rate", type=float, default=DEFAULT_ODOM_RATE_HZ,
-                        help="odometry grid rate in Hz; 0 = the raw sample times")
-    parser.add_argument("--relative-sigma", default="0.01,0.01,0.01",
-                        help="1-sigma x,y (m), yaw (rad) of the initial relative poses")
-    parser.add_argument("--scenario-out", type=Path, default=None,
-                        help="also write the scenario TOML here (e.g. graphs/mrclam6.toml)")
-    parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    args = parser.parse_args(argv)
-    try:
-        if args.start < 0 or (args.duration is not None and args.duration <= 0):
-            raise ConversionError("--start must be >= 0 and --duration > 0")
-        if args.odom_rate < 0:
-            raise ConversionError("--odom-rate must be >= 0 (0 = raw sample times)")
-        if args.scenario_out is not None and args.scenario_out.exists() and not args.force:
-            raise ConversionError(f"{args.scenario_out}: already exists; pass --force")
-        options = ConversionOptions(
-            start_s=args.start, duration_s=args.duration, one_at_a_time=args.one_at_a_time,
-            odom_rate_hz=args.odom_rate,
-            relative_sigma=_floats(args.relative_sigma, 3, "--relative-sigma"),  # type: ignore[arg-type]
-        )
-        dataset = load_dataset(args.data, parse_robots(args.robots))
-        summary, text = convert(dataset, args.out, options, overwrite=args.force)
-        if args.scenario_out is not None:
-            from vo_mrcl.estimates import write_text_atomic
-            write_text_atomic(args.scenario_out, text)
-    except VoMrclError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(format_summary(summary))
-    print(f"wrote {args.out}" + (f" and {args.scenario_out}" if args.scenario_out else ""))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
