@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import graph_sim as gs
 import numpy as np
 import pytest
 
 from vo_mrcl import factors
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.ekf import (
     measurement,
     propagate_jacobians,

@@ -17,7 +17,7 @@ REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
 
 
 def _observations():
-    import graph_sim as gs
+    from vo_mrcl import observation_sim as gs
 
     sc = gs.scenario(1)
     t = 1_000_000_000 + np.arange(0, 2001) * 10_000_000  # 20 s at 100 Hz

@@ -8,14 +8,14 @@ import dataclasses
 import gtsam
 import numpy as np
 import pytest
-from graph_sim import BASE_TOML
 
 from vo_mrcl import factors
+from vo_mrcl.observation_sim import base_toml
 from vo_mrcl.scenario import parse_scenario
 
 
 def _camera(tilted: bool = True):
-    cam = parse_scenario(BASE_TOML).robots[0].camera
+    cam = parse_scenario(base_toml()).robots[0].camera
     if tilted:  # a slightly tilted, rotated camera with strong distortion
         q = np.array([0.04, -0.03, -0.70, 0.71])
         cam = dataclasses.replace(cam, quat_base_camera_xyzw=tuple(q / np.linalg.norm(q)),
@@ -121,7 +121,7 @@ def test_position_camera_factor_matches_reference(pose: np.ndarray) -> None:
 
 
 def test_odometry_sigmas_grow_with_distance_and_turn() -> None:
-    noise = parse_scenario(BASE_TOML).noise
+    noise = parse_scenario(base_toml()).noise
     s = factors.odometry_sigmas(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]), noise)
     assert s[0, 0] == pytest.approx(noise.odom_sigma_xy_floor)
     assert s[1, 0] == pytest.approx(np.hypot(noise.odom_sigma_xy_floor,

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 
-import graph_sim as gs
 import numpy as np
 from tool_modules import load_tool
 
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import seeded_problem, smooth_graph, solve_problem
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import graph_sim as gs
 import numpy as np
 import pytest
 
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.ekf import solve_ekf
 from vo_mrcl.health import disagreement_spans

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import graph_sim as gs
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.noise_scale import MIN_FACTORS, robust_scale
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import graph_sim as gs
 import numpy as np
 import pytest
 
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.geometry import se2_between
 from vo_mrcl.metrics import pose_errors

@@ -8,10 +8,10 @@ import json
 import math
 from pathlib import Path
 
-import graph_sim as gs
 import numpy as np
 import pytest
 
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors

@@ -6,7 +6,7 @@ an all-C++ graph and scaling in the number of robots, in one run, with the machi
 Logs are regenerated every run (seeded) with vo_mrcl.simulate from the recipes of
 ``datasets/regenerate.sh bench`` (paper static, moving 60 s, dropout 30 % 120 s, large room with
 4 robots), plus a 20-minute drift log (1.5 % odometry scale error); 3 and 10 robots, wrong-ID
-outliers and the robot-count scaling use the in-memory simulator of tests/graph_sim.py.
+outliers and the robot-count scaling use the in-memory simulator vo_mrcl.observation_sim.
 ``--cache DIR`` keeps the simulated logs there and reuses them (default: a temporary folder).
 
 Methods: ``closed-form`` (the paper's), ``graph`` (batch LM), ``online`` (fixed-lag iSAM2, 3 s;
@@ -38,13 +38,12 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "tools"))
 
 import bench_graph as bg  # noqa: E402
-import graph_sim as gs  # noqa: E402
 from machine import machine, write_results  # noqa: E402
 
+from vo_mrcl import observation_sim as gs  # noqa: E402
 from vo_mrcl.batch import smooth_graph  # noqa: E402
 from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
 from vo_mrcl.ekf import run_ekf  # noqa: E402

@@ -4,7 +4,7 @@
         [--fractions 0,0.08,0.2,0.4] [--repeat 3] [--wheel-error 0.01] [--losses tls,gm]
         [--inner-tol 1e-5] [--mu-step 1.4]
 
-Logs: tools/bench.py's wrong-ID recipe (the in-memory simulator of tests/graph_sim.py, 2 robots
+Logs: tools/bench.py's wrong-ID recipe (the in-memory simulator vo_mrcl.observation_sim, 2 robots
 wandering near their LEDs, ``SMALL_NOISE`` odometry model), a share of the LED observations
 given another map LED's id; ``--wheel-error``: both wheels' radii off, as in bench.py's other
 in-memory rows, so that the odometry calibration matters. The simulator does not mark wrong
@@ -47,14 +47,13 @@ import gtsam
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "tools"))
 
 import bench_graph as bg  # noqa: E402
-import graph_sim as gs  # noqa: E402
 from machine import machine  # noqa: E402
 
 from vo_mrcl import gating  # noqa: E402
+from vo_mrcl import observation_sim as gs  # noqa: E402
 from vo_mrcl.batch import FINAL_TOL, results_from, seeded_problem, solve_problem  # noqa: E402
 from vo_mrcl.estimates import Estimates, write_text_atomic  # noqa: E402
 from vo_mrcl.graph import Problem  # noqa: E402

@@ -1,7 +1,8 @@
-"""A small in-memory simulator for the graph's tests and benchmark (independent of simulate.py).
+"""A small in-memory simulator of Observations for the tests and benchmarks (no log, no images).
 
-Robots drive waypoint paths (turn in place, drive straight, optional stop) near the LEDs they
-should see; odometry integrates the true increments with per-wheel radius errors and random
+Independent of :mod:`vo_mrcl.simulate`, so the estimators' tests do not share its code. Robots
+drive waypoint paths (turn in place, drive straight, optional stop) near the LEDs they should
+see; odometry integrates the true increments with per-wheel radius errors and random
 wheel noise; LED pixels are exact projections (``Camera.project``) at the rolling-shutter row
 time, plus Gaussian pixel noise. Returns :class:`vo_mrcl.observations.Observations`.
 """
@@ -9,10 +10,12 @@ time, plus Gaussian pixel noise. Returns :class:`vo_mrcl.observations.Observatio
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
 
+from vo_mrcl.errors import ScenarioError
 from vo_mrcl.estimates import Trajectory
 from vo_mrcl.geometry import interpolate_se2, se2_between, se2_compose
 from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations
@@ -23,18 +26,31 @@ DT = 0.005
 POSITION_SIGMA = np.array([0.001, 0.001, 0.01])
 WHEEL_BASE = 0.16
 
-# The paper's layout (graphs/paper_two_robot.toml) with lens distortion and a camera offset, so
-# that the tests exercise both.
-_PAPER = (Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml").read_text()
-BASE_TOML = (_PAPER.replace("distortion = [0.0, 0.0, 0.0, 0.0]",
-                            "distortion = [-0.05, 0.01, 0.0005, -0.0003]")
-             .replace("translation = [0.0, 0.0, 0.20]", "translation = [0.02, -0.01, 0.20]"))
-assert BASE_TOML.count("[-0.05, 0.01") == 1 and BASE_TOML.count("[0.02, -0.01, 0.20]") == 1
+PAPER_SCENARIO = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
+_DISTORTION = ("distortion = [0.0, 0.0, 0.0, 0.0]", "distortion = [-0.05, 0.01, 0.0005, -0.0003]")
+_OFFSET = ("translation = [0.0, 0.0, 0.20]", "translation = [0.02, -0.01, 0.20]")
+
+
+@functools.cache
+def base_toml() -> str:
+    """The paper's layout (the checkout's graphs/paper_two_robot.toml) with lens distortion and
+    a camera offset, so that the tests exercise both."""
+    try:
+        text = PAPER_SCENARIO.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ScenarioError(f"{PAPER_SCENARIO}: cannot read the paper's scenario ({err}); the "
+                            "in-memory simulator runs from a repository checkout") from err
+    for old, new in (_DISTORTION, _OFFSET):
+        if text.count(old) != 1:
+            raise ScenarioError(f"{PAPER_SCENARIO}: expected one `{old}` line to replace; "
+                                "restore the file or update vo_mrcl/observation_sim.py")
+        text = text.replace(old, new)
+    return text
 
 
 def scenario(n_robots: int = 2, **solver: float) -> Scenario:
     """The paper's layout with ``n_robots`` (robot k > 1 referenced to robot1)."""
-    sc = parse_scenario(BASE_TOML, "graph_sim")
+    sc = parse_scenario(base_toml(), "observation_sim")
     robots = list(sc.robots)
     starts = robot_starts(n_robots)
     cam = robots[0].camera
