@@ -35,9 +35,9 @@ PY
 }
 
 if [ "$what" = sample ] || [ "$what" = all ]; then
-    # The bundled sample: the paper's static series (35 points x 6 captures, both robots) with
-    # PNG images, low read noise. ~7.0 MB, 340 s of log, ~25 s to generate on one core.
-    run graphs/paper_two_robot_sample.toml datasets/sample_paper_static.mcap static 1 0 - -
+    # The bundled sample (package data, so `vo-mrcl demo` works from any install): the paper's
+    # static series (35 points x 6 captures, both robots) with PNG images, low read noise. ~7.0 MB, 340 s of log, ~25 s to generate on one core.
+    run graphs/paper_two_robot_sample.toml vo_mrcl/data/sample_paper_static.mcap static 1 0 - -
 fi
 
 if [ "$what" = bench ] || [ "$what" = all ]; then

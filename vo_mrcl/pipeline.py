@@ -266,7 +266,8 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
     return RunResult(output, [result.smoothed, result.filtered], warnings, line)
 
 
-SAMPLE_LOG = Path(__file__).resolve().parents[1] / "datasets" / "sample_paper_static.mcap"
+# Package data (pyproject's [tool.setuptools.package-data]), so every install can run the demo.
+SAMPLE_LOG = Path(__file__).resolve().parent / "data" / "sample_paper_static.mcap"
 
 
 def _is_demo_output(out_dir: Path) -> bool:
@@ -289,8 +290,8 @@ def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
     from vo_mrcl.outputs import check_output_dir
 
     if not SAMPLE_LOG.is_file():
-        raise ScenarioError(f"{SAMPLE_LOG}: the bundled sample log is missing; reinstall from "
-                            "the repository (pip install -e .) or run datasets/regenerate.sh")
+        raise ScenarioError(f"{SAMPLE_LOG}: the bundled sample log is missing; reinstall "
+                            "vo-mrcl or, in a checkout, run datasets/regenerate.sh sample")
     overwrite = overwrite or _is_demo_output(out_dir)  # re-running the demo replaces its own
     check_output_dir(out_dir, [SAMPLE_LOG], overwrite)
     scenario = resolve_scenario(SAMPLE_LOG, None)
