@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
+from shared import PAPER_SCENARIO
 
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import interpolate_se2, wrap_angle
 from vo_mrcl.scenario import Scenario, load_scenario
 
-PAPER = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
-
 T0_NS = 1_700_000_000_000_000_000
 
 
 def scenario() -> Scenario:
-    return load_scenario(PAPER)
+    return load_scenario(PAPER_SCENARIO)
 
 
 def moving_truth(duration_s: float = 60.0, rate_hz: float = 100.0) -> dict[str, Trajectory]:

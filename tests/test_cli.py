@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 
 import pytest
+from shared import PAPER_SCENARIO
 from typer.testing import CliRunner
 
 from vo_mrcl.cli import app
 from vo_mrcl.estimates import read_tum
 from vo_mrcl.logio import LogReader
 
-GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
 runner = CliRunner()
 
 
@@ -25,7 +25,7 @@ def _invoke(*args: str):
 @pytest.fixture(scope="module")
 def moving_log(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("cli") / "moving.mcap"
-    result = _invoke("simulate", str(GRAPHS / "paper_two_robot.toml"), "--out", str(path),
+    result = _invoke("simulate", str(PAPER_SCENARIO), "--out", str(path),
                      "--protocol", "moving", "--duration", "20", "--detections-only",
                      "--seed", "3")
     assert result.exit_code == 0, result.output

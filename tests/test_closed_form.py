@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import PAPER_SCENARIO
 
 from vo_mrcl.closed_form import (
     base_offset_in_camera,
@@ -35,12 +36,11 @@ from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations,
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.scenario import Camera, Scenario, parse_scenario
 
-PAPER_TOML = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
 DEG = math.pi / 180.0
 
 
 def paper_scenario(extra: str = "") -> Scenario:
-    return parse_scenario(PAPER_TOML.read_text() + extra, source="test.toml")
+    return parse_scenario(PAPER_SCENARIO.read_text() + extra, source="test.toml")
 
 
 def camera() -> Camera:

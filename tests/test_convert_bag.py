@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from shared import PAPER_SCENARIO
 from typer.testing import CliRunner
 
 from vo_mrcl.cli import app
@@ -27,14 +28,12 @@ from vo_mrcl.records import (
 )
 from vo_mrcl.scenario import parse_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
-
 LED_ROS1 = ("std_msgs/Header header\nuint32 led_id\ngeometry_msgs/Point position_world\n"
             "geometry_msgs/Point position_camera\nfloat64 u\nfloat64 v\nfloat64 radius\n"
             "float64[4] pixel_covariance\nfloat64[9] position_covariance\n")
 T0 = 1_700_000_000_000_000_000
 PNG = cv2.imencode(".png", np.arange(12, dtype=np.uint8).reshape(3, 4) * 20)[1].tobytes()
-SCENARIO = (ROOT / "graphs" / "paper_two_robot.toml").read_text()
+SCENARIO = PAPER_SCENARIO.read_text()
 
 
 def _typestore(ros1: bool):

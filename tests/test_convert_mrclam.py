@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import SHARED_DATA
 from typer.testing import CliRunner
 
 from vo_mrcl.cli import app
@@ -21,7 +22,7 @@ from vo_mrcl.logio import LogReader
 from vo_mrcl.records import LedObservation, Odometry, StaticTransform
 from vo_mrcl.scenario import parse_scenario
 
-REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
+REAL_DATA = SHARED_DATA / "mrclam6"
 
 # --- independent helpers ------------------------------------------------------------------------
 

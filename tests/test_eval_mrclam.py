@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import SHARED_DATA
 from tool_modules import load_tool
 
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import se2_between, se2_compose
 from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations
 
-REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"
+REAL_DATA = SHARED_DATA / "mrclam6"
 
 
 def _observations():

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap_ros2.writer import Writer as Ros2Writer
+from shared import PAPER_SCENARIO, write_log
 from typer.testing import CliRunner
 
 from vo_mrcl import logio, pipeline
@@ -24,11 +25,10 @@ from vo_mrcl.errors import FrontEndError, LogError, LogWriteError, ScenarioError
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.observations import collect
 from vo_mrcl.records import Image, LedObservation, Odometry, Record
-from vo_mrcl.scenario import load_scenario
+from vo_mrcl.scenario import Scenario, load_scenario
 from vo_mrcl.schemas import ros2_name, schema_text
 
-PAPER = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
-PAPER_TEXT = PAPER.read_text()
+PAPER_TEXT = PAPER_SCENARIO.read_text()
 runner = CliRunner()
 
 
@@ -58,18 +58,6 @@ def _leftovers(folder: Path, name: str) -> list[str]:
                   or p.name.startswith(f".{name}"))
 
 
-@pytest.fixture(scope="module")
-def base_log(tmp_path_factory) -> Path:
-    """A 10 s, 2-robot detection-only log of the paper's scenario (robot1 sees LED 3, robot2
-    LED 2, linked by T21)."""
-    from vo_mrcl.simulate import simulate
-
-    path = tmp_path_factory.mktemp("faults") / "base.mcap"
-    simulate(load_scenario(PAPER), path, protocol="moving", seed=3, detections_only=True,
-             duration_s=10.0)
-    return path
-
-
 def _rewrite(src: Path, dst: Path, change: Callable[[Record], Iterable[Record]],
              scenario_text: str = PAPER_TEXT) -> Path:
     with LogReader(src) as reader, LogWriter(dst, scenario_text=scenario_text) as writer:
@@ -82,16 +70,16 @@ def _rewrite(src: Path, dst: Path, change: Callable[[Record], Iterable[Record]],
 # --- no permission -----------------------------------------------------------------------------
 
 
-def test_unreadable_log_is_one_line_error(base_log: Path, tmp_path: Path, monkeypatch) -> None:
+def test_unreadable_log_is_one_line_error(paper_log: Path, tmp_path: Path, monkeypatch) -> None:
     # We run as root, for whom chmod denies nothing: make open() refuse as it would for a user.
     def denied(path, *args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied", str(path))
 
     monkeypatch.setattr(logio, "open", denied, raising=False)
     with pytest.raises(LogError, match="permission denied; make the log readable"):
-        LogReader(base_log)
-    _one_line_error(_cli("smooth", str(base_log), "--out", str(tmp_path / "out")),
-                    str(base_log), "permission denied")
+        LogReader(paper_log)
+    _one_line_error(_cli("smooth", str(paper_log), "--out", str(tmp_path / "out")),
+                    str(paper_log), "permission denied")
     assert not (tmp_path / "out").exists()
 
 
@@ -110,7 +98,7 @@ def test_unreadable_scenario_is_one_line_error(tmp_path: Path, monkeypatch) -> N
         load_scenario(scenario)
 
 
-def test_output_in_unwritable_folder_is_refused_before_reading(base_log: Path, tmp_path: Path,
+def test_output_in_unwritable_folder_is_refused_before_reading(paper_log: Path, tmp_path: Path,
                                                                monkeypatch) -> None:
     from vo_mrcl import outputs
 
@@ -123,7 +111,7 @@ def test_output_in_unwritable_folder_is_refused_before_reading(base_log: Path, t
         raise AssertionError("the log was read before the output folder was checked")
 
     monkeypatch.setattr(pipeline, "read_observations", must_not_read)
-    _one_line_error(_cli("smooth", str(base_log), "--out", str(locked / "out")),
+    _one_line_error(_cli("smooth", str(paper_log), "--out", str(locked / "out")),
                     str(locked), "not writable")
     assert list(locked.iterdir()) == []
 
@@ -187,9 +175,9 @@ def test_log_writer_on_a_full_disk_leaves_no_file(tmp_path: Path, monkeypatch) -
     assert _leftovers(tmp_path, "out") == []
 
 
-def test_detect_on_a_full_disk_keeps_the_input_and_leaves_nothing(tmp_path: Path,
-                                                                  monkeypatch) -> None:
-    scenario = load_scenario(PAPER)
+def test_detect_on_a_full_disk_keeps_the_input_and_leaves_nothing(tmp_path: Path, monkeypatch,
+                                                                  paper: Scenario) -> None:
+    scenario = paper
     cam = scenario.robots[0].camera
     log = tmp_path / "images.mcap"
     with LogWriter(log, scenario_text=PAPER_TEXT) as w:
@@ -208,8 +196,8 @@ def test_detect_on_a_full_disk_keeps_the_input_and_leaves_nothing(tmp_path: Path
 
 @pytest.mark.parametrize("where", ["tum", "estimates.mcap"])
 def test_smooth_on_a_full_disk_keeps_the_input_and_leaves_nothing(
-        base_log: Path, tmp_path: Path, monkeypatch, where: str) -> None:
-    before = _digest(base_log)
+        paper_log: Path, tmp_path: Path, monkeypatch, where: str) -> None:
+    before = _digest(paper_log)
     if where == "tum":  # the first files written: TUM text through Path.write_text
         real = Path.write_text
         calls = []
@@ -224,21 +212,21 @@ def test_smooth_on_a_full_disk_keeps_the_input_and_leaves_nothing(
     else:  # the last file written: the ROS 2 log of the estimates
         monkeypatch.setattr(logio, "open", _full_disk_open(5000), raising=False)
     out = tmp_path / "out"
-    line = _one_line_error(_cli("smooth", str(base_log), "--out", str(out), "--no-figures"),
+    line = _one_line_error(_cli("smooth", str(paper_log), "--out", str(out), "--no-figures"),
                            str(out), "No space left")
     assert ".partial" not in line  # the user's folder is named, not our temporary one
     assert _leftovers(tmp_path, "out") == []
-    assert _digest(base_log) == before
+    assert _digest(paper_log) == before
 
 
-def test_full_disk_on_replace_keeps_the_old_output(base_log: Path, tmp_path: Path,
+def test_full_disk_on_replace_keeps_the_old_output(paper_log: Path, tmp_path: Path,
                                                    monkeypatch) -> None:
     out = tmp_path / "out"
-    assert _cli("smooth", str(base_log), "--out", str(out), "--method", "closed-form",
+    assert _cli("smooth", str(paper_log), "--out", str(out), "--method", "closed-form",
                 "--no-figures").exit_code == 0
     old = {p.name: _digest(p) for p in out.iterdir() if p.is_file()}
     monkeypatch.setattr(logio, "open", _full_disk_open(5000), raising=False)
-    _one_line_error(_cli("smooth", str(base_log), "--out", str(out), "--force",
+    _one_line_error(_cli("smooth", str(paper_log), "--out", str(out), "--force",
                          "--no-figures"), "No space left")
     assert {p.name: _digest(p) for p in out.iterdir() if p.is_file()} == old
     assert _leftovers(tmp_path, "out") == ["out"]
@@ -277,7 +265,7 @@ def test_clock_reset_is_an_error_naming_topic_and_times(tmp_path: Path) -> None:
     # The robot's clock runs from 100 s, then resets to 2 s at the 6th message.
     _recorder_log(path, [100.0 + 0.1 * i for i in range(5)] + [2.0 + 0.1 * i for i in range(5)])
     with LogReader(path) as log, pytest.raises(LogError) as info:
-        collect(log, load_scenario(PAPER))
+        collect(log, load_scenario(PAPER_SCENARIO))
     message = str(info.value)
     assert "\n" not in message
     assert "/robot1/odom: header stamp jumps back 98.400 s" in message
@@ -289,14 +277,14 @@ def test_small_disorder_is_sorted_not_a_clock_reset(tmp_path: Path) -> None:
     stamps = [10.0, 10.1, 10.2, 9.9, 10.3, 10.3, 10.4]  # 0.3 s late, and a duplicate
     _recorder_log(path, stamps)
     with LogReader(path) as log:
-        track = collect(log, load_scenario(PAPER)).robots["robot1"].odometry
+        track = collect(log, load_scenario(PAPER_SCENARIO)).robots["robot1"].odometry
     assert list(track.stamps_ns) == [round(s * 1e9) for s in sorted(set(stamps))]
 
 
 # --- non-finite values, bad images ---------------------------------------------------------------
 
 
-def test_non_finite_led_fields_are_dropped_or_survived_by_every_method(base_log: Path,
+def test_non_finite_led_fields_are_dropped_or_survived_by_every_method(paper_log: Path,
                                                                        tmp_path: Path) -> None:
     k = 0
 
@@ -314,9 +302,9 @@ def test_non_finite_led_fields_are_dropped_or_survived_by_every_method(base_log:
                                              radius_px=np.nan, position_world_m=(np.nan,) * 3)
         yield record
 
-    log = _rewrite(base_log, tmp_path / "nan.mcap", poison)
+    log = _rewrite(paper_log, tmp_path / "nan.mcap", poison)
     with LogReader(log) as reader:
-        obs = collect(reader, load_scenario(PAPER))
+        obs = collect(reader, load_scenario(PAPER_SCENARIO))
     dropped = sum(r.non_finite for r in obs.robots.values())
     assert dropped == k // 4 and any("neither finite pixels" in w for w in obs.warnings)
     for args in (["smooth", "--method", "graph", "--method", "closed-form"],
@@ -331,13 +319,9 @@ def test_non_finite_led_fields_are_dropped_or_survived_by_every_method(base_log:
 
 
 def _image_log(path: Path, image: Image) -> Path:
-    with LogWriter(path, scenario_text=PAPER_TEXT) as w:
-        for i in range(3):
-            t = 10**9 + i * 10**8
-            for robot in ("robot1", "robot2"):
-                w.write(Odometry(robot, t, 0.0, 0.0, 0.0))
-        w.write(image)
-    return path
+    odometry = [Odometry(robot, 10**9 + i * 10**8, 0.0, 0.0, 0.0)
+                for i in range(3) for robot in ("robot1", "robot2")]
+    return write_log(path, [*odometry, image], PAPER_TEXT)
 
 
 def test_image_of_the_wrong_size_names_topic_and_time(tmp_path: Path) -> None:
@@ -346,7 +330,7 @@ def test_image_of_the_wrong_size_names_topic_and_time(tmp_path: Path) -> None:
     with pytest.raises(FrontEndError, match=r"/robot1/camera/image_raw at 1100000000 ns: "
                                             r"image is 64x48 but the scenario camera is "
                                             r"2048x1536"):
-        pipeline.read_observations(log, load_scenario(PAPER))
+        pipeline.read_observations(log, load_scenario(PAPER_SCENARIO))
     _one_line_error(_cli("smooth", str(log), "--out", str(tmp_path / "out")),
                     str(log), "/robot1/camera/image_raw at 1100000000 ns", "64x48")
     assert _leftovers(tmp_path, "out") == []
@@ -370,11 +354,11 @@ def test_corrupt_compressed_image_names_topic_and_time(tmp_path: Path) -> None:
 # --- robots ------------------------------------------------------------------------------------
 
 
-def test_robot_in_the_scenario_but_not_in_the_log_is_named(base_log: Path,
+def test_robot_in_the_scenario_but_not_in_the_log_is_named(paper_log: Path,
                                                            tmp_path: Path) -> None:
     scenario = tmp_path / "three.toml"
     scenario.write_text(PAPER_TEXT + '\n[[robots]]\nname = "robot3"\n')
-    _one_line_error(_cli("smooth", str(base_log), "--out", str(tmp_path / "out"),
+    _one_line_error(_cli("smooth", str(paper_log), "--out", str(tmp_path / "out"),
                          "--scenario", str(scenario)),
                     "/robot3/odom is missing", "robot 'robot3'",
                     "remove the robot from the scenario", "/robot1/odom")
@@ -406,7 +390,7 @@ def _run_all_methods(log: Path, scenario: Path, tmp_path: Path) -> dict:
     return statuses
 
 
-def test_unlinked_robot_without_leds_is_unlocalized_with_a_reason(base_log: Path,
+def test_unlinked_robot_without_leds_is_unlocalized_with_a_reason(paper_log: Path,
                                                                   tmp_path: Path) -> None:
     text = PAPER_TEXT + '\n[[robots]]\nname = "robot3"\n'
     scenario = tmp_path / "three.toml"
@@ -417,7 +401,7 @@ def test_unlinked_robot_without_leds_is_unlocalized_with_a_reason(base_log: Path
         if isinstance(record, Odometry) and record.robot == "robot1":
             yield dataclasses.replace(record, robot="robot3")
 
-    log = _rewrite(base_log, tmp_path / "three.mcap", copy_odometry, text)
+    log = _rewrite(paper_log, tmp_path / "three.mcap", copy_odometry, text)
     statuses = _run_all_methods(log, scenario, tmp_path)
     for method, robots in statuses.items():
         assert robots["robot1"][0] == robots["robot2"][0] == "ok", method
@@ -426,7 +410,7 @@ def test_unlinked_robot_without_leds_is_unlocalized_with_a_reason(base_log: Path
         assert "LED" in reason
 
 
-def test_all_observations_rejected_as_outliers_is_a_status(base_log: Path,
+def test_all_observations_rejected_as_outliers_is_a_status(paper_log: Path,
                                                            tmp_path: Path) -> None:
     # Every LED robot2 reports is given LED 1's id, 2 m from the LED it really saw.
     def wrong_id(record: Record) -> Iterable[Record]:
@@ -434,7 +418,7 @@ def test_all_observations_rejected_as_outliers_is_a_status(base_log: Path,
             record = dataclasses.replace(record, led_id=1)
         yield record
 
-    log = _rewrite(base_log, tmp_path / "wrong.mcap", wrong_id)
+    log = _rewrite(paper_log, tmp_path / "wrong.mcap", wrong_id)
     scenario = tmp_path / "paper.toml"
     scenario.write_text(PAPER_TEXT)
     statuses = _run_all_methods(log, scenario, tmp_path)
@@ -446,13 +430,13 @@ def test_all_observations_rejected_as_outliers_is_a_status(base_log: Path,
     assert {s for s, _, _ in statuses["closed-form"].values()} <= {"ok", "unlocalized"}
 
 
-def test_under_constrained_graph_is_a_status_not_a_traceback(base_log: Path,
+def test_under_constrained_graph_is_a_status_not_a_traceback(paper_log: Path,
                                                              tmp_path: Path) -> None:
     # Without T21 each robot is its own tree and sees a single LED: yaw about it is free.
     text = PAPER_TEXT[: PAPER_TEXT.index("[robots.initial_relative_pose]")]
     scenario = tmp_path / "unlinked.toml"
     scenario.write_text(text)
-    statuses = _run_all_methods(base_log, scenario, tmp_path)
+    statuses = _run_all_methods(paper_log, scenario, tmp_path)
     for method, robots in statuses.items():
         for name, (status, reason, _) in robots.items():
             assert status == "unlocalized" and reason, (method, name)

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from shared import GRAPHS, SHARED_DATA, write_log
 
 from vo_mrcl.errors import FrontEndError
 from vo_mrcl.frontend import (
@@ -27,9 +27,6 @@ from vo_mrcl.frontend import (
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.records import Image, LedObservation, Odometry
 from vo_mrcl.scenario import Camera, load_scenario, parse_scenario
-
-REPO = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 # A small camera: 320 x 240, f = 300 px, LEDs 0.2 m across at 2.5 m above the lens (r = 12 px
 # is too small to be interesting, so the LEDs are 0.25 m in radius: r = 30 px). Row time 1e-4 s:
@@ -316,8 +313,7 @@ def test_detect_log_round_trip(small, tmp_path):
 def test_detect_log_wrong_image_size_names_the_topic(small, tmp_path):
     cam = small.robots[0].camera
     src = tmp_path / "in.mcap"
-    with LogWriter(src) as w:
-        w.write(Image.from_grey("r1", 1, np.zeros((10, 10), np.uint8)))
+    write_log(src, [Image.from_grey("r1", 1, np.zeros((10, 10), np.uint8))])
     with pytest.raises(FrontEndError, match=r"/r1/camera/image_raw at 1 ns: image is 10x10"):
         detect_log(src, tmp_path / "out.mcap", small)
     assert not (tmp_path / "out.mcap").exists()
@@ -328,10 +324,10 @@ def test_detect_log_wrong_image_size_names_the_topic(small, tmp_path):
 
 
 def test_luxapose_photo_five_leds_with_their_ids():
-    photo = DATA / "luxapose" / "test_rig.jpg"
+    photo = SHARED_DATA / "luxapose" / "test_rig.jpg"
     if not photo.exists():
         pytest.skip(f"real data not present: {photo} (../shared/data is not shipped)")
-    scenario = load_scenario(REPO / "graphs" / "luxapose.toml")
+    scenario = load_scenario(GRAPHS / "luxapose.toml")
     grey = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
     dets = detect_leds(grey, scenario.robots[0].camera, scenario.leds)
     assert len(dets) == 5

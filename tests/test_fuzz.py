@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from shared import PAPER_SCENARIO, write_log
 
 from vo_mrcl.errors import VoMrclError
 from vo_mrcl.logio import LogReader, LogWriter
@@ -23,7 +24,7 @@ from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.scenario import parse_scenario
 
 CASES = int(os.environ.get("VO_MRCL_FUZZ_CASES", "1000"))
-SCENARIO = (Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml").read_text()
+SCENARIO = PAPER_SCENARIO.read_text()
 FUZZ = settings(max_examples=CASES, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
@@ -179,10 +180,7 @@ def test_estimators_on_mutated_observations_end_in_a_status_or_our_error(
         for i in odometry[start : start + length]:
             records[i] = None
     path = tmp_path_factory.getbasetemp() / "fuzz_estimators.mcap"
-    with LogWriter(path, overwrite=True) as log:
-        for record in records:
-            if record is not None:
-                log.write(record)
+    write_log(path, records, overwrite=True)
     try:
         with LogReader(path) as log:
             observations = collect(log, SCENARIO_OBJ)

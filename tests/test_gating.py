@@ -12,6 +12,7 @@ import gtsam
 import numpy as np
 import pytest
 from scipy.stats import chi2
+from shared import GRAPHS
 
 from vo_mrcl import factors, gating, online
 from vo_mrcl.batch import smooth_graph
@@ -19,10 +20,8 @@ from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
 from vo_mrcl.online import run_online
-from vo_mrcl.scenario import load_scenario, parse_scenario
+from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 from vo_mrcl.simulate import excursion_windows, simulate
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("p", [0.9, 0.99, 0.999])
@@ -42,8 +41,8 @@ def test_mahalanobis_by_hand() -> None:
     assert gating.mahalanobis2(e, H, P, R)[0] == pytest.approx(0.01 / 0.05 + 0.04 / 0.01)
 
 
-def test_numerical_jacobian_matches_the_factor_jacobian() -> None:
-    cam = load_scenario(ROOT / "graphs" / "paper_two_robot.toml").robots[0].camera
+def test_numerical_jacobian_matches_the_factor_jacobian(paper: Scenario) -> None:
+    cam = paper.robots[0].camera
     led = np.array([0.4, 1.9, 2.7])
     poses = np.array([[0.1, 1.6, 0.3], [0.5, 2.2, -2.0]])
     H = gating.numerical_jacobian(
@@ -66,7 +65,7 @@ def test_footprint_ambiguity_geometry() -> None:
 
 
 def test_excursion_windows_follow_the_settings() -> None:
-    sc = load_scenario(ROOT / "graphs" / "robust_two_robot.toml")
+    sc = load_scenario(GRAPHS / "robust_two_robot.toml")
     w = excursion_windows(sc.simulation, 1200.0, np.random.default_rng(0))
     assert len(w) >= 5
     for a, b in w:
@@ -79,7 +78,7 @@ def test_excursion_windows_follow_the_settings() -> None:
 def drifting_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """4 minutes of graphs/robust_two_robot.toml: 1.5 % wheel radius error, 30 % dropouts and
     a 30-45 s excursion per robot every ~60 s."""
-    sc = load_scenario(ROOT / "graphs" / "robust_two_robot.toml")
+    sc = load_scenario(GRAPHS / "robust_two_robot.toml")
     sim = dataclasses.replace(sc.simulation, excursion_interval_s=60.0,
                               excursion_s=(30.0, 45.0))
     path = tmp_path_factory.mktemp("robust") / "drift.mcap"
@@ -104,13 +103,11 @@ def test_batch_keeps_every_robot_through_excursions(drifting_log: Path) -> None:
     assert math.isfinite(est.info["total_s"])
 
 
-def test_contradicting_ids_are_never_a_wrong_ok(tmp_path: Path) -> None:
+def test_contradicting_ids_are_never_a_wrong_ok(paper_log: Path) -> None:
     # Every LED robot2 reports claims LED 1 (2 m from the one it sees), with LED 1's position:
     # robot2's observations agree with each other but contradict T21 and robot1's LED. Whatever
     # the gates side with, no robot may be reported ok far from the truth.
-    path = tmp_path / "paper.mcap"
-    simulate(load_scenario(ROOT / "graphs" / "paper_two_robot.toml"), path, protocol="moving",
-             seed=3, detections_only=True, duration_s=10.0)
+    path = paper_log
     reader = LogReader(path)
     obs = collect(reader, parse_scenario(reader.scenario_text(), str(path)))
     led1 = tuple(obs.scenario.leds[1].position_world_m)

@@ -11,6 +11,7 @@ from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.writer import Writer as Ros2Writer
+from shared import write_log
 
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.logio import LogReader, LogWriter
@@ -46,12 +47,9 @@ def _sample_records() -> list:
 
 def _write_sample(path: Path) -> list:
     records = _sample_records()
-    with LogWriter(path, scenario_text=SCENARIO) as log:
-        log.write_static_transforms([StaticTransform(
-            1_000_000_000, "robot1/base_footprint", "robot1/camera_optical", (0.0, 0.0, 0.2),
-            (0.0, 0.0, -0.7071068, 0.7071068))])
-        for record in records:
-            log.write(record)
+    write_log(path, records, SCENARIO, static=[StaticTransform(
+        1_000_000_000, "robot1/base_footprint", "robot1/camera_optical", (0.0, 0.0, 0.2),
+        (0.0, 0.0, -0.7071068, 0.7071068))])
     return records
 
 

@@ -8,29 +8,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import PAPER_SCENARIO, write_log
 
 from vo_mrcl.errors import LogError
-from vo_mrcl.logio import LogReader, LogWriter
+from vo_mrcl.logio import LogReader
 from vo_mrcl.observations import LedTable, collect
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
-from vo_mrcl.scenario import load_scenario
-
-PAPER = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
+from vo_mrcl.scenario import Scenario, load_scenario
 
 
 def _led(robot: str, t: int, led_id: int, world=(3.0, 0.8, 2.7), u=1000.0) -> LedObservation:
     return LedObservation(robot, t, led_id, world, (0.1, 0.2, 2.5), u, 700.0, 90.0)
 
 
-def _write(path: Path, records: list) -> None:
-    with LogWriter(path) as log:
-        for record in records:
-            log.write(record)
-
-
 def _collect(path: Path):
     with LogReader(path) as log:
-        return collect(log, load_scenario(PAPER))
+        return collect(log, load_scenario(PAPER_SCENARIO))
 
 
 def _odometry(robot: str, n: int = 5) -> list[Odometry]:
@@ -47,7 +40,7 @@ def test_keeps_valid_observations_and_counts_the_rest(tmp_path: Path) -> None:
                _led("robot1", 1_100_000_000, 3, world=(0.0, 1.75, 2.7), u=np.nan),
                GroundTruth("robot1", 10**9, (0.3, 1.6, 0.0), (0.0, 0.0, 0.0, 1.0)),
                GroundTruth("robot1", 2 * 10**9, (0.4, 1.6, 0.0), (0.0, 0.0, 0.0, 1.0))]
-    _write(path, records)
+    write_log(path, records)
     obs = _collect(path)
     r2 = obs.robots["robot2"]
     assert [o.stamp_ns for o in r2.leds] == [1_100_000_000, 1_400_000_000]
@@ -65,7 +58,7 @@ def test_keeps_valid_observations_and_counts_the_rest(tmp_path: Path) -> None:
 def test_odometry_interpolates_and_handles_duplicates_and_disorder(tmp_path: Path) -> None:
     path = tmp_path / "log.mcap"
     odom = _odometry("robot1", 4)
-    _write(path, [odom[2], odom[0], odom[1], odom[1], odom[3], *_odometry("robot2")])
+    write_log(path, [odom[2], odom[0], odom[1], odom[1], odom[3], *_odometry("robot2")])
     track = _collect(path).robots["robot1"].odometry
     assert list(track.stamps_ns) == [o.stamp_ns for o in odom]
     np.testing.assert_allclose(track.pose_at([1_050_000_000])[0], [0.05, 0.0, 0.005])
@@ -73,7 +66,7 @@ def test_odometry_interpolates_and_handles_duplicates_and_disorder(tmp_path: Pat
 
 def test_missing_odometry_topic_names_it_and_lists_what_is_there(tmp_path: Path) -> None:
     path = tmp_path / "log.mcap"
-    _write(path, [*_odometry("robot1"), _led("robot2", 10**9, 2)])
+    write_log(path, [*_odometry("robot1"), _led("robot2", 10**9, 2)])
     with pytest.raises(LogError) as info:
         _collect(path)
     message = str(info.value)
@@ -83,7 +76,7 @@ def test_missing_odometry_topic_names_it_and_lists_what_is_there(tmp_path: Path)
 
 def test_robot_in_log_but_not_in_scenario_is_a_warning(tmp_path: Path) -> None:
     path = tmp_path / "log.mcap"
-    _write(path, [*_odometry("robot1"), *_odometry("robot2"), *_odometry("intruder")])
+    write_log(path, [*_odometry("robot1"), *_odometry("robot2"), *_odometry("intruder")])
     obs = _collect(path)
     assert set(obs.robots) == {"robot1", "robot2"}
     assert any("intruder" in w for w in obs.warnings)
@@ -92,32 +85,33 @@ def test_robot_in_log_but_not_in_scenario_is_a_warning(tmp_path: Path) -> None:
 def test_non_finite_odometry_is_an_error_naming_topic_and_time(tmp_path: Path) -> None:
     path = tmp_path / "log.mcap"
     bad = Odometry("robot1", 1_250_000_000, np.nan, 0.0, 0.0)
-    _write(path, [*_odometry("robot1"), bad, *_odometry("robot2")])
+    write_log(path, [*_odometry("robot1"), bad, *_odometry("robot2")])
     with pytest.raises(LogError, match=r"/robot1/odom at 1250000000 ns: non-finite"):
         _collect(path)
 
 
-def test_camera_info_and_tf_static_must_agree_with_the_scenario(tmp_path: Path) -> None:
+def test_camera_info_and_tf_static_must_agree_with_the_scenario(tmp_path: Path,
+                                                               paper: Scenario) -> None:
     from vo_mrcl.records import CameraInfo, StaticTransform
 
-    cam = load_scenario(PAPER).robots[0].camera
+    cam = paper.robots[0].camera
     good_k = tuple(cam.K.ravel())
     good = [CameraInfo("robot1", 10**9, 2048, 1536, good_k, (0.0,) * 5),
             StaticTransform(10**9, "robot1/base_footprint", "robot1/camera_optical",
                             cam.translation_base_camera_m, cam.quat_base_camera_xyzw)]
     path = tmp_path / "good.mcap"
-    _write(path, [*_odometry("robot1"), *_odometry("robot2"), *good])
+    write_log(path, [*_odometry("robot1"), *_odometry("robot2"), *good])
     assert set(_collect(path).robots) == {"robot1", "robot2"}
 
     bad_k = (2600.0, *good_k[1:])
     path = tmp_path / "bad_k.mcap"
-    _write(path, [*_odometry("robot1"), *_odometry("robot2"),
+    write_log(path, [*_odometry("robot1"), *_odometry("robot2"),
                   CameraInfo("robot1", 10**9, 2048, 1536, bad_k, (0.0,) * 5)])
     with pytest.raises(LogError, match=r"/robot1/camera/camera_info: k = .* disagrees"):
         _collect(path)
 
     path = tmp_path / "bad_tf.mcap"
-    _write(path, [*_odometry("robot1"), *_odometry("robot2"),
+    write_log(path, [*_odometry("robot1"), *_odometry("robot2"),
                   StaticTransform(10**9, "robot1/base_footprint", "robot1/camera_optical",
                                   (0.0, 0.05, 0.2), cam.quat_base_camera_xyzw)])
     with pytest.raises(LogError, match=r"/tf_static: .* 50.0 mm"):
@@ -141,7 +135,7 @@ def test_out_of_range_values_are_cleared_or_dropped_and_counted(tmp_path: Path) 
         LedObservation("robot2", t + 3, 2, (3.0, 0.8, 2.7), (0.1, 0.2, 2.5), 1000.0, 700.0,
                        0.0, (1.0, 2.0, 0.0, 1.0), (1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)),
     ]
-    _write(path, records)
+    write_log(path, records)
     obs = _collect(path)
     r2 = obs.robots["robot2"]
     assert [o.stamp_ns for o in r2.leds] == [t, t + 2, t + 3] and r2.non_finite == 1
@@ -165,13 +159,13 @@ def test_odometry_that_jumps_between_two_tracks_is_an_error(tmp_path: Path) -> N
     before = [Odometry("robot1", 10**9 + i * 10**8, 0.01 * i, 0.0, 0.0) for i in range(10)]
     after = [Odometry("robot1", 10**9 + 5 * 10**7 + i * 10**8, 5.0 + 0.01 * i, 0.0, 0.0)
              for i in range(10)]
-    _write(path, [*before, *after, *_odometry("robot2")])
+    write_log(path, [*before, *after, *_odometry("robot2")])
     with pytest.raises(LogError, match=r"/robot1/odom: the pose jumps 5.00 m in 0.050 s at "
                                        r"1050000000 ns: a clock reset or an odometry reset"):
         _collect(path)
     # A fast but plausible robot (2 m/s) is not a jump.
     path = tmp_path / "fast.mcap"
-    _write(path, [*[Odometry("robot1", 10**9 + i * 10**8, 0.2 * i, 0.0, 0.0)
+    write_log(path, [*[Odometry("robot1", 10**9 + i * 10**8, 0.2 * i, 0.0, 0.0)
                     for i in range(20)], *_odometry("robot2")])
     assert len(_collect(path).robots["robot1"].odometry.stamps_ns) == 20
 
@@ -210,7 +204,7 @@ def _varied_leds() -> list[LedObservation]:
 
 def test_led_table_round_trips_every_field_bit_for_bit(tmp_path: Path) -> None:
     path = tmp_path / "log.mcap"
-    _write(path, [*_odometry("robot1"), *_odometry("robot2"), *_varied_leds(),
+    write_log(path, [*_odometry("robot1"), *_odometry("robot2"), *_varied_leds(),
                   GroundTruth("robot2", 10**9, (0.3, 1.6, 0.0), (0.0, 0.0, 0.1, 0.995)),
                   GroundTruth("robot2", 2 * 10**9, (0.4, 1.7, 0.0), (0.0, 0.0, 0.2, 0.98))])
     with LogReader(path) as log:  # what the reader yields, sorted stably by stamp

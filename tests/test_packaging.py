@@ -12,9 +12,10 @@ import sys
 import zipfile
 from pathlib import Path
 
+from shared import REPO
+
 from vo_mrcl.pipeline import SAMPLE_LOG
 
-ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_IN_WHEEL = "vo_mrcl/data/sample_paper_static.mcap"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -23,8 +24,8 @@ def _build_wheel(tmp_path: Path) -> Path:
     src = tmp_path / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
-        shutil.copy2(ROOT / name, src / name)
-    shutil.copytree(ROOT / "vo_mrcl", src / "vo_mrcl",
+        shutil.copy2(REPO / name, src / name)
+    shutil.copytree(REPO / "vo_mrcl", src / "vo_mrcl",
                     ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     out = tmp_path / "wheel"
     done = subprocess.run(

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,16 +16,10 @@ from vo_mrcl.render import (
     square_wave_duty,
     stripe_period_rows,
 )
-from vo_mrcl.scenario import Led, SimulationSettings, load_scenario
+from vo_mrcl.scenario import Led, SimulationSettings
 
-PAPER = Path(__file__).resolve().parents[1] / "graphs" / "paper_two_robot.toml"
 CLEAN = ImageFormation(read_noise_dn=0.0, electrons_per_dn=0.0, blur_sigma_px=0.0,
                        ambient_dn=0.0, led_gain=200.0, supersampling=8)
-
-
-@pytest.fixture(scope="module")
-def paper():
-    return load_scenario(PAPER)
 
 
 def still(pose):

@@ -7,12 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import GRAPHS, PAPER_SCENARIO
 
 from vo_mrcl.errors import ScenarioError
 from vo_mrcl.scenario import load_scenario, odom_frames_in_root, parse_scenario
-
-GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
-PAPER = GRAPHS / "paper_two_robot.toml"
 
 MINIMAL = """
 [camera]
@@ -49,7 +47,7 @@ sigma = [0.01, 0.01, 0.02]
 
 
 def test_paper_scenario_matches_table_one() -> None:
-    s = load_scenario(PAPER)
+    s = load_scenario(PAPER_SCENARIO)
     assert s.names == ["robot1", "robot2"]
     assert s.leds[1].position_world_m == (5.0, 0.8, 2.7)
     assert s.leds[2].position_world_m == (3.0, 0.8, 2.7)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import GRAPHS
 
 from vo_mrcl.errors import LogWriteError, ScenarioError
 from vo_mrcl.geometry import se2_between, se2_compose
@@ -24,14 +24,6 @@ from vo_mrcl.simulate import (
     odometry_track,
     simulate,
 )
-
-GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
-PAPER = GRAPHS / "paper_two_robot.toml"
-
-
-@pytest.fixture(scope="module")
-def paper():
-    return load_scenario(PAPER)
 
 
 def with_sim(scenario, **settings):

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import PAPER_SCENARIO
 
 from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
@@ -27,8 +28,6 @@ from vo_mrcl.time_offset import (
     shift_camera_stamps,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "graphs" / "paper_two_robot.toml"
 TOLERANCE_S = 0.005
 
 
@@ -38,7 +37,7 @@ def _read(path: Path) -> Observations:
 
 
 def _log(directory: Path, offset_s: float, protocol: str = "moving") -> Observations:
-    sc = load_scenario(PAPER)
+    sc = load_scenario(PAPER_SCENARIO)
     sim = dataclasses.replace(sc.simulation, camera_time_offset_s=offset_s)
     path = directory / f"{protocol}_{offset_s:g}.mcap"
     simulate(dataclasses.replace(sc, simulation=sim), path, protocol=protocol, seed=3,
@@ -175,7 +174,7 @@ def test_inputs_are_not_modified_and_stamps_move_by_the_offset() -> None:
 
 
 def test_the_setting_is_parsed_and_defaults_to_on() -> None:
-    text = PAPER.read_text(encoding="utf-8")
-    assert load_scenario(PAPER).solver.estimate_time_offset is True
+    text = PAPER_SCENARIO.read_text(encoding="utf-8")
+    assert load_scenario(PAPER_SCENARIO).solver.estimate_time_offset is True
     sc = parse_scenario(text + "\n[solver]\nestimate_time_offset = false\n")
     assert sc.solver.estimate_time_offset is False and not sc.warnings

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import importlib
 import sys
-from pathlib import Path
 from types import ModuleType
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
+from shared import REPO
+
+TOOLS = REPO / "tools"
 
 
 def load_tool(name: str) -> ModuleType:
