@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -10,7 +11,17 @@ import pytest
 from shared import GRAPHS, PAPER_SCENARIO
 
 from vo_mrcl.errors import ScenarioError
-from vo_mrcl.scenario import load_scenario, odom_frames_in_root, parse_scenario
+from vo_mrcl.scenario import (
+    BOUNDS,
+    CHOICES,
+    NoiseSettings,
+    Scenario,
+    SimulationSettings,
+    SolverSettings,
+    load_scenario,
+    odom_frames_in_root,
+    parse_scenario,
+)
 
 MINIMAL = """
 [camera]
@@ -282,3 +293,112 @@ def test_unknown_keys_elsewhere_warn_by_name() -> None:
     assert "x.toml: top level: unknown key(s) title ignored; check their spelling" in s.warnings
     assert any("[robots[0]]: unknown key(s) colour" in w for w in s.warnings)
     assert any("[camera.extrinsic]: unknown key(s) frame" in w for w in s.warnings)
+
+
+# --- allowed values of the settings ----------------------------------------------------------
+
+
+def _setting(section: str, key: str, value: str) -> str:
+    return MINIMAL + f"\n[{section}]\n{key} = {value}\n"
+
+
+def test_misspelt_kernel_is_an_error_naming_file_key_and_choices() -> None:
+    message = _error(_setting("solver", "robust_kernel", '"cauchyy"'))
+    assert message == ("bad.toml: solver.robust_kernel: unknown value 'cauchyy'; use one of "
+                       "huber, cauchy, none")
+
+
+def test_kernel_is_read_without_case_as_the_graph_does() -> None:
+    assert parse_scenario(_setting("solver", "robust_kernel", '"Cauchy"')).solver.robust_kernel \
+        == "Cauchy"
+
+
+@pytest.mark.parametrize(("section", "key", "good", "bad"), [
+    ("solver", "robust_kernel", ["huber", "cauchy", "none"], "tukey"),
+    ("solver", "closed_form_timing", ["image", "pixel"], "row"),
+    ("solver", "closed_form_depth", ["radius", "height"], "stereo"),
+    ("simulation", "protocol", ["static", "moving"], "Static"),
+    ("simulation", "heading_source", ["wheels", "gyro"], "compass"),
+    ("simulation", "moving_region", ["led", "arena"], "room"),
+])
+def test_every_string_choice_is_checked(section: str, key: str, good: list[str],
+                                        bad: str) -> None:
+    for value in good:
+        settings = getattr(parse_scenario(_setting(section, key, f'"{value}"')), section)
+        assert getattr(settings, key) == value
+    message = _error(_setting(section, key, f'"{bad}"'))
+    assert message.startswith(f"bad.toml: {section}.{key}: unknown value {bad!r}; use one of ")
+    assert message.endswith(", ".join(good))
+
+
+def test_every_string_setting_has_its_choices() -> None:
+    for section, cls in (("noise", NoiseSettings), ("solver", SolverSettings),
+                         ("simulation", SimulationSettings)):
+        for f in dataclasses.fields(cls):
+            if isinstance(getattr(cls(), f.name), str):
+                assert f"{section}.{f.name}" in CHOICES, f.name
+    fields = {f"{section}.{f.name}" for section, cls in (
+        ("noise", NoiseSettings), ("solver", SolverSettings), ("simulation", SimulationSettings))
+        for f in dataclasses.fields(cls)}
+    assert set(CHOICES) <= fields and set(BOUNDS) <= fields
+
+
+@pytest.mark.parametrize(("section", "key", "value", "needs"), [
+    ("noise", "pixel_sigma", "0.0", "> 0"),
+    ("noise", "odom_sigma_xy_floor", "-1e-4", "> 0"),
+    ("noise", "odom_sigma_yaw_per_sqrt_m", "-0.01", ">= 0"),
+    ("solver", "robust_k", "0", "> 0"),
+    ("solver", "gate_probability", "1.0", "in (0, 1)"),
+    ("solver", "gate_probability", "0", "in (0, 1)"),
+    ("solver", "node_rate_hz", "-10.0", "> 0"),
+    ("solver", "fixed_lag_s", "-3", ">= 0"),
+    ("solver", "lm_max_iterations", "0", ">= 1"),
+    ("solver", "calibration_rounds", "-1", ">= 0"),
+    ("simulation", "camera_rate_hz", "0", "> 0"),
+    ("simulation", "dropout_fraction", "1.0", "in [0, 1)"),
+    ("simulation", "png_compression", "10", "in [0, 9]"),
+    ("simulation", "supersampling", "0", ">= 1"),
+    ("simulation", "wheel_radius_error_left", "-1.0", "> -1"),
+    ("simulation", "read_noise_dn", "-0.1", ">= 0"),
+])
+def test_out_of_range_numbers_name_key_and_range(section: str, key: str, value: str,
+                                                 needs: str) -> None:
+    message = _error(_setting(section, key, value))
+    got = float(value)
+    assert message.startswith(f"bad.toml: {section}.{key}: must be {needs}, got ")
+    assert float(message.split(", got ")[1].split(";")[0]) == got
+    assert message.endswith(f"give a value {needs}")
+
+
+@pytest.mark.parametrize(("section", "key", "value"), [
+    ("noise", "pixel_sigma_floor", "0.0"),
+    ("solver", "fixed_lag_s", "0.0"),
+    ("solver", "calibration_rounds", "0"),
+    ("solver", "gate_probability", "0.5"),
+    ("simulation", "dropout_fraction", "0.0"),
+    ("simulation", "png_compression", "9"),
+    ("simulation", "png_compression", "0"),
+    ("simulation", "wheel_radius_error_right", "-0.5"),
+])
+def test_numbers_on_the_edge_of_their_range_load(section: str, key: str, value: str) -> None:
+    settings = getattr(parse_scenario(_setting(section, key, value)), section)
+    assert getattr(settings, key) == float(value)
+
+
+def test_every_bounded_setting_refuses_a_value_outside() -> None:
+    for full, bound in BOUNDS.items():
+        section, key = full.split(".")
+        assert bound.low is not None or bound.high is not None, full
+        outside = bound.high + 1 if bound.high is not None else bound.low - 1
+        is_int = isinstance(getattr(getattr(Scenario("", (), {}), section), key), int)
+        value = str(int(outside)) if is_int else repr(float(outside))
+        assert f"{full}: must be " in _error(_setting(section, key, value)), full
+
+
+def test_ordered_lists_are_checked() -> None:
+    assert "simulation.excursion_s: needs 0 <= min <= max, got [60.0, 30.0]" in _error(
+        _setting("simulation", "excursion_s", "[60.0, 30.0]"))
+    assert "simulation.arena_m: needs x_min < x_max and y_min < y_max" in _error(
+        _setting("simulation", "arena_m", "[6.0, 0.0, -1.0, 3.0]"))
+    s = parse_scenario(_setting("simulation", "excursion_s", "[20.0, 20.0]"))
+    assert s.simulation.excursion_s == (20.0, 20.0)

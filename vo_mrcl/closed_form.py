@@ -46,11 +46,17 @@ from vo_mrcl.geometry import (
     wrap_angle,
 )
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
-from vo_mrcl.scenario import Camera, Scenario, camera_rotation_is_upward, odom_frames_in_root
+from vo_mrcl.scenario import (
+    CHOICES,
+    Camera,
+    Scenario,
+    camera_rotation_is_upward,
+    odom_frames_in_root,
+)
 
 METHOD = "closed-form"
-TIMINGS = ("image", "pixel")
-DEPTHS = ("radius", "height")
+TIMINGS = CHOICES["solver.closed_form_timing"]
+DEPTHS = CHOICES["solver.closed_form_depth"]
 MIN_CAMERA_BASELINE_M = 1e-6  # two LED centres closer than this in the camera give no yaw
 
 

@@ -7,7 +7,9 @@ are not an error: they are listed in :attr:`Scenario.warnings` for the caller to
 
 Optional sections (``[noise]``, ``[solver]``, ``[simulation]``) are flat tables whose keys and
 defaults are the fields of :class:`NoiseSettings`, :class:`SolverSettings` and
-:class:`SimulationSettings`: adding a field there is all it takes to add a setting.
+:class:`SimulationSettings`: adding a field there is all it takes to add a setting. String
+settings must be one of :data:`CHOICES` and bounded numbers inside :data:`BOUNDS`, so a typo
+fails at load time instead of silently meaning a default.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import dataclasses
 import functools
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -237,6 +239,110 @@ class Scenario:
         return {led_id: led.frequency_hz for led_id, led in self.leds.items()}
 
 
+# --- allowed values of the settings ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Bound:
+    """An interval a number setting must lie in; ``None`` leaves that side open-ended."""
+
+    low: float | None = None
+    high: float | None = None
+    low_inclusive: bool = True
+    high_inclusive: bool = True
+
+    def holds(self, value: float) -> bool:
+        if self.low is not None and (value < self.low or
+                                     (value == self.low and not self.low_inclusive)):
+            return False
+        return self.high is None or not (value > self.high or
+                                         (value == self.high and not self.high_inclusive))
+
+    def describe(self) -> str:
+        if self.high is None:
+            return f"{'>=' if self.low_inclusive else '>'} {self.low:g}"
+        if self.low is None:
+            return f"{'<=' if self.high_inclusive else '<'} {self.high:g}"
+        return (f"in {'[' if self.low_inclusive else '('}{self.low:g}, "
+                f"{self.high:g}{']' if self.high_inclusive else ')'}")
+
+
+POSITIVE = Bound(0.0, low_inclusive=False)
+NON_NEGATIVE = Bound(0.0)
+AT_LEAST_ONE = Bound(1.0)
+FRACTION = Bound(0.0, 1.0, high_inclusive=False)  # [0, 1)
+RELATIVE_ERROR = Bound(-1.0, low_inclusive=False)  # a radius or length scale stays positive
+
+# String settings ("section.key") and their allowed values. robust_kernel is compared without
+# case, as the graph reads it; the others exactly.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "solver.robust_kernel": ("huber", "cauchy", "none"),
+    "solver.closed_form_timing": ("image", "pixel"),
+    "solver.closed_form_depth": ("radius", "height"),
+    "simulation.protocol": ("static", "moving"),
+    "simulation.heading_source": ("wheels", "gyro"),
+    "simulation.moving_region": ("led", "arena"),
+}
+CASE_INSENSITIVE = frozenset({"solver.robust_kernel"})
+
+# Number settings ("section.key") with a range outside which they mean nothing.
+BOUNDS: dict[str, Bound] = {
+    "noise.pixel_sigma": POSITIVE,
+    "noise.pixel_sigma_floor": NON_NEGATIVE,
+    "noise.position_camera_sigma": POSITIVE,
+    "noise.odom_sigma_xy_floor": POSITIVE,
+    "noise.odom_sigma_xy_per_sqrt_m": NON_NEGATIVE,
+    "noise.odom_sigma_yaw_floor": POSITIVE,
+    "noise.odom_sigma_yaw_per_sqrt_m": NON_NEGATIVE,
+    "noise.odom_sigma_yaw_per_sqrt_rad": NON_NEGATIVE,
+    "noise.odom_sigma_lateral_per_sqrt_m": NON_NEGATIVE,
+    "solver.robust_k": POSITIVE,
+    "solver.gate_sigma": POSITIVE,
+    "solver.gate_probability": Bound(0.0, 1.0, low_inclusive=False, high_inclusive=False),
+    "solver.node_rate_hz": POSITIVE,
+    "solver.pairing_tolerance_s": NON_NEGATIVE,
+    "solver.fixed_lag_s": NON_NEGATIVE,
+    "solver.gate_distance_m": POSITIVE,
+    "solver.calibration_rounds": NON_NEGATIVE,
+    "solver.lm_max_iterations": AT_LEAST_ONE,
+    "solver.online_calibration_period_s": NON_NEGATIVE,
+    "simulation.duration_s": POSITIVE,
+    "simulation.camera_rate_hz": POSITIVE,
+    "simulation.odom_rate_hz": POSITIVE,
+    "simulation.static_points": AT_LEAST_ONE,
+    "simulation.static_captures": AT_LEAST_ONE,
+    "simulation.wheel_radius_error_left": RELATIVE_ERROR,
+    "simulation.wheel_radius_error_right": RELATIVE_ERROR,
+    "simulation.wheel_separation_error": RELATIVE_ERROR,
+    "simulation.wheel_noise_per_sqrt_m": NON_NEGATIVE,
+    "simulation.gyro_noise_rad_s": NON_NEGATIVE,
+    "simulation.pixel_noise_px": NON_NEGATIVE,
+    "simulation.led_gain": NON_NEGATIVE,
+    "simulation.ambient_dn": NON_NEGATIVE,
+    "simulation.read_noise_dn": NON_NEGATIVE,
+    "simulation.blur_sigma_px": NON_NEGATIVE,
+    "simulation.dropout_fraction": FRACTION,
+    "simulation.dropout_period_s": POSITIVE,
+    "simulation.excursion_interval_s": NON_NEGATIVE,
+    "simulation.electrons_per_dn": NON_NEGATIVE,
+    "simulation.supersampling": AT_LEAST_ONE,
+    "simulation.pose_block_rows": AT_LEAST_ONE,
+    "simulation.png_compression": Bound(0.0, 9.0),
+    "simulation.encoder_ticks_per_rev": NON_NEGATIVE,
+    "simulation.waypoint_radius_m": POSITIVE,
+    "simulation.start_rest_s": NON_NEGATIVE,
+    "simulation.settle_s": NON_NEGATIVE,
+    "simulation.start_time_s": NON_NEGATIVE,
+}
+
+# List settings ("section.key") whose entries must be ordered: (test, what it needs).
+ORDERED: dict[str, tuple[Callable[[tuple[float, ...]], bool], str]] = {
+    "simulation.excursion_s": (lambda v: 0.0 <= v[0] <= v[1], "0 <= min <= max"),
+    "simulation.arena_m": (lambda v: v[0] < v[2] and v[1] < v[3],
+                           "x_min < x_max and y_min < y_max"),
+}
+
+
 # --- loading -----------------------------------------------------------------------------------
 
 
@@ -417,11 +523,29 @@ class _Parser:
             kind = hints[name]
             full = _join(key, name)
             if kind in (int, float, str, bool):
-                values[name] = self.check(table[name], full, kind)
+                values[name] = self.allowed(self.check(table[name], full, kind), full)
             else:  # fixed-length tuple of floats
                 n = len(getattr(cls(), name))
                 values[name] = self.vector(table, name, key, n)
+                test, needs = ORDERED.get(full, (None, ""))
+                if test is not None and not test(values[name]):
+                    raise self.fail(full, f"needs {needs}, got {list(values[name])}",
+                                    "fix the order of the values")
         return cls(**values)
+
+    def allowed(self, value: Any, key: str) -> Any:
+        """``value`` of setting ``key`` if :data:`CHOICES` / :data:`BOUNDS` allow it."""
+        choices = CHOICES.get(key)
+        if choices is not None:
+            seen = value.lower() if key in CASE_INSENSITIVE else value
+            if seen not in choices:
+                raise self.fail(key, f"unknown value {value!r}",
+                                f"use one of {', '.join(choices)}")
+        bound = BOUNDS.get(key)
+        if bound is not None and not bound.holds(value):
+            raise self.fail(key, f"must be {bound.describe()}, got {value}",
+                            f"give a value {bound.describe()}")
+        return value
 
     def scenario(self, data: Mapping[str, Any], text: str) -> Scenario:
         self.unknown(data, {"camera", "leds", "robots", "noise", "solver", "simulation"}, "")

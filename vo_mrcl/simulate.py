@@ -56,7 +56,7 @@ from vo_mrcl.records import (
     StaticTransform,
 )
 from vo_mrcl.render import ImageFormation, camera_pose_world, project_led, render_image
-from vo_mrcl.scenario import Camera, Led, Robot, Scenario, SimulationSettings
+from vo_mrcl.scenario import CHOICES, Camera, Led, Robot, Scenario, SimulationSettings
 
 # TurtleBot3 Burger (ROBOTIS e-Manual): wheel radius, wheel separation, speed limits.
 WHEEL_RADIUS_M = 0.033
@@ -66,7 +66,7 @@ MAX_ANGULAR_RADPS = 2.84
 MAX_LINEAR_ACCEL_MPS2 = 0.5  # the limits below keep the motion smooth and realistic
 MAX_ANGULAR_ACCEL_RADPS2 = 3.0
 TURN_RATE_RADPS = 1.2  # cruise turn rate of the point-to-point driver
-PROTOCOLS = ("static", "moving")
+PROTOCOLS = CHOICES["simulation.protocol"]
 
 _STREAM_PLACEMENT, _STREAM_PLAN, _STREAM_ODOM, _STREAM_PIXELS, _STREAM_IMAGE, _STREAM_AWAY = \
     range(6)
@@ -472,10 +472,10 @@ def _check_settings(scenario: Scenario, protocol: str, compress: str) -> None:
 
     if protocol not in PROTOCOLS:
         raise bad("protocol", f"unknown protocol {protocol!r}", "use static or moving")
-    if sim.heading_source not in ("wheels", "gyro"):
+    if sim.heading_source not in CHOICES["simulation.heading_source"]:
         raise bad("heading_source", f"unknown source {sim.heading_source!r}",
                   "use wheels or gyro")
-    if sim.moving_region not in ("led", "arena"):
+    if sim.moving_region not in CHOICES["simulation.moving_region"]:
         raise bad("moving_region", f"unknown region {sim.moving_region!r}", "use led or arena")
     lo, hi = sim.excursion_s
     if sim.excursion_interval_s < 0 or not 0.0 <= lo <= hi:
