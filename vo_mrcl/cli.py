@@ -155,7 +155,7 @@ def simulate(
 def info(log: LogArg) -> None:
     """Summarize a log: topics, types, counts, time span, embedded scenario.
 
-    Example: vo-mrcl info datasets/sample_paper.mcap
+    Example: vo-mrcl info vo_mrcl/data/sample_paper_static.mcap
     """
     from vo_mrcl import pipeline
 
@@ -178,7 +178,7 @@ def detect(
 ) -> None:
     """Find the LEDs in every image and write /<robot>/led observations; copy the rest.
 
-    Example: vo-mrcl detect datasets/sample_paper.mcap --out detected.mcap
+    Example: vo-mrcl detect vo_mrcl/data/sample_paper_static.mcap --out detected.mcap
     """
     from vo_mrcl import pipeline
 
