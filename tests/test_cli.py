@@ -57,6 +57,14 @@ def test_user_errors_exit_2_with_one_line(tmp_path: Path) -> None:
     assert not (tmp_path / "x.mcap").exists()
 
 
+def test_messages_keep_their_brackets(tmp_path: Path) -> None:
+    # Rich would read "[camera]" as markup and drop it from the one line the user gets.
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[leds]]\nid = 1\n')
+    result = _invoke("simulate", str(bad), "--out", str(tmp_path / "x.mcap"))
+    assert result.exit_code == 2 and "add a [camera] table" in result.output
+
+
 def test_usage_error_exits_2() -> None:
     assert runner.invoke(app, ["smooth"]).exit_code == 2
 

@@ -5,6 +5,7 @@ MCAP reader."""
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import cv2
@@ -263,3 +264,15 @@ def test_cli_error_is_one_line_exit_2(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["--quiet", "convert", "bag", str(missing), "--out",
                                       str(tmp_path / "o.mcap"), "--map", "chatter=/x"])
     assert result.exit_code == 2 and "--map 'chatter=/x'" in result.output
+
+
+def test_missing_rosbags_names_the_extra(tmp_path: Path, monkeypatch) -> None:
+    bag = tmp_path / "in.bag"
+    write_ros1(bag, n=1)
+    monkeypatch.setitem(sys.modules, "rosbags", None)  # `import rosbags` now fails
+    result = CliRunner().invoke(app, ["--quiet", "convert", "bag", str(bag), "--out",
+                                      str(tmp_path / "o.mcap")])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "needs the rosbags package" in result.output
+    assert "pip install 'vo-mrcl[bag]'" in result.output
+    assert not (tmp_path / "o.mcap").exists()

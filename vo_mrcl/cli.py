@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     Progress,
@@ -89,7 +90,7 @@ def _run(job: Callable[[], None]) -> None:
     except VoMrclError as err:
         if _state["debug"]:
             traceback.print_exc()
-        console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
+        console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
         console.print("interrupted; no output was written")
@@ -99,7 +100,7 @@ def _run(job: Callable[[], None]) -> None:
     except Exception as err:
         if _state["debug"]:
             traceback.print_exc()
-        console.print(f"[red]internal error:[/red] {type(err).__name__}: {err} "
+        console.print(f"[red]internal error:[/red] {type(err).__name__}: {escape(str(err))} "
                       "(a bug: rerun with --debug and report it)", highlight=False,
                       soft_wrap=True)
         raise typer.Exit(1) from None
@@ -107,7 +108,8 @@ def _run(job: Callable[[], None]) -> None:
 
 def _warn(lines: Sequence[str]) -> None:
     for line in lines:
-        console.print(f"[yellow]warning:[/yellow] {line}", highlight=False, soft_wrap=True)
+        console.print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False,
+                      soft_wrap=True)
 
 
 # --- commands ----------------------------------------------------------------------------------
