@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vo_mrcl import observation_sim as gs
-from vo_mrcl.batch import forward_seeds, smooth_graph
+from vo_mrcl.batch import _lm, forward_seeds, seeded_problem, smooth_graph
 from vo_mrcl.graph import (
     NO_CALIBRATION,
     build_problem,
@@ -178,3 +178,33 @@ def test_position_camera_observations_without_pixels() -> None:
     for name in ("robot1", "robot2"):
         # 1 mm lateral noise per observation: a few mm at most after smoothing.
         assert _mean_mm(est, obs, name) < 5.0
+
+
+def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> None:
+    # Y = H^-1 A'B of the joint system: moving one calibration term by eps and re-solving the
+    # poses moves them by -Y eps (checked against GTSAM's own solve, in its key order).
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 15.0, seed=4), seed=4,
+                      wheel_errors=[(0.01, 0.01), (0.005, -0.005)], wheel_noise=0.001)
+    problem = seeded_problem(obs)
+    tree = problem.active
+    graph = problem.graph()
+    values, _ = _lm(graph, problem.values(problem.seeds), 100, 1e-12)
+    Y, schur, _ = problem.calibration_system(graph, values, tree)
+    assert np.all(np.linalg.eigvalsh(schur) > 0)
+    eps = 1e-4
+    for k, term in [(0, 0), (1, 2)]:  # robot1's distance scale, robot2's turn per metre
+        r = tree[k]
+        r.calibration[term] += eps
+        moved, _ = _lm(problem.graph(), values, 100, 1e-14)
+        r.calibration[term] -= eps
+        keys = sorted(key for rr in tree for key in rr.keys)
+        dx = np.concatenate([values.atPose2(key).localCoordinates(moved.atPose2(key))
+                             for key in keys])
+        expected = -Y[:, 4 * k + term] * eps
+        assert np.max(np.abs(dx - expected)) < 0.02 * np.max(np.abs(expected)) + 1e-9
+    # The calibration's uncertainty only adds to the poses' covariances.
+    extra = problem.calibration_covariances(graph, values, tree)
+    for r in tree:
+        assert np.all(np.linalg.eigvalsh(extra[r.name]) > -1e-15)
+        assert np.max(extra[r.name][:, 2, 2]) > 0

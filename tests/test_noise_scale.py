@@ -5,13 +5,19 @@ from __future__ import annotations
 
 import dataclasses
 
+import gtsam
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
 from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
-from vo_mrcl.noise_scale import MIN_FACTORS, robust_scale
+from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
+from vo_mrcl.geometry import se2_between
+from vo_mrcl.metrics import pose_errors
+from vo_mrcl.noise_scale import MIN_FACTORS, _chain, leg_covariance_of_chain, robust_scale
+from vo_mrcl.observations import Observations
+from vo_mrcl.scenario import NoiseSettings
 
 
 def test_robust_scale_by_hand() -> None:
@@ -45,17 +51,86 @@ def test_led_scale_is_the_true_over_the_claimed_pixel_noise(claimed: float) -> N
         assert scales[name]["led"] == pytest.approx(1.0 / claimed, rel=0.25), scales
 
 
-def test_odometry_scale_follows_the_modelled_odometry_noise() -> None:
+def test_legs_carry_the_increment_noise_to_their_end() -> None:
+    # Monte Carlo: increments perturbed (right, Exp) with their variance terms, composed; the
+    # composed motion's spread (tangent at the leg's motion) is the leg's covariance.
+    rng = np.random.default_rng(1)
+    inc = np.c_[rng.uniform(0.0, 0.05, 40), np.zeros(40), rng.uniform(-0.2, 0.2, 40)]
+    terms = odometry_variances(np.hypot(inc[:, 0], inc[:, 1]), inc[:, 2], NoiseSettings())
+    var = terms[0] + terms[1:].sum(0)
+    motion = _chain(inc)[-1]
+    samples = []
+    for _ in range(3000):
+        noisy = [gtsam.Pose2(*z).compose(gtsam.Pose2.Expmap(rng.normal(size=3) * np.sqrt(v)))
+                 for z, v in zip(inc, var, strict=True)]
+        end = gtsam.Pose2()
+        for z in noisy:
+            end = end.compose(z)
+        samples.append(gtsam.Pose2.Logmap(gtsam.Pose2(*motion).between(end)))
+    legs = leg_covariance_of_chain(inc, terms)
+    np.testing.assert_allclose(np.cov(np.array(samples).T), legs, rtol=0.1,
+                               atol=0.05 * np.sqrt(np.outer(np.diag(legs), np.diag(legs))).max())
+
+
+def _true_variances(obs: Observations, wheel_noise: float) -> tuple[float, float]:
+    """Sums over every robot's true increments of the distance and yaw variances that wheel
+    noise ``wheel_noise`` per sqrt(m) of each wheel's travel gives (observation_sim's model)."""
+    d2 = y2 = 0.0
+    for truth in obs.ground_truth.values():
+        inc = se2_between(truth.poses[:-1], truth.poses[1:])
+        travel = (np.abs(inc[:, 0] - 0.5 * gs.WHEEL_BASE * inc[:, 2])
+                  + np.abs(inc[:, 0] + 0.5 * gs.WHEEL_BASE * inc[:, 2]))
+        d2 += float(np.sum(wheel_noise ** 2 * travel / 4.0))
+        y2 += float(np.sum(wheel_noise ** 2 * travel / gs.WHEEL_BASE ** 2))
+    return d2, y2
+
+
+def _model_variances(obs: Observations, noise: NoiseSettings, robot: str) -> tuple[float, float]:
+    truth = obs.ground_truth[robot]
+    inc = se2_between(truth.poses[:-1], truth.poses[1:])
+    terms = odometry_variances(np.hypot(inc[:, 0], inc[:, 1]), inc[:, 2], noise)
+    return float(terms[1, :, 0].sum()), float(terms[3:, :, 2].sum())
+
+
+@pytest.mark.parametrize("claimed", [1 / 3, 3.0])
+def test_odometry_noise_is_estimated_from_a_wrong_model(claimed: float) -> None:
+    # The wheels' random error is known; the scenario's [noise] claims `claimed` times the
+    # default sigmas. The rounds recover the distance and yaw random walks from the data.
     sc = gs.scenario(2)
-    obs = gs.simulate(sc, gs.moving_paths(2, 40.0, seed=6), seed=6, wheel_noise=0.004)
+    w = 0.004
+    obs = gs.simulate(sc, gs.moving_paths(2, 60.0, seed=6), seed=6, wheel_noise=w)
     n = sc.noise
-    half = dataclasses.replace(n, **{f: getattr(n, f) / 2 for f in (
-        "odom_sigma_xy_per_sqrt_m", "odom_sigma_yaw_per_sqrt_m", "odom_sigma_yaw_per_sqrt_rad",
-        "odom_sigma_lateral_per_sqrt_m", "odom_sigma_xy_floor", "odom_sigma_yaw_floor")})
-    a = smooth_graph(obs).info["noise_scales"]
-    b = smooth_graph(dataclasses.replace(
-        obs, scenario=dataclasses.replace(sc, noise=half))).info["noise_scales"]
+    wrong = dataclasses.replace(n, **{f: getattr(n, f) * claimed for f in ODOMETRY_COMPONENTS})
+    est = smooth_graph(dataclasses.replace(obs, scenario=dataclasses.replace(sc, noise=wrong)))
     for name in obs.robots:
-        # Halving the modelled sigmas calls for twice the scale; one-shot (the LED scale moves
-        # with it, and is not re-estimated jointly) it comes out at 1.6-1.7.
-        assert 1.4 < b[name]["odometry"] / a[name]["odometry"] < 2.2, (a, b)
+        one = dataclasses.replace(obs, ground_truth={name: obs.ground_truth[name]})
+        true_d2, true_y2 = _true_variances(one, w)
+        fitted = dataclasses.replace(wrong, **est.info["odometry_noise"][name])
+        d2, y2 = _model_variances(obs, fitted, name)
+        # Sigmas within 30 % (yaw) and a factor 2 (distance: it also takes up what the
+        # interpolation of odometry at the camera times adds, and trades with the scale term).
+        assert 0.5 < y2 / true_y2 < 1.7, (name, y2 / true_y2)
+        assert 0.25 < d2 / true_d2 < 4.0, (name, d2 / true_d2)
+
+
+def test_estimated_odometry_noise_improves_the_estimate() -> None:
+    # On logs whose [noise] is off by 3x either way, estimating it gives a better estimate over
+    # the logs (not on every 40 s realization: within 1.5x of not estimating on each).
+    sc = gs.scenario(2)
+    errors = []
+    for seed, claimed in [(7, 3.0), (8, 1 / 3), (9, 3.0), (10, 1 / 3), (11, 3.0), (12, 1 / 3)]:
+        obs = gs.simulate(sc, gs.moving_paths(2, 40.0, seed=seed), seed=seed, wheel_noise=0.004)
+        n = sc.noise
+        wrong = dataclasses.replace(n, **{f: getattr(n, f) * claimed
+                                          for f in ODOMETRY_COMPONENTS})
+        pair = []
+        for rounds in (0, 2):
+            solver = dataclasses.replace(sc.solver, odometry_noise_rounds=rounds)
+            s2 = dataclasses.replace(sc, noise=wrong, solver=solver)
+            est = smooth_graph(dataclasses.replace(obs, scenario=s2), covariances=False)
+            pair.append(np.mean([pose_errors(r.trajectory, obs.ground_truth[k])
+                                 .horizontal_m.mean() for k, r in est.robots.items()]))
+        errors.append(pair)
+    e = np.array(errors)
+    assert e[:, 1].mean() < 0.8 * e[:, 0].mean(), e
+    assert np.all(e[:, 1] < 1.5 * e[:, 0]), e

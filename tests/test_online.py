@@ -19,7 +19,9 @@ from vo_mrcl.scenario import Robot
 
 @pytest.fixture(scope="module")
 def run():
-    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0)
+    # The same graph in both: neither calibration nor noise estimated.
+    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0,
+                     odometry_noise_rounds=0)
     obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=2), seed=2, wheel_noise=0.001)
     return obs, smooth_graph(obs, covariances=False), run_online(obs)
 

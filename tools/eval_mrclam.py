@@ -50,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TIME_BIN_NS = 500_000_000
 METHODS = ("dead-reckoning", "closed-form", "ekf", "graph", "online")
 VARIANTS = {"all": False, "one": True}  # name -> --one-at-a-time
+ESTIMATED = ("noise_scales", "odometry_noise", "time_offsets")  # from the data, kept in the JSON
 
 
 def dead_reckoning(observations: Observations, step: int = 5) -> Estimates:
@@ -160,8 +161,7 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
                 "online-filtered (fixed lag 3 s)" if est.method == "online-filtered"
                 else est.method)
             out[label] = {"score": score(est, observations), "seconds": seconds, **extra,
-                          **{k: est.info[k] for k in ("noise_scales", "time_offsets")
-                             if k in est.info}}
+                          **{k: est.info[k] for k in ESTIMATED if k in est.info}}
             ov = out[label]["score"]["overall"]
             log(f"  {label}: mean {ov['mean_m']:.3f} m, rmse {ov['rmse_m']:.3f} m, "
                 f"time coverage {ov['time_coverage']:.2f} ({seconds:.1f} s)")

@@ -14,6 +14,7 @@ residuals at ``gate_sigma`` and refit the odometry calibration, re-solve warm-st
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -32,7 +33,7 @@ from vo_mrcl.graph import (
     footprint_gate,
     led_places,
 )
-from vo_mrcl.noise_scale import noise_scales
+from vo_mrcl.noise_scale import estimated_noise, led_scales, odometry_variance_scales
 from vo_mrcl.observations import Observations
 from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 
@@ -44,6 +45,7 @@ CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than thi
 # benchmark logs and cost a third more iterations.
 FINAL_TOL = 1e-5
 INTERMEDIATE_TOL = 1e-3
+NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) ends the noise rounds
 CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
 
 
@@ -103,9 +105,47 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     return result, opt.iterations()
 
 
+def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> None:
+    """One joint calibration step of the tree's robots, from the LED observations outside the
+    spans where the estimate disagrees with them (:func:`health.in_disagreement`): a stretch of
+    wrong ids the estimate partly followed would otherwise bend the calibration of the whole
+    robot."""
+    active = {r.name: r.leds.active.copy() for r in tree}
+    for r in tree:
+        r.leds.active &= ~health.in_disagreement(r.stamps_ns[r.leds.node], r.leds.active)
+    try:
+        step = sub.calibration_step(sub.graph(), values, tree)
+    finally:
+        for r in tree:
+            r.leds.active = active[r.name]
+    for r, d in zip(tree, step, strict=True):
+        r.calibration = r.calibration + d
+
+
+def _noise_round(sub: Problem, tree: list[RobotNodes], values: gtsam.Values,
+                 marginals: gtsam.Marginals) -> bool:
+    """Re-estimate every robot's odometry variance scales at the solution; True if any
+    changed by more than ``NOISE_CHANGE`` (then the solution must be redone). A robot whose
+    estimate disagrees with its LEDs somewhere keeps its noise: the outliers it partly followed
+    strain its whole solution, a looser odometry would let them pull harder and a stiffer one
+    would carry them to the other robots."""
+    changed = False
+    for r in tree:
+        if health.in_disagreement(r.stamps_ns[r.leds.node], r.leds.active).any():
+            continue
+        new = odometry_variance_scales(sub, r, values, marginals)
+        if new is None:
+            continue
+        ratio = new / r.odometry_variance_scale
+        changed |= bool(np.any(np.abs(np.log(ratio)) > math.log1p(NOISE_CHANGE)))
+        r.odometry_variance_scale = new
+    return changed
+
+
 def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = True
                ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
-    """Solve one tree: LM, gate + calibrate, re-solve; poses and world covariances."""
+    """Solve one tree: LM, gate + calibrate, re-solve; then re-estimate the odometry noise
+    from the solution and re-solve, a few rounds; poses and world covariances."""
     names = {r.name for r in tree}
     sub = Problem({r.name: r for r in tree}, problem.noise, problem.solver, problem.cameras,
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info)
@@ -120,12 +160,19 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         iterations += it
         if k == rounds:
             break
-        poses = {r.name: sub.poses_from(values, r) for r in tree}
-        if sub.gate(poses):
-            graph = sub.graph()
-        step = sub.calibration_step(graph, values, tree)
-        for r, d in zip(tree, step, strict=True):
-            r.calibration = r.calibration + d
+        sub.gate({r.name: sub.poses_from(values, r) for r in tree})
+        _calibrate(sub, tree, values)
+    for _ in range(max(0, problem.solver.odometry_noise_rounds)):
+        t = time.perf_counter()
+        changed = _noise_round(sub, tree, values, gtsam.Marginals(graph, values))
+        problem.info["noise_s"] = problem.info.get("noise_s", 0.0) + time.perf_counter() - t
+        if not changed:
+            break
+        if rounds:
+            _calibrate(sub, tree, values)
+        graph = sub.graph()
+        values, it = _lm(graph, values, problem.solver.lm_max_iterations, FINAL_TOL)
+        iterations += it
     problem.info.setdefault("lm_iterations", 0)
     problem.info["lm_iterations"] += iterations
     poses = {r.name: sub.poses_from(values, r) for r in tree}
@@ -134,11 +181,14 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         t = time.perf_counter()
         marginals = gtsam.Marginals(graph, values)
         body = marginal_covariances(graph, values, tree, marginals)
+        if rounds:
+            extra = sub.calibration_covariances(graph, values, tree)
+            body = {name: c + extra[name] for name, c in body.items()}
         covs = {name: world_covariances(poses[name], c) for name, c in body.items()}
         problem.info.setdefault("marginals_s", 0.0)
         problem.info["marginals_s"] += time.perf_counter() - t
         problem.info.setdefault("noise_scales", {}).update(
-            noise_scales(sub, tree, values, marginals, body))
+            {name: {"led": s} for name, s in led_scales(sub, tree, values, body).items()})
     return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
 
 
@@ -270,6 +320,8 @@ def solve_problem(observations: Observations, problem: Problem, *,
         "poses": int(sum(len(r.stamps_ns) for r in problem.active)),
         "led_factors": int(sum(int(r.leds.active.sum()) for r in problem.active)),
         "calibration": {r.name: [float(v) for v in r.calibration] for r in problem.active},
+        "odometry_noise": {r.name: estimated_noise(problem.noise, r.odometry_variance_scale)
+                           for r in problem.active},
     })
     return Estimates("graph", results_from(problem, solved), info)
 

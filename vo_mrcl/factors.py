@@ -158,19 +158,37 @@ def position_camera_factor(key: int, led_world_m: FloatArray, xy: FloatArray,
                                          IDEAL_CALIBRATION, model)
 
 
-def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: NoiseSettings
-                    ) -> FloatArray:
-    """Sigmas (K, 3) of odometry increments that grow with distance and rotation travelled.
+def odometry_variances(distance_m: FloatArray, turn_rad: FloatArray, noise: NoiseSettings
+                       ) -> FloatArray:
+    """Variance terms (5, K, 3) of odometry increments (body x, y, yaw): the floors, then one
+    term per random-walk component (:data:`ODOMETRY_COMPONENTS`), each on its own axis.
 
     Random wheel errors add up like a random walk, so variances are linear in distance and
-    turn; the floors keep very short increments from being infinitely certain.
+    turn; the floors keep very short increments from being infinitely certain. Sideways (body
+    y) motion of a differential drive only comes from the heading change within the
+    increment, so it is far more certain than the distance.
     """
     d = np.abs(np.asarray(distance_m, dtype=float))
     a = np.abs(np.asarray(turn_rad, dtype=float))
-    sxy = np.sqrt(noise.odom_sigma_xy_floor ** 2 + noise.odom_sigma_xy_per_sqrt_m ** 2 * d)
-    # Sideways (body y) motion of a differential drive only comes from the heading change
-    # within the increment, so it is far more certain than the distance.
-    slat = np.sqrt(noise.odom_sigma_xy_floor ** 2 + noise.odom_sigma_lateral_per_sqrt_m ** 2 * d)
-    syaw = np.sqrt(noise.odom_sigma_yaw_floor ** 2 + noise.odom_sigma_yaw_per_sqrt_m ** 2 * d
-                   + noise.odom_sigma_yaw_per_sqrt_rad ** 2 * a)
-    return np.stack([sxy, slat, syaw], axis=-1)
+    out = np.zeros((5, len(d), 3))
+    out[0, :, :2] = noise.odom_sigma_xy_floor ** 2
+    out[0, :, 2] = noise.odom_sigma_yaw_floor ** 2
+    out[1, :, 0] = noise.odom_sigma_xy_per_sqrt_m ** 2 * d
+    out[2, :, 1] = noise.odom_sigma_lateral_per_sqrt_m ** 2 * d
+    out[3, :, 2] = noise.odom_sigma_yaw_per_sqrt_m ** 2 * d
+    out[4, :, 2] = noise.odom_sigma_yaw_per_sqrt_rad ** 2 * a
+    return out
+
+
+# The random-walk terms of the odometry noise, as scaled by a robot's variance scales (4,).
+ODOMETRY_COMPONENTS = ("odom_sigma_xy_per_sqrt_m", "odom_sigma_lateral_per_sqrt_m",
+                       "odom_sigma_yaw_per_sqrt_m", "odom_sigma_yaw_per_sqrt_rad")
+
+
+def odometry_sigmas(distance_m: FloatArray, turn_rad: FloatArray, noise: NoiseSettings,
+                    variance_scale: FloatArray | None = None) -> FloatArray:
+    """Sigmas (K, 3) of odometry increments (see :func:`odometry_variances`), with the
+    random-walk components' variances multiplied by ``variance_scale`` (4,) if given."""
+    terms = odometry_variances(distance_m, turn_rad, noise)
+    scale = np.ones(4) if variance_scale is None else np.asarray(variance_scale, float)
+    return np.sqrt(terms[0] + np.tensordot(scale, terms[1:], axes=1))

@@ -99,6 +99,9 @@ class RobotNodes:
     root: str
     T_root_odom: FloatArray
     calibration: FloatArray = field(default_factory=lambda: np.array(NO_CALIBRATION))
+    # Multipliers of the [noise] random-walk variances (factors.ODOMETRY_COMPONENTS) that the
+    # data showed (vo_mrcl.noise_scale).
+    odometry_variance_scale: FloatArray = field(default_factory=lambda: np.ones(4))
     observable: bool = True
     reason: str = ""
     rejected: int = 0
@@ -471,7 +474,8 @@ class Problem:
         """(raw increments, corrected increments, sigmas), each (N-1, 3)."""
         raw = odometry_increments(r.odom)
         corr = correct_increments(raw, r.calibration)
-        sig = factors.odometry_sigmas(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], self.noise)
+        sig = factors.odometry_sigmas(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], self.noise,
+                                      r.odometry_variance_scale)
         return raw, corr, sig
 
     def odometry_factors(self, r: RobotNodes, increments: NDArray[np.int64] | None = None
@@ -479,10 +483,12 @@ class Problem:
         """Between factors of consecutive nodes (increment i joins nodes i and i + 1): all of
         them, or those of the given ``increments``."""
         _, corr, sig = self.odometry(r)
-        models = self._odo_models.get(r.name)
-        if models is None:  # sigmas do not depend on the calibration: build them once
-            models = self._odo_models[r.name] = [gtsam.noiseModel.Diagonal.Sigmas(s)
-                                                 for s in sig]
+        # Sigmas do not depend on the calibration: built once per noise model.
+        cache_key = (r.name, r.odometry_variance_scale.tobytes())
+        models = self._odo_models.get(cache_key)
+        if models is None:
+            models = self._odo_models[cache_key] = [gtsam.noiseModel.Diagonal.Sigmas(s)
+                                                    for s in sig]
         base = (r.index + 1) << ROBOT_KEY_SHIFT
         Between, Pose2 = gtsam.BetweenFactorPose2, gtsam.Pose2
         which = range(len(corr)) if increments is None else [int(i) for i in increments]
@@ -634,15 +640,17 @@ class Problem:
             r.rejected = int(np.sum(~new))
         return changed
 
-    def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         tree: list[RobotNodes]) -> FloatArray:
-        """Gauss-Newton step of every robot's odometry calibration, jointly with the poses.
+    def calibration_system(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                           tree: list[RobotNodes]) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The odometry calibration of every robot of ``tree`` jointly with the poses, as
+        (Y (n, 4R), Schur complement (4R, 4R), right-hand side (4R,)).
 
         The graph (built by :meth:`graph` for ``tree``) is linearized in C++ and exported as a
-        sparse Jacobian; the calibration columns are added for the odometry rows and the poses
-        are eliminated by a sparse Cholesky-like factorization (Schur complement), so the step
-        accounts for how the poses move with the calibration. Cost: one sparse factorization,
-        linear in the number of poses for chains. Returns the (R, 4) steps.
+        sparse Jacobian A (columns: the poses in key order); the calibration columns B are added
+        for the odometry rows and the poses are eliminated by a sparse factorization of
+        H = A'A: Y = H^-1 A'B is how the poses move with the calibration, the Schur complement
+        B'B - B'A Y (plus the ridge prior) the calibration's information with the poses free.
+        Cost: one sparse factorization, linear in the number of poses for chains.
         """
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
@@ -659,36 +667,63 @@ class Problem:
         b[rows[is_b]] = vals[is_b]
         A = sp.csc_matrix((vals[~is_b], (rows[~is_b], cols[~is_b])), shape=(m, n))
         del rows, cols, vals, is_b
-        # Calibration columns: odometry rows of robot k come first in its block of factors.
+        B = self._calibration_columns(tree, m)
+        lu = spla.splu((A.T @ A).tocsc(), permc_spec="COLAMD")
+        AtB = (A.T @ B).toarray()
+        Y = lu.solve(np.column_stack([AtB, A.T @ b]))
         R = len(tree)
-        At_rows, At_cols, At_vals = [], [], []
-        row = 0
-        for k, r in enumerate(tree):
-            raw, _, sig = self.odometry(r)
-            D = increment_sensitivity(raw, r.calibration)  # (K, 3, 4)
-            # Whitened error of a between factor moves by -delta / sigma.
-            W = -D / sig[:, :, None]
-            K = len(raw)
-            rr = row + 3 * np.arange(K)[:, None, None] + np.arange(3)[None, :, None]
-            cc = NC * k + np.arange(NC)[None, None, :]
-            At_rows.append(np.broadcast_to(rr, W.shape).ravel())
-            At_cols.append(np.broadcast_to(cc, W.shape).ravel())
-            At_vals.append(W.ravel())
-            row += 3 * K + 2 * int(r.leds.active.sum())
-        At = sp.csc_matrix((np.concatenate(At_vals),
-                            (np.concatenate(At_rows), np.concatenate(At_cols))),
-                           shape=(m, NC * R))
-        H = (A.T @ A).tocsc()
-        lu = spla.splu(H, permc_spec="COLAMD")
-        AtA = (A.T @ At).toarray()
-        Atb = A.T @ b
-        Y = lu.solve(np.column_stack([AtA, Atb]))
         prior = np.tile(np.asarray(CALIB_PRIOR_SIGMA) ** -2.0, R)
         theta = np.concatenate([r.calibration for r in tree])
         theta0 = np.tile(NO_CALIBRATION, R)
-        Sch = (At.T @ At).toarray() - AtA.T @ Y[:, :-1] + np.diag(prior)
-        rhs = At.T @ b - AtA.T @ Y[:, -1] - prior * (theta - theta0)
-        return np.linalg.solve(Sch, rhs).reshape(R, NC)
+        schur = (B.T @ B).toarray() - AtB.T @ Y[:, :-1] + np.diag(prior)
+        rhs = B.T @ b - AtB.T @ Y[:, -1] - prior * (theta - theta0)
+        return Y[:, :-1], schur, rhs
+
+    def _calibration_columns(self, tree: list[RobotNodes], m: int):  # -> scipy csc_matrix
+        """Whitened Jacobian (m, 4R) of the linearized graph's rows in the calibration terms:
+        nonzero on the odometry rows, which come first in each robot's block of factors."""
+        import scipy.sparse as sp
+
+        rows, cols, vals = [], [], []
+        row = 0
+        for k, r in enumerate(tree):
+            raw, _, sig = self.odometry(r)
+            # Whitened error of a between factor moves by -delta / sigma.
+            W = -increment_sensitivity(raw, r.calibration) / sig[:, :, None]  # (K, 3, 4)
+            K = len(raw)
+            rr = row + 3 * np.arange(K)[:, None, None] + np.arange(3)[None, :, None]
+            cc = NC * k + np.arange(NC)[None, None, :]
+            rows.append(np.broadcast_to(rr, W.shape).ravel())
+            cols.append(np.broadcast_to(cc, W.shape).ravel())
+            vals.append(W.ravel())
+            row += 3 * K + 2 * int(r.leds.active.sum())
+        return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(m, NC * len(tree)))
+
+    def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                         tree: list[RobotNodes]) -> FloatArray:
+        """Gauss-Newton step (R, 4) of every robot's odometry calibration, jointly with the
+        poses (see :meth:`calibration_system`)."""
+        _, schur, rhs = self.calibration_system(graph, values, tree)
+        return np.linalg.solve(schur, rhs).reshape(len(tree), NC)
+
+    def calibration_covariances(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                                tree: list[RobotNodes]) -> dict[str, FloatArray]:
+        """What the calibration's own uncertainty adds to each pose's marginal covariance
+        (body frame, N x 3 x 3 per robot): Y_i S^-1 Y_i' (the block inverse of the joint
+        information), which marginals that hold the calibration fixed leave out."""
+        Y, schur, _ = self.calibration_system(graph, values, tree)
+        cov = np.linalg.inv(schur)
+        # The sparse Jacobian's columns: every pose of the tree, in key order.
+        keys = sorted(k for r in tree for k in r.keys)
+        col = {k: 3 * i for i, k in enumerate(keys)}
+        out = {}
+        for r in tree:
+            idx = np.array([col[k] for k in r.keys])[:, None] + np.arange(3)
+            Yr = Y[idx]  # (N, 3, 4R)
+            out[r.name] = np.einsum("nia,ab,njb->nij", Yr, cov, Yr)
+        return out
+
 
 def build_problem(observations: Observations,
                   seeds: dict[str, Trajectory] | None = None) -> Problem:

@@ -55,6 +55,18 @@ def disagreement_spans(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_]
     return np.stack([np.maximum(starts, t[0]), np.minimum(ends, t[-1])], axis=-1)
 
 
+def in_disagreement(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_]
+                    ) -> NDArray[np.bool_]:
+    """Which observations (M,) lie in a :func:`disagreement_spans` span: where the estimate may
+    have followed wrong LEDs part of the way, so its residuals say nothing about the noise or
+    the odometry calibration."""
+    t = np.asarray(stamps_ns, np.int64)
+    inside = np.zeros(len(t), bool)
+    for a, b in disagreement_spans(t, accepted):
+        inside |= (t >= a) & (t <= b)
+    return inside
+
+
 @dataclass
 class Relocalization:
     """A filter found a robot lost (its LEDs kept failing the gate after agreeing) at

@@ -1,39 +1,49 @@
-"""Noise scales from the data: are a solution's residuals as large as the noise model says?
+"""Noise from the data: are a solution's residuals as large as the noise model says?
 
-A factor with whitened residual r (m dof) and leverage h = tr(A Sigma A^T) (A its whitened
-Jacobian, Sigma the marginal covariance of the variables it touches: the share of its error the
-estimate absorbed) has E|r|^2 = s^2 (m - h) when the true noise is s times the modelled one
-(variance component estimation): s^2 = sum |r|^2 / sum (m - h), robust to the outliers a gate
-let through by capping each |r|^2 (:func:`robust_scale`). Factors the estimate absorbs almost
-entirely (redundancy (m - h) / m below ``MIN_REDUNDANCY``) say nothing about s and are left
-out. Errors shared by neighbouring factors (a bias common to the captures of one stop) are
-absorbed with the poses and do not show: the scale is a floor of the true noise there.
+Odometry (applied): each robot's odometry noise is the [noise] random walk in four components
+(distance, sideways, yaw per metre, yaw per turn: ``factors.ODOMETRY_COMPONENTS``). Between two
+nodes with an LED the odometry is one leg; its residual at the solution, with the share of it
+the estimate absorbed (the joint marginal of the leg's two poses), gives each component's
+variance scale by restricted maximum likelihood (:func:`odometry_variance_scales`, one
+Fisher-scoring step per round of the batch solve). A wrong [noise] misweights odometry against
+the LEDs (e.g. yaw drift trusted 2x too much while distance is trusted 7x too little).
 
-Per robot: the LED measurement scale over an even sample of its active LED factors, and the
-odometry scale over an even sample of its odometry factors into LED nodes (their joint
-marginals are the cost). One shot, at the solution: the two scales are not re-estimated
-jointly, so where both are off each is only roughly right (within ~25 % in the tests); they are
-reported, not applied.
+LEDs (reported): a factor with whitened residual r (m dof) and leverage h = tr(A Sigma A^T) has
+E|r|^2 = s^2 (m - h) when the true noise is s times the modelled one: s^2 = sum |r|^2 /
+sum (m - h), robust to outliers by capping each |r|^2 (:func:`robust_scale`). Errors shared by
+neighbouring factors (a bias common to the captures of one stop) are absorbed with the poses
+and do not show, so the LED scale is a floor of the true noise; it is reported, not applied.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from numpy.typing import NDArray
 
+from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
 from vo_mrcl.gating import chi2_threshold
-from vo_mrcl.geometry import FloatArray
+from vo_mrcl.geometry import FloatArray, se2_between
 from vo_mrcl.graph import Problem, RobotNodes
+from vo_mrcl.health import in_disagreement
 from vo_mrcl.metrics import spread_sample
+from vo_mrcl.scenario import NoiseSettings
 
 MIN_REDUNDANCY = 0.2
 MIN_FACTORS = 30  # fewer usable factors than this: no estimate
 # Factors per robot evaluated, evenly spread: a joint marginal of two poses costs ~10 ms, and a
 # few hundred dof already give the scale within ~10 %.
 LED_SAMPLE = 400
-ODOMETRY_SAMPLE = 80
+LEG_SAMPLE = 200  # odometry legs per robot
+MAX_RELATIVE_ERROR = 1.0  # an odometry component less well determined than this keeps its scale
+# Components estimated (of factors.ODOMETRY_COMPONENTS): not the sideways one, which for a
+# differential drive is the heading change within an increment (geometry, not a random walk);
+# residuals the solution leaves sideways are the LEDs' noise leaking into the odometry.
+ESTIMATED_COMPONENTS = (True, False, True, True)
+SCALE_RANGE = (1e-3, 1e3)  # variance scales are clipped to these (0.03x-30x the sigma)
 CAP_PROBABILITY = 0.999  # residuals beyond this quantile count as at it
 ROUNDS = 5
 
@@ -86,30 +96,155 @@ def led_scale(problem: Problem, r: RobotNodes, values: gtsam.Values, covs_body: 
     return robust_scale(q, h, 2)
 
 
-def odometry_scale(problem: Problem, r: RobotNodes, values: gtsam.Values,
-                   marginals: gtsam.Marginals) -> float | None:
-    """Scale of robot ``r``'s odometry noise, from an even sample of its odometry factors into
-    LED nodes and the joint marginals of their two poses."""
-    # Edges into nodes with an LED: the ones the estimate does not absorb entirely (choosing
-    # factors by their redundancy does not bias the scale).
-    into_led = np.unique(r.leds.node[r.leds.active]) - 1
-    into_led = into_led[(into_led >= 0) & (into_led < len(r.stamps_ns) - 1)]
-    pick = into_led[spread_sample(len(into_led), ODOMETRY_SAMPLE)]
-    stats = []
-    for f in problem.odometry_factors(r, pick):
-        keys = gtsam.KeyVector(list(f.keys()))
-        cov = marginals.jointMarginalCovariance(keys).fullMatrix()
-        stats.append(_statistics(f, values, cov))
-    if not stats:
+@dataclass(frozen=True)
+class Legs:
+    """A robot's odometry between consecutive nodes with an active LED measurement, composed:
+    the nodes each leg joins, ``start`` and ``end`` (L,), its motion (L, 3) and the covariance
+    of that motion per variance term of :func:`factors.odometry_variances` (5, L, 3, 3), at unit
+    scales (the floors first)."""
+
+    start: NDArray[np.int64]
+    end: NDArray[np.int64]
+    motion: FloatArray
+    terms: FloatArray
+
+
+def _chain(inc: FloatArray) -> FloatArray:
+    """Poses (K+1, 3) reached by composing increments (K, 3) from the origin."""
+    yaw = np.concatenate([[0.0], np.cumsum(inc[:, 2])])
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    x = np.concatenate([[0.0], np.cumsum(c * inc[:, 0] - s * inc[:, 1])])
+    y = np.concatenate([[0.0], np.cumsum(s * inc[:, 0] + c * inc[:, 1])])
+    return np.stack([x, y, yaw], -1)
+
+
+def _adjoints(T: FloatArray) -> FloatArray:
+    """SE(2) adjoints (K, 3, 3) of poses (K, 3): T Exp(d) = Exp(Ad d) T."""
+    c, s = np.cos(T[:, 2]), np.sin(T[:, 2])
+    Ad = np.zeros((len(T), 3, 3))
+    Ad[:, 0, 0], Ad[:, 0, 1], Ad[:, 1, 0], Ad[:, 1, 1] = c, -s, s, c
+    Ad[:, 0, 2], Ad[:, 1, 2], Ad[:, 2, 2] = T[:, 1], -T[:, 0], 1.0
+    return Ad
+
+
+def _carried(inc: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
+             end: NDArray[np.int64], legs: int) -> FloatArray:
+    """Covariances (5, legs, 3, 3) at their ends of legs made of increments ``inc`` (K, 3) with
+    variance ``terms`` (5, K, 3); ``leg_of`` (K,) is each increment's leg (-1: none),
+    ``end`` (legs,) each leg's last node."""
+    chain = _chain(inc)
+    idx = np.flatnonzero(leg_of >= 0)
+    Ad = _adjoints(se2_between(chain[end[leg_of[idx]]], chain[idx + 1]))
+    cov = np.zeros((len(terms), legs, 3, 3))
+    for t in range(len(terms)):
+        np.add.at(cov[t], leg_of[idx], np.einsum("kij,kj,klj->kil", Ad, terms[t, idx], Ad))
+    return cov
+
+
+def leg_covariance_of_chain(inc: FloatArray, terms: FloatArray) -> FloatArray:
+    """Covariance (3, 3) of the composition of increments (K, 3) of variance ``terms``
+    (T, K, 3), all terms summed: one leg."""
+    cov = _carried(inc, terms, np.zeros(len(inc), np.int64), np.array([len(inc)]), 1)
+    return cov.sum(0)[0]
+
+
+def odometry_legs(problem: Problem, r: RobotNodes, at_most: int = LEG_SAMPLE) -> Legs:
+    """An even sample of robot ``r``'s legs (see :class:`Legs`), at its current calibration;
+    the increments of a leg are carried to its end by their adjoints. Nodes where the estimate
+    disagrees with the LEDs (:func:`health.in_disagreement`) make no legs."""
+    m = r.leds
+    nodes = np.unique(m.node[m.active & ~in_disagreement(r.stamps_ns[m.node], m.active)])
+    pick = spread_sample(max(len(nodes) - 1, 0), at_most)
+    start, end = nodes[:-1][pick], nodes[1:][pick]
+    raw, corr, _ = problem.odometry(r)
+    terms = odometry_variances(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], problem.noise)
+    leg_of = np.full(len(corr), -1)
+    for k, (a, b) in enumerate(zip(start, end, strict=True)):
+        leg_of[a:b] = k
+    chain = _chain(corr)
+    return Legs(start, end, se2_between(chain[start], chain[end]),
+                _carried(corr, terms, leg_of, end, len(start)))
+
+
+def leg_residuals(legs: Legs, r: RobotNodes, values: gtsam.Values, marginals: gtsam.Marginals,
+                  covariance: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Residuals (L, 3) of the legs at ``values`` (tangent at the leg's motion) and their
+    covariances (L, 3, 3): the leg's own ``covariance`` (L, 3, 3) less the part the estimate
+    absorbed (the joint marginal of its two poses carried through the leg's Jacobian)."""
+    unit = gtsam.noiseModel.Unit.Create(3)
+    v = np.zeros((len(legs.start), 3))
+    Sv = np.zeros_like(covariance)
+    for k, (a, b) in enumerate(zip(legs.start, legs.end, strict=True)):
+        keys = [r.key(int(a)), r.key(int(b))]
+        f = gtsam.BetweenFactorPose2(keys[0], keys[1], gtsam.Pose2(*legs.motion[k]), unit)
+        H, rhs = f.linearize(values).jacobian()
+        C = marginals.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+        v[k], Sv[k] = -rhs, covariance[k] - H @ C @ H.T
+    return v, Sv
+
+
+def _inlier_legs(v: FloatArray, W: FloatArray, Sv: FloatArray) -> NDArray[np.bool_]:
+    """Legs (L,) whose residual fits the others': the residual's squared norm against its
+    expectation, scaled by the legs' median, below the ``CAP_PROBABILITY`` quantile. A leg
+    across a jump (a stretch of wrong LED ids, a re-localization) would otherwise make the
+    noise of a whole robot."""
+    chi2 = np.einsum("li,lij,lj->l", v, W, v)
+    redundancy = np.maximum(np.einsum("lii->l", W @ Sv), 1e-9)
+    ratio = chi2 / redundancy * 3.0  # per leg, ~ s^2 chi-square(3)
+    s2 = float(np.median(ratio)) / chi2_threshold(0.5, 3)
+    return ratio <= chi2_threshold(CAP_PROBABILITY, 3) * s2
+
+
+def odometry_variance_scales(problem: Problem, r: RobotNodes, values: gtsam.Values,
+                             marginals: gtsam.Marginals) -> FloatArray | None:
+    """New variance scales (4,) of robot ``r``'s odometry components from its legs' residuals at
+    the solution (None: too few legs), by one Fisher-scoring step of restricted maximum
+    likelihood: S theta = q, S_kj = sum tr(P Q_k P Q_j), q_k = sum (W v)' Q_k (W v), with W the
+    leg's information and P = W Sigma_v W. Components the legs do not determine (relative
+    standard error above ``MAX_RELATIVE_ERROR``, e.g. turns of a robot that never turns in
+    place) keep their scale, as do those left out of ``ESTIMATED_COMPONENTS``."""
+    legs = odometry_legs(problem, r)
+    if len(legs.start) < MIN_FACTORS:
         return None
-    q, h = np.asarray(stats).T
-    return robust_scale(q, h, 3)
+    theta = r.odometry_variance_scale
+    Q = legs.terms[1:]  # (4, L, 3, 3) at unit scale
+    cov = legs.terms[0] + np.tensordot(theta, Q, axes=1)
+    v, Sv = leg_residuals(legs, r, values, marginals, cov)
+    W = np.linalg.inv(cov)
+    keep = _inlier_legs(v, W, Sv)
+    W, Sv, v, Q = W[keep], Sv[keep], v[keep], Q[:, keep]
+    floor = legs.terms[0][keep]
+    P = W @ Sv @ W
+    Wv = np.einsum("lij,lj->li", W, v)
+    PQ = np.einsum("lij,kljm->klim", P, Q)  # (4, L, 3, 3)
+    S = np.einsum("klij,mlji->km", PQ, PQ)
+    q = np.einsum("li,klij,lj->k", Wv, Q, Wv)
+    f = np.einsum("klij,lji->k", PQ, P @ floor)
+    free = (np.diag(S) > 1e-12) & np.asarray(ESTIMATED_COMPONENTS)
+    new = theta.copy()
+    while free.any():
+        idx, fixed = np.flatnonzero(free), np.flatnonzero(~free)
+        Si = np.linalg.inv(S[np.ix_(idx, idx)])
+        est = Si @ (q[idx] - f[idx] - S[np.ix_(idx, fixed)] @ theta[fixed])
+        # Standard error of each scale (Fisher information S/2) relative to the larger of its
+        # estimate and its current value: a component the model underrates must be free to grow.
+        rel = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0)) / np.maximum(np.abs(est), theta[idx])
+        worst = int(np.argmax(rel))
+        if rel[worst] <= MAX_RELATIVE_ERROR:
+            new[idx] = np.clip(est, *SCALE_RANGE)
+            break
+        free[idx[worst]] = False
+    return new
 
 
-def noise_scales(problem: Problem, tree: list[RobotNodes], values: gtsam.Values,
-                 marginals: gtsam.Marginals, covs_body: dict[str, FloatArray]
-                 ) -> dict[str, dict[str, float | None]]:
-    """Per robot of ``tree``: ``{"led": s, "odometry": s}`` (None where not estimable)."""
-    return {r.name: {"led": led_scale(problem, r, values, covs_body[r.name]),
-                     "odometry": odometry_scale(problem, r, values, marginals)}
-            for r in tree}
+def led_scales(problem: Problem, tree: list[RobotNodes], values: gtsam.Values,
+               covs_body: dict[str, FloatArray]) -> dict[str, float | None]:
+    """Per robot of ``tree``: its LED noise scale (None where not estimable)."""
+    return {r.name: led_scale(problem, r, values, covs_body[r.name]) for r in tree}
+
+
+def estimated_noise(noise: NoiseSettings, variance_scale: FloatArray) -> dict[str, float]:
+    """The ``[noise]`` random-walk settings that a robot's variance scales (4,) amount to: what
+    a user puts in the scenario to fix them."""
+    return {name: float(getattr(noise, name) * math.sqrt(s))
+            for name, s in zip(ODOMETRY_COMPONENTS, variance_scale, strict=True)}

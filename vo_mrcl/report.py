@@ -229,7 +229,8 @@ def report_to_json(report: Report) -> dict[str, Any]:
             "label": m.label, "method": m.method, "overall": m.overall.to_dict(),
             "rejected_observations": m.rejected_observations, "robots": robots,
         }
-        for key in ("noise_scales", "time_offsets"):  # estimated from the data, where made
+        # Estimated from the data, where made: [noise] values a user can put in the scenario.
+        for key in ("noise_scales", "odometry_noise", "time_offsets"):
             if key in m.info:
                 entry[key] = m.info[key]
         if m.rest_points:

@@ -155,6 +155,8 @@ class SolverSettings:
     lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
     online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
     estimate_time_offset: bool = True  # graph: estimate and remove camera clock offsets
+    # graph: rounds re-estimating each robot's odometry noise from the data (0: [noise] as given)
+    odometry_noise_rounds: int = 2
 
 
 @dataclass(frozen=True)
@@ -304,6 +306,7 @@ BOUNDS: dict[str, Bound] = {
     "solver.fixed_lag_s": NON_NEGATIVE,
     "solver.gate_distance_m": POSITIVE,
     "solver.calibration_rounds": NON_NEGATIVE,
+    "solver.odometry_noise_rounds": NON_NEGATIVE,
     "solver.lm_max_iterations": AT_LEAST_ONE,
     "solver.online_calibration_period_s": NON_NEGATIVE,
     "simulation.duration_s": POSITIVE,
