@@ -37,7 +37,11 @@ MIN_FACTORS = 30  # fewer usable factors than this: no estimate
 # Factors per robot evaluated, evenly spread: a joint marginal of two poses costs ~10 ms, and a
 # few hundred dof already give the scale within ~10 %.
 LED_SAMPLE = 400
-LEG_SAMPLE = 200  # odometry legs per robot
+# Odometry legs per robot: each costs a joint marginal (~5 ms); with 100 instead of 200 the
+# 20-minute robustness logs lost ~25 % of their accuracy.
+LEG_SAMPLE = 200
+MOVED_M = 1e-3  # a leg with less travel (distance + MOVED_M_PER_RAD * turn) is a stop
+MOVED_M_PER_RAD = 0.1
 MAX_RELATIVE_ERROR = 1.0  # an odometry component less well determined than this keeps its scale
 # Components estimated (of factors.ODOMETRY_COMPONENTS): not the sideways one, which for a
 # differential drive is the heading change within an increment (geometry, not a random walk);
@@ -149,14 +153,18 @@ def leg_covariance_of_chain(inc: FloatArray, terms: FloatArray) -> FloatArray:
 
 
 def odometry_legs(problem: Problem, r: RobotNodes, at_most: int = LEG_SAMPLE) -> Legs:
-    """An even sample of robot ``r``'s legs (see :class:`Legs`), at its current calibration;
-    the increments of a leg are carried to its end by their adjoints. Nodes where the estimate
-    disagrees with the LEDs (:func:`health.in_disagreement`) make no legs."""
+    """An even sample of robot ``r``'s legs in which it moved (see :class:`Legs`), at its
+    current calibration; the increments of a leg are carried to its end by their adjoints.
+    Nodes where the estimate disagrees with the LEDs (:func:`health.in_disagreement`) make no
+    legs; nor do stops (a robot standing still says nothing about its odometry noise)."""
     m = r.leds
     nodes = np.unique(m.node[m.active & ~in_disagreement(r.stamps_ns[m.node], m.active)])
-    pick = spread_sample(max(len(nodes) - 1, 0), at_most)
-    start, end = nodes[:-1][pick], nodes[1:][pick]
     raw, corr, _ = problem.odometry(r)
+    travel = np.concatenate([[0.0], np.cumsum(np.hypot(raw[:, 0], raw[:, 1])
+                                              + MOVED_M_PER_RAD * np.abs(raw[:, 2]))])
+    moved = np.flatnonzero(np.diff(travel[nodes]) > MOVED_M)
+    pick = moved[spread_sample(len(moved), at_most)]
+    start, end = nodes[pick], nodes[pick + 1]
     terms = odometry_variances(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], problem.noise)
     leg_of = np.full(len(corr), -1)
     for k, (a, b) in enumerate(zip(start, end, strict=True)):
