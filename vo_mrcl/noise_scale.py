@@ -47,6 +47,7 @@ MAX_RELATIVE_ERROR = 1.0  # an odometry component less well determined than this
 # differential drive is the heading change within an increment (geometry, not a random walk);
 # residuals the solution leaves sideways are the LEDs' noise leaking into the odometry.
 ESTIMATED_COMPONENTS = (True, False, True, True)
+SIGNIFICANCE = 2.0  # standard errors by which the data must contradict a scale to move it
 SCALE_RANGE = (1e-3, 1e3)  # variance scales are clipped to these (0.03x-30x the sigma)
 CAP_PROBABILITY = 0.999  # residuals beyond this quantile count as at it
 ROUNDS = 5
@@ -239,7 +240,12 @@ def odometry_variance_scales(problem: Problem, r: RobotNodes, values: gtsam.Valu
         rel = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0)) / np.maximum(np.abs(est), theta[idx])
         worst = int(np.argmax(rel))
         if rel[worst] <= MAX_RELATIVE_ERROR:
-            new[idx] = np.clip(est, *SCALE_RANGE)
+            # A scale moves only where the data contradict it (beyond SIGNIFICANCE standard
+            # errors): residuals of a model that is right up to small systematic errors would
+            # otherwise nudge it on every log.
+            std = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0))
+            moved = np.abs(est - theta[idx]) > SIGNIFICANCE * std
+            new[idx] = np.where(moved, np.clip(est, *SCALE_RANGE), theta[idx])
             break
         free[idx[worst]] = False
     return new
