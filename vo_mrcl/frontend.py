@@ -33,7 +33,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -67,6 +67,7 @@ class FrontEndSettings:
     period_tolerance: float = 0.06  # relative period error accepted for an ID
     period_sigma_floor: float = 0.01  # relative period sigma never believed below this
     min_id_confidence: float = 0.9  # below this the LED is reported with led_id = 0
+    min_period_chi2: float = 16.0  # cost of the runner-up LED's period fit, residual variances
     radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
     pixel_sigma_floor_px: float = 0.005  # added to the fit sigma (calibrated on simulated images)
 
@@ -84,6 +85,7 @@ class FrontEndSettings:
             "period_tolerance": 0 < self.period_tolerance < 0.5,
             "period_sigma_floor": self.period_sigma_floor > 0,
             "min_id_confidence": 0 <= self.min_id_confidence <= 1,
+            "min_period_chi2": self.min_period_chi2 >= 0,
             "radius_height_tolerance": self.radius_height_tolerance > 0,
             "pixel_sigma_floor_px": self.pixel_sigma_floor_px >= 0,
         }
@@ -174,16 +176,16 @@ def expected_radius_px(camera: Camera, led: Led) -> float:
 
 
 def subsample_factor(camera: Camera, leds: Mapping[int, Led], settings: FrontEndSettings) -> int:
-    """ROI search factor: explicit, or a quarter of half the smallest expected LED radius."""
+    """ROI search factor: explicit, or a third of the smallest expected LED radius."""
     if settings.subsample:
         return settings.subsample
     radii = [r for r in (expected_radius_px(camera, led) for led in leds.values())
              if math.isfinite(r)]
     if not radii:
         return 1
-    # Half the expected radius allows for tilt and a poorly known LED size; 4 subsampled
-    # pixels across that still make a blob the threshold cannot miss.
-    return int(max(1, min(settings.max_subsample, (0.5 * min(radii)) // 4)))
+    # A disk of half the expected radius (tilt, a poorly known LED size) still spans three
+    # subsampled pixels: a blob the threshold cannot miss.
+    return int(max(1, min(settings.max_subsample, min(radii) // 3)))
 
 
 @dataclass(frozen=True)
@@ -193,16 +195,21 @@ class _Background:
 
 
 def _background(small: np.ndarray) -> _Background:
-    """Median and robust sigma of the (mostly LED-free) subsampled image, from its histogram."""
+    """Median and robust sigma of the (mostly LED-free) subsampled image, from its histogram.
+
+    The sigma is the larger of the MAD's and the upper half's spread (the 84th percentile less
+    the median): a dark background's noise is clipped at 0 from below, never from above.
+    """
     hist = np.bincount(small.ravel(), minlength=256).astype(np.float64)
     cdf = np.cumsum(hist)
     half = 0.5 * cdf[-1]
     median = float(np.searchsorted(cdf, half))
+    upper = float(np.searchsorted(cdf, 0.8413 * cdf[-1])) - median
     dev = np.abs(np.arange(256) - median)
     order = np.argsort(dev, kind="stable")
     mad_idx = np.searchsorted(np.cumsum(hist[order]), half)
     mad = float(dev[order[min(mad_idx, 255)]])
-    return _Background(median, max(1.4826 * mad, 0.5))
+    return _Background(median, max(1.4826 * mad, upper, 0.5))
 
 
 def find_candidates(
@@ -446,6 +453,55 @@ def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
     return [(a, b, bool(lit[a])) for a, b in itertools.pairwise(bounds)]
 
 
+def _lit_extent(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods_rows: list[float],
+    settings: FrontEndSettings,
+) -> tuple[list[tuple[int, int, bool]], int, int] | None:
+    """Lit and dark runs of the row profile and the LED's rows ``[top, bottom)``: its lit runs
+    (joined across dark gaps of at most 1.5 half periods) and the fitted disk less 1.5 rows at
+    top and bottom. None if no lit run is near the centre."""
+    h = profile.size
+    contrast = float(profile.max()) - background
+    if contrast <= 0 or not periods_rows:
+        return None
+    # Lit: above a low floor (a dim stripe of a bloomed LED next to a bright one still counts)
+    # and above half the local envelope over the shortest period (blur that fills the dark
+    # gaps between fast stripes does not join them).
+    floor = max(settings.stripe_floor * contrast, 3.0 * noise_dn)
+    env = _running_max(profile, max(3, round(min(periods_rows))))
+    lit = (profile - background > floor) & (profile - background > 0.5 * (env - background))
+    half_min = 0.5 * min(periods_rows)
+    half_max = 0.5 * max(periods_rows)
+    min_run = max(1, round(0.3 * half_min))
+    # Chatter at a threshold crossing: merge runs shorter than a third of the shortest stripe.
+    merged: list[list] = []
+    for a, b, state in _runs(lit):
+        if merged and (b - a < min_run or merged[-1][2] == state):
+            merged[-1][1] = b
+            continue
+        merged.append([a, b, state])
+    runs = [(a, b, s) for a, b, s in merged]
+    centre = min(max(round(v), 0), h - 1)
+    idx = next((i for i, (a, b, s) in enumerate(runs) if s and a - half_max <= centre < b
+                + half_max), None)
+    if idx is None:
+        return None
+    lo = hi = idx
+    gap = 1.5 * half_max + 2
+    while lo - 2 >= 0 and runs[lo - 1][1] - runs[lo - 1][0] <= gap and runs[lo - 2][2]:
+        lo -= 2
+    while hi + 2 < len(runs) and runs[hi + 1][1] - runs[hi + 1][0] <= gap and runs[hi + 2][2]:
+        hi += 2
+    top = min(runs[lo][0], math.ceil(v - radius_px + 1.5))
+    bottom = max(runs[hi][1], math.floor(v + radius_px - 1.5) + 1)
+    return runs, max(top, 0), min(bottom, h)
+
+
 def stripe_transitions(
     profile: np.ndarray,
     background: float,
@@ -457,49 +513,15 @@ def stripe_transitions(
 ) -> np.ndarray:
     """Sub-row positions (ROI rows) of the stripe edges of one LED, in order.
 
-    Rows are split into lit and dark runs (see below); each edge is then placed where the
-    profile crosses the mean of the two runs it separates, which is unbiased for a symmetric
-    exposure ramp. Only boundaries strictly inside the LED count: the LED spans its lit runs
-    (joined across dark gaps of at most 1.5 half periods) and the fitted disk less 1.5 rows at
-    top and bottom, so the disk's own top and bottom edges are never taken for stripe edges.
+    Rows are split into lit and dark runs (:func:`_lit_extent`); each edge is then placed where
+    the profile crosses the mean of the two runs it separates, which is unbiased for a
+    symmetric exposure ramp. Only boundaries strictly inside the LED's extent count, so the
+    disk's own top and bottom edges are never taken for stripe edges.
     """
-    h = profile.size
-    contrast = float(profile.max()) - background
-    if contrast <= 0 or not periods_rows:
+    extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
+    if extent is None:
         return np.zeros(0)
-    # Lit: above a low floor (a dim stripe of a bloomed LED next to a bright one still counts)
-    # and above half the local envelope over the shortest period (blur that fills the dark
-    # gaps between fast stripes does not join them).
-    floor = max(settings.stripe_floor * contrast, 3.0 * noise_dn)
-    env = _running_max(profile, max(3, round(min(periods_rows))))
-    lit = (profile - background > floor) & (profile - background > 0.5 * (env - background))
-    half_min = 0.5 * min(periods_rows)
-    half_max = 0.5 * max(periods_rows)
-    min_run = max(1, round(0.3 * half_min))
-    runs = _runs(lit)
-    # Chatter at a threshold crossing: merge runs shorter than a third of the shortest stripe.
-    merged: list[list] = []
-    for a, b, state in runs:
-        if merged and (b - a < min_run or merged[-1][2] == state):
-            merged[-1][1] = b
-            continue
-        merged.append([a, b, state])
-    runs = [(a, b, s) for a, b, s in merged]
-    # The LED's lit extent: lit runs joined across dark gaps no longer than a half period.
-    centre = min(max(round(v), 0), h - 1)
-    idx = next((i for i, (a, b, s) in enumerate(runs) if s and a - half_max <= centre < b
-                + half_max), None)
-    if idx is None:
-        return np.zeros(0)
-    lo = hi = idx
-    gap = 1.5 * half_max + 2
-    while lo - 2 >= 0 and runs[lo - 1][1] - runs[lo - 1][0] <= gap and runs[lo - 2][2]:
-        lo -= 2
-    while hi + 2 < len(runs) and runs[hi + 1][1] - runs[hi + 1][0] <= gap and runs[hi + 2][2]:
-        hi += 2
-    top = min(runs[lo][0], math.ceil(v - radius_px + 1.5))
-    bottom = max(runs[hi][1], math.floor(v + radius_px - 1.5) + 1)
-    top, bottom = max(top, 0), min(bottom, h)
+    runs, top, bottom = extent
     inner = [r for r in runs if r[1] > top and r[0] < bottom]
     edges = []
     for (a0, b0, _), (a1, b1, _) in itertools.pairwise(inner):
@@ -592,6 +614,166 @@ def match_period(
     conf = like[best] / total
     led_id = best if conf >= settings.min_id_confidence else 0
     return StripeDecode(period, led_id, conf, best, transitions)
+
+
+@dataclass(frozen=True)
+class PeriodFit:
+    """Stripe period fitted to a row profile, with the evidence for each mapped LED.
+
+    ``chi2_by_id`` is the least-squares cost of the best fit inside each LED's period window,
+    less the best overall, in units of the residual variance (0 for the best LED; an LED whose
+    window the scan does not reach is absent).
+    """
+
+    period_rows: float
+    sigma_rows: float
+    amplitude: float  # of the sinusoid, in units of the lit envelope
+    rows: int
+    chi2_by_id: dict[int, float]
+
+
+def _sinusoid_design(t: np.ndarray, omegas: np.ndarray) -> np.ndarray:
+    """(K, N, 4) columns offset, slope, cos, sin for each frequency in ``omegas`` (K,)."""
+    wt = omegas[:, None] * t[None, :]
+    return np.stack([np.ones_like(wt), np.broadcast_to(t, wt.shape), np.cos(wt), np.sin(wt)],
+                    axis=-1)
+
+
+def _sinusoid_rss(t: np.ndarray, x: np.ndarray, omegas: np.ndarray) -> tuple[np.ndarray,
+                                                                             np.ndarray]:
+    """Residual sum of squares (K,) of ``x ~ c0 + c1 t + a cos(w t) + b sin(w t)`` for each w,
+    and the coefficients (K, 4)."""
+    cols = _sinusoid_design(t, omegas)
+    gram = np.einsum("kni,knj->kij", cols, cols) + np.eye(4) * 1e-9
+    rhs = np.einsum("kni,n->ki", cols, x)
+    beta = np.linalg.solve(gram, rhs[..., None])[..., 0]
+    rss = float(x @ x) - np.einsum("ki,ki->k", beta, rhs)
+    return np.maximum(rss, 0.0), beta
+
+
+def _correlation_inflation(t: np.ndarray, x: np.ndarray, omega: float, beta: np.ndarray
+                           ) -> float:
+    """Variance inflation ``(1 + rho) / (1 - rho)`` for the lag-1 correlation rho of the fit's
+    residuals: a square wave's harmonics and a bloom's shape leave smooth residuals, which
+    carry fewer independent samples than rows."""
+    res = x - _sinusoid_design(t, np.array([omega]))[0] @ beta
+    den = float(res @ res)
+    rho = float(res[1:] @ res[:-1]) / den if den > 0 else 0.0
+    rho = min(max(rho, 0.0), 0.9)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def fit_stripe_period(
+    profile: np.ndarray,
+    rows: tuple[int, int],
+    periods_rows: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> PeriodFit | None:
+    """Stripe period by a least-squares sinusoid scanned over frequency (few stripes suffice).
+
+    The profile's rows ``rows[0]:rows[1]`` are fitted by an offset, a slope and one sinusoid for
+    every frequency of a grid eight times finer than the window's resolution, reaching a third
+    beyond the map's shortest and longest periods; the best is refined by a parabola. Its
+    variance is the Cramer-Rao one of that fit, ``2 s^2 / RSS''`` with ``s^2`` the residual
+    variance (the square wave's harmonics count as noise) inflated for the residuals' lag-1
+    correlation, so the sigma shrinks with the number of rows as ``N^-1.5``. None if fewer than
+    6 rows or no map period fits.
+    """
+    lo, hi = rows
+    n = hi - lo
+    if n < 6 or not periods_rows:
+        return None
+    x = np.asarray(profile[lo:hi], dtype=float)
+    t = np.arange(n, dtype=float) - 0.5 * (n - 1)
+    w_lo = 2.0 * math.pi / (1.35 * max(periods_rows.values()))
+    w_hi = min(2.0 * math.pi / (0.75 * min(periods_rows.values())), 0.95 * math.pi)
+    step = 2.0 * math.pi / n / 8.0
+    if w_hi <= w_lo + 2 * step:
+        return None
+    omegas = np.arange(w_lo, w_hi + step, step)
+    rss, beta = _sinusoid_rss(t, x, omegas)
+    k = int(np.argmin(rss[1:-1])) + 1 if omegas.size >= 3 else int(np.argmin(rss))
+    w_best, curv = _parabola_min(omegas[k - 1:k + 2], rss[k - 1:k + 2])
+    if not (curv > 0 and math.isfinite(w_best)):
+        return None
+    inflation = _correlation_inflation(t, x, float(omegas[k]), beta[k])
+    s2 = max(float(rss[k]) / (n - 5), 1e-12) * inflation
+    sigma_w = math.sqrt(2.0 * s2 / curv)
+    period = 2.0 * math.pi / w_best
+    chi2 = {}
+    periods_of = 2.0 * math.pi / omegas
+    for i, p in periods_rows.items():
+        inside = np.abs(periods_of / p - 1.0) <= settings.period_tolerance
+        if inside.any():
+            chi2[i] = float(rss[inside].min() - rss[k]) / s2
+    return PeriodFit(period, period * sigma_w / w_best, float(np.hypot(*beta[k, 2:])), n, chi2)
+
+
+def _parabola_min(w: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Vertex abscissa and second derivative of the parabola through three points."""
+    if w.size < 3:
+        return NAN, NAN
+    (w0, w1, w2), (y0, y1, y2) = w, y
+    d01, d12, d02 = (y1 - y0) / (w1 - w0), (y2 - y1) / (w2 - w1), w2 - w0
+    curv = 2.0 * (d12 - d01) / d02
+    if curv <= 0:
+        return NAN, curv
+    vertex = 0.5 * (w0 + w1) - d01 / curv  # d01 is the slope at the midpoint of w0, w1
+    return float(np.clip(vertex, w0, w2)), float(curv)
+
+
+def decode_period_fit(
+    fit: PeriodFit | None,
+    periods_rows: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> StripeDecode:
+    """The ID of a fitted period: :func:`match_period` on its sigma, and only if every other
+    mapped LED's best fit costs at least ``min_period_chi2`` more (else two are plausible)."""
+    if fit is None:
+        return StripeDecode(NAN, 0, 0.0, 0, 0)
+    dec = match_period(fit.period_rows, fit.sigma_rows, periods_rows, settings)
+    others = [c for i, c in fit.chi2_by_id.items() if i != dec.best_id]
+    if dec.led_id and others and min(others) < settings.min_period_chi2:
+        return replace(dec, led_id=0)
+    return dec
+
+
+def combine_decodes(edges: StripeDecode, fitted: StripeDecode) -> StripeDecode:
+    """One ID from the edge-line decode and the sinusoid-fit decode: either decides alone (the
+    edges are best on many sharp stripes, the fit on few); when both decide for different
+    LEDs, neither does."""
+    if edges.led_id and fitted.led_id and edges.led_id != fitted.led_id:
+        return replace(edges, led_id=0)
+    if edges.led_id or not fitted.led_id:
+        return edges if edges.led_id or math.isfinite(edges.period_rows) else fitted
+    return fitted
+
+
+def stripe_rows(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods_rows: list[float],
+    settings: FrontEndSettings,
+) -> tuple[int, int]:
+    """ROI rows ``[lo, hi)`` for the sinusoid fit: the LED's lit extent (a bloom shows stripes
+    beyond the fitted disk) or the disk less 1.5 rows at top and bottom, whichever is longer."""
+    half = max(radius_px - 1.5, 0.0)
+    lo, hi = max(0, math.ceil(v - half)), min(profile.size, math.floor(v + half) + 1)
+    extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
+    if extent is not None:
+        lo, hi = min(lo, extent[1]), max(hi, extent[2])
+    return lo, hi
+
+
+def normalized_profile(profile: np.ndarray, background: float, periods_rows: list[float]
+                       ) -> np.ndarray:
+    """Row profile over its lit envelope (0 dark, 1 lit): a bloom's dim stripes and a
+    saturated core's clipped ones weigh alike in the sinusoid fit."""
+    env = _running_max(profile, math.ceil(max(periods_rows)) + 2)
+    return (profile - background) / np.maximum(env - background, 1.0)
 
 
 # --- stage 4: camera-frame position --------------------------------------------------------------
@@ -698,7 +880,11 @@ def _detect_in_roi(
     profile = row_profile(A, fit.u, fit.v, r)
     edges = stripe_transitions(profile, background, noise, fit.v, r, list(periods.values()),
                                settings)
-    ident = decode_stripes(edges, periods, settings)
+    rows = stripe_rows(profile, background, noise, fit.v, r, list(periods.values()), settings)
+    period_fit = fit_stripe_period(normalized_profile(profile, background, list(periods.values())),
+                                   rows, periods, settings)
+    ident = combine_decodes(decode_stripes(edges, periods, settings),
+                            decode_period_fit(period_fit, periods, settings))
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
     radii = {led_.radius_m for led_ in leds.values()}
