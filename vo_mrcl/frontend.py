@@ -104,6 +104,7 @@ class DiskFit:
     radius_px: float
     covariance: FloatArray  # (2, 2) of (u, v), px^2
     rows_used: int
+    edges_px: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (n, 2) chord ends
 
 
 @dataclass(frozen=True)
@@ -408,8 +409,81 @@ def measure_disk(
         if res is None:
             return None
         u, v, r, cov = res
-        fit = DiskFit(u, v, r, cov, int(ok.sum()))
+        yk = ys[lit][ok].astype(float)
+        ends = np.concatenate([np.stack([left[ok], yk], 1), np.stack([right[ok], yk], 1)])
+        fit = DiskFit(u, v, r, cov, int(ok.sum()), ends)
     return fit
+
+
+def fit_conic_centre(points: np.ndarray) -> FloatArray | None:
+    """Centre (2,) of the conic ``a x^2 + b xy + c y^2 + d x + e y + f = 0`` nearest (in the
+    algebraic sense) to ``points`` (n, 2); None unless it is an ellipse."""
+    if len(points) < 8:
+        return None
+    mean = points.mean(axis=0)
+    scale = float(points.std()) or 1.0
+    x, y = ((points - mean) / scale).T
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    a, b, c, d, e, _ = np.linalg.svd(design, full_matrices=False)[2][-1]
+    if b * b - 4 * a * c >= 0:
+        return None
+    centre = np.linalg.solve(np.array([[2 * a, b], [b, 2 * c]]), -np.array([d, e]))
+    return mean + scale * centre
+
+
+def _ideal_px(camera: Camera, uv: np.ndarray) -> FloatArray:
+    """Pixels (..., 2) of a distortion-free camera with the same fx, fy, cx, cy."""
+    xy = camera.normalized(uv)
+    return np.stack([camera.fx * xy[..., 0] + camera.cx, camera.fy * xy[..., 1] + camera.cy], -1)
+
+
+def _image_px(camera: Camera, ideal: np.ndarray) -> FloatArray:
+    """Inverse of :func:`_ideal_px`: the camera's own (distorted) pixels (..., 2)."""
+    ray = np.stack([(ideal[..., 0] - camera.cx) / camera.fx, (ideal[..., 1] - camera.cy)
+                    / camera.fy, np.ones(ideal.shape[:-1])], -1)
+    return camera.project(ray)
+
+
+def ellipse_centre_offset_px(camera: Camera, centre_ideal: np.ndarray, radius_px: float
+                             ) -> FloatArray:
+    """Image of a horizontal disk's centre, less the centre of the disk's image (ideal px).
+
+    A disk parallel to the image plane images to a circle centred on its centre's image; with
+    the camera tilted off vertical the image is an ellipse whose centre is off by about
+    ``r^2 / f * tilt``. Found by projecting the rim of a disk of ``radius_px`` at that pixel.
+    """
+    up = quat_to_rotation(camera.quat_base_camera_xyzw).T @ np.array([0.0, 0.0, 1.0])
+    f = math.sqrt(camera.fx * camera.fy)
+    ray = np.array([(centre_ideal[0] - camera.cx) / camera.fx,
+                    (centre_ideal[1] - camera.cy) / camera.fy, 1.0])
+    e1 = np.cross(up, [0.0, 1.0, 0.0] if abs(up[1]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    a = np.linspace(0.0, 2.0 * math.pi, 24, endpoint=False)
+    radius = radius_px / f * float(ray @ up) / float(np.linalg.norm(ray))
+    rim = ray + radius * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+    uv = np.stack([camera.fx * rim[:, 0] / rim[:, 2] + camera.cx,
+                   camera.fy * rim[:, 1] / rim[:, 2] + camera.cy], 1)
+    centre = fit_conic_centre(uv)
+    return np.zeros(2) if centre is None else centre_ideal - centre
+
+
+def disk_centre(camera: Camera, fit: DiskFit, offset_px: tuple[float, float]) -> FloatArray:
+    """The LED centre's pixel (2,) from a disk fit whose ROI starts at ``offset_px``.
+
+    Large disks: the chord ends are undistorted and fitted by an ellipse (motion during the
+    readout shears and stretches the disk; distortion bends it), whose centre is corrected
+    for the tilt and distorted back. Small disks keep the row fit (distortion is near affine
+    across them), corrected for the tilt alone.
+    """
+    uv = np.array([fit.u + offset_px[0], fit.v + offset_px[1]])
+    centre = None
+    if fit.radius_px >= 15.0 and len(fit.edges_px) >= 12:
+        centre = fit_conic_centre(_ideal_px(camera, fit.edges_px + np.asarray(offset_px)))
+    if centre is None or np.hypot(*(_image_px(camera, centre) - uv)) > 0.2 * fit.radius_px:
+        centre = _ideal_px(camera, uv)
+    centre = centre + ellipse_centre_offset_px(camera, centre, fit.radius_px)
+    return _image_px(camera, centre)
 
 
 # --- stage 3: ID ---------------------------------------------------------------------------------
@@ -871,7 +945,8 @@ def _detect_in_roi(
     fit = measure_disk(A, background, plateau, list(periods.values()), settings)
     if fit is None:
         return None
-    u, v, r = fit.u + x0, fit.v + y0, fit.radius_px
+    u, v = (float(c) for c in disk_centre(camera, fit, (x0, y0)))
+    r = fit.radius_px
     m = settings.border_margin_px
     if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
             or v + r > H - 1 - m:
