@@ -15,10 +15,12 @@ Five classes of 2048 x 1536 frames with one LED each, every row rendered at its 
   random horizontal axis.
 - ``all``: motion, distortion, tilt and a gain of 230 or 800 together.
 
-Noise, ambient and blur are drawn per frame from small grids. The truth of a centre is the LED
-centre projected (with distortion) from the pose at the time its own row was exposed (the
-contract: ``stamp + v * row_time + exposure / 2``). Reported per class and overall: wrong IDs,
-decoded fraction of the LEDs whose disk spans >= 3 stripe periods (and of all), centre RMS,
+Noise, ambient and blur are drawn per frame from small grids; the blur is applied on a grid
+four times finer than the pixels (``ImageFormation.fine_blur``), since a Gaussian sampled at
+whole pixels has the wrong tails below 1 px and a clipped edge shows only its tail. The truth
+of a centre is the LED centre projected (with distortion) from the pose at the time its own
+row was exposed (the contract: ``stamp + v * row_time + exposure / 2``). Reported per class
+and overall: wrong IDs, decoded fraction of the LEDs whose disk spans >= 3 stripe periods (and of all), centre RMS,
 radius bias and RMS, and detect_leds time per frame (median, p90; one thread).
 """
 
@@ -54,6 +56,7 @@ DISTORTION = (-0.12, 0.03, 0.0, 0.0)
 TILT_DEG = 2.0
 SPEED_M_S = 0.5
 YAW_RATE_RAD_S = 2.0
+FINE_BLUR = 4  # blur on a 4x finer grid: a clipped edge shows the PSF's tails
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,7 @@ def make_frame(cls: str, base: Camera, paper_leds: dict[int, Led], i: int,
     pose0 = pose_for_pixel(camera, led, u, v, float(rng.uniform(-math.pi, math.pi)))
     pose_at = moving(pose0, rng) if cls in ("motion", "all") else (lambda t, p=pose0: p)
     formation = ImageFormation(led_gain=gain, ambient_dn=ambient, read_noise_dn=noise,
-                               blur_sigma_px=blur)
+                               blur_sigma_px=blur, fine_blur=FINE_BLUR)
     cond.update(noise=noise, ambient=ambient, blur=blur, gain=gain)
     return Frame(cls, camera, leds, led, pose_at, formation, cond)
 

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.special import ndtr
 
 from vo_mrcl.errors import FrontEndError, LogError
 from vo_mrcl.geometry import FloatArray, quat_to_rotation
@@ -70,6 +71,7 @@ class FrontEndSettings:
     min_period_chi2: float = 16.0  # cost of the runner-up LED's period fit, residual variances
     radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
     pixel_sigma_floor_px: float = 0.005  # added to the fit sigma (calibrated on simulated images)
+    saturated_dn: float = 250.0  # a band mean at least this is clipped (uint8 images)
 
     def __post_init__(self) -> None:
         checks = {
@@ -484,6 +486,100 @@ def disk_centre(camera: Camera, fit: DiskFit, offset_px: tuple[float, float]) ->
         centre = _ideal_px(camera, uv)
     centre = centre + ellipse_centre_offset_px(camera, centre, fit.radius_px)
     return _image_px(camera, centre)
+
+
+def clean_saturated_rows(
+    profile: np.ndarray, v: float, radius_px: float, exposure_rows: float, saturated_dn: float
+) -> np.ndarray:
+    """ROI rows of the disk whose central band is clipped and that lie at least the exposure
+    plus four rows from any unclipped row: every pixel of them saw the LED for the whole
+    exposure, whatever the blur (up to about 2 px) spreads in from a stripe edge."""
+    clipped = profile >= saturated_dn
+    trim = math.ceil(exposure_rows) + 4
+    dark = ~clipped.astype(bool)
+    near_dark = cv2.dilate(dark.astype(np.uint8).reshape(-1, 1),
+                           np.ones((2 * trim + 1, 1), np.uint8)).ravel().astype(bool)
+    rows = np.flatnonzero(clipped & ~near_dark)
+    return rows[np.abs(rows - v) <= 0.9 * radius_px]
+
+
+def _edge_response(d: np.ndarray, a: np.ndarray, sigma: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pixel's share of a blurred straight edge ``d`` px inside it: a box of width ``a``
+    (the pixel across the edge) convolved with a Gaussian of ``sigma``. Returns the share and
+    its derivatives by ``d`` and by ``sigma`` (the box's integral of Phi is ``psi(z) = z Phi(z)
+    + phi(z)``, and ``d(sigma psi(x / sigma)) / d sigma = phi(x / sigma)``)."""
+    zp, zm = (d + 0.5 * a) / sigma, (d - 0.5 * a) / sigma
+
+    def phi(z: np.ndarray) -> np.ndarray:
+        return np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+
+    def psi(z: np.ndarray) -> np.ndarray:
+        return z * ndtr(z) + phi(z)
+
+    share = sigma / a * (psi(zp) - psi(zm))
+    return share, (ndtr(zp) - ndtr(zm)) / a, (phi(zp) - phi(zm)) / a
+
+
+def _rim_pixels(A: np.ndarray, u: float, v: float, radius_px: float, rows: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels within 6 columns of the rim in ``rows``: value, distance from (u, v), and the
+    widths (across, along the rim) of a pixel's footprint on the rim's normal."""
+    hw = np.sqrt(np.maximum(radius_px**2 - (rows - v) ** 2, 1.0))
+    offs = np.arange(-6, 7)
+    cols = np.concatenate([np.round(u - hw)[:, None] + offs, np.round(u + hw)[:, None] + offs], 1)
+    rr = np.repeat(rows[:, None], cols.shape[1], axis=1)
+    inside = (cols >= 0) & (cols < A.shape[1])
+    cols, rr = cols[inside].astype(int), rr[inside]
+    rho = np.hypot(cols - u, rr - v)
+    cos_a = np.abs(cols - u) / np.maximum(rho, 1e-9)
+    sin_a = np.abs(rr - v) / np.maximum(rho, 1e-9)
+    return A[rr, cols].astype(float), rho, np.maximum(cos_a, sin_a), np.minimum(cos_a, sin_a)
+
+
+def saturated_radius(
+    A: np.ndarray, u: float, v: float, radius_px: float, rows: np.ndarray, background: float
+) -> float | None:
+    """Radius of a clipped disk, by fitting ``min(clip, b + G E(r - rho))`` to the pixels near
+    its rim in ``rows``; E is a pixel's share of the blurred edge (:func:`_edge_response`; the
+    footprint's width along the rim joins the blur as a variance), G the unclipped level and
+    the blur are fitted with r. A half-level crossing of a clipped edge lies outside the rim
+    by about ``s Phi^-1(1 - clip / 2G)``; this model has no such bias. None if it fails."""
+    if rows.size < 4:
+        return None
+    obs, rho, across, along = _rim_pixels(A, u, v, radius_px, rows)
+    clip = float(A.max())
+
+    def residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sig_eff = np.sqrt(p[1] ** 2 + along**2 / 12.0)
+        share, d_d, d_s = _edge_response(p[0] - rho, across, sig_eff)
+        model = background + p[2] * share
+        free = model < clip
+        J = np.stack([p[2] * d_d, p[2] * d_s * p[1] / sig_eff, share], 1) * free[:, None]
+        return np.where(free, model, clip) - obs, J
+
+    p = np.array([radius_px, 1.0, 2.0 * (clip - background)])  # r, blur sigma, unclipped level
+    res, J = residuals(p)
+    damping = 1e-3
+    for _ in range(30):  # Levenberg-Marquardt
+        H = J.T @ J
+        step = np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), -J.T @ res)
+        trial = p + step
+        trial[1] = max(trial[1], 0.05)
+        trial[2] = max(trial[2], clip - background)
+        res_t, J_t = residuals(trial)
+        if res_t @ res_t < res @ res:
+            p, res, J, damping = trial, res_t, J_t, damping * 0.3
+            if abs(step[0]) < 1e-4:
+                break
+        else:
+            damping *= 10.0
+            if damping > 1e6:
+                break
+    r = float(p[0])
+    if not (math.isfinite(r) and abs(r - radius_px) < 0.2 * radius_px + 2):
+        return None
+    return float(r)
 
 
 # --- stage 3: ID ---------------------------------------------------------------------------------
@@ -953,6 +1049,10 @@ def _detect_in_roi(
         return None
     noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
     profile = row_profile(A, fit.u, fit.v, r)
+    if plateau >= settings.saturated_dn:
+        clean = clean_saturated_rows(profile, fit.v, r, camera.exposure_s / camera.row_time_s,
+                                     settings.saturated_dn)
+        r = saturated_radius(A, fit.u, fit.v, r, clean, background) or r
     edges = stripe_transitions(profile, background, noise, fit.v, r, list(periods.values()),
                                settings)
     rows = stripe_rows(profile, background, noise, fit.v, r, list(periods.values()), settings)

@@ -61,10 +61,11 @@ class ImageFormation:
     electrons_per_dn: float = 4.0  # LED shot noise variance = led_dn / electrons_per_dn; 0 = none
     supersampling: int = 4  # sub-samples per pixel along each axis for the disk coverage
     pose_block_rows: int = 1  # rows sharing one pose evaluation (1 = a pose per row)
+    fine_blur: int = 1  # > 1: blur on a grid this much finer, then average (exact PSF tails)
 
     def __post_init__(self) -> None:
         # Field names match the [simulation] keys, so the message names the key to fix.
-        for name in ("supersampling", "pose_block_rows"):
+        for name in ("supersampling", "pose_block_rows", "fine_blur"):
             if getattr(self, name) < 1:
                 raise ScenarioError(f"simulation.{name}: must be >= 1, got "
                                     f"{getattr(self, name)}; give a positive integer")
@@ -273,6 +274,10 @@ def _led_signal(camera: Camera, led: Led, pose_at: Callable[[float], np.ndarray]
     xg, yg = _normalized_centres(camera, np.arange(col0 - 1, col1 + 1, dtype=float),
                                  np.arange(row0 - 1, row1 + 1, dtype=float))
     R, c = _row_poses(camera, pose_at, rows, formation.pose_block_rows)
+    duty = square_wave_duty(rows * camera.row_time_s + phase_s, camera.exposure_s,
+                            led.frequency_hz)
+    if formation.fine_blur > 1 and formation.blur_sigma_px > 0.0:
+        return _fine_blurred_signal(xg, yg, R, c, led, duty, formation)
     px, py, ok = _plane_offsets(R[:, None], c[:, None], xg[1:-1, 1:-1], yg[1:-1, 1:-1], led)
     radius = led.radius_m
     dist = np.hypot(px, py)
@@ -298,13 +303,39 @@ def _led_signal(camera: Camera, led: Led, pose_at: Callable[[float], np.ndarray]
             inside = sok & (sx * sx + sy * sy <= radius * radius)
             coverage[ei, ej] = inside.mean(axis=1)
 
-    duty = square_wave_duty(rows * camera.row_time_s + phase_s, camera.exposure_s,
-                            led.frequency_hz)
     signal = (formation.led_gain * coverage * duty[:, None]).astype(np.float32)
     if formation.blur_sigma_px > 0.0:
         signal = cv2.GaussianBlur(signal, (0, 0), formation.blur_sigma_px,
                                   borderType=cv2.BORDER_CONSTANT)
     return signal
+
+
+def _fine_blurred_signal(xg: np.ndarray, yg: np.ndarray, R: np.ndarray, c: np.ndarray,
+                         led: Led, duty: np.ndarray, formation: ImageFormation) -> np.ndarray:
+    """LED light on a grid ``fine_blur`` times finer than the pixels, blurred there and
+    averaged over each pixel: the pixel's area integral of the blurred light. A Gaussian
+    kernel sampled at whole pixels has the wrong tails for a blur below about 1 px, and the
+    tails are what a clipped (saturated) edge shows."""
+    n = formation.fine_blur
+    h, w = xg.shape[0] - 2, xg.shape[1] - 2
+    off = (np.arange(n) + 0.5) / n - 0.5
+    gi = (np.arange(h)[:, None] + 1.0 + off[None, :]).ravel()
+    gj = (np.arange(w)[:, None] + 1.0 + off[None, :]).ravel()
+    GI, GJ = np.meshgrid(gi, gj, indexing="ij")
+    row = np.repeat(np.arange(h), n)
+    px, py, ok = _plane_offsets(R[row][:, None], c[row][:, None], _bilinear(xg, GI, GJ),
+                                _bilinear(yg, GI, GJ), led)
+    # Coverage of each fine cell from its signed distance to the rim (anti-aliased: a point
+    # sample would round the rim to the fine grid).
+    dist = np.hypot(px, py)
+    with np.errstate(invalid="ignore"):
+        steps = np.hypot(np.diff(px, axis=1), np.diff(py, axis=1))
+    cell = float(np.median(steps[np.isfinite(steps)])) if np.isfinite(steps).any() else 1.0
+    inside = np.where(ok, np.clip(0.5 + (led.radius_m - dist) / cell, 0.0, 1.0), 0.0)
+    fine = (formation.led_gain * inside * duty[row][:, None]).astype(np.float32)
+    fine = cv2.GaussianBlur(fine, (0, 0), formation.blur_sigma_px * n,
+                            borderType=cv2.BORDER_CONSTANT)
+    return fine.reshape(h, n, w, n).mean(axis=(1, 3))
 
 
 def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
