@@ -20,8 +20,9 @@ four times finer than the pixels (``ImageFormation.fine_blur``), since a Gaussia
 whole pixels has the wrong tails below 1 px and a clipped edge shows only its tail. The truth
 of a centre is the LED centre projected (with distortion) from the pose at the time its own
 row was exposed (the contract: ``stamp + v * row_time + exposure / 2``). Reported per class
-and overall: wrong IDs, decoded fraction of the LEDs whose disk spans >= 3 stripe periods (and of all), centre RMS,
-radius bias and RMS, and detect_leds time per frame (median, p90; one thread).
+and overall: wrong IDs, decoded fraction of the LEDs whose disk spans >= 3 stripe periods
+(and of all), centre RMS, radius bias and RMS, and detect_leds time per frame (median, p90;
+one thread).
 """
 
 from __future__ import annotations
