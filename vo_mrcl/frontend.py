@@ -72,6 +72,7 @@ class FrontEndSettings:
     radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
     pixel_sigma_floor_px: float = 0.005  # added to the fit sigma (calibrated on simulated images)
     saturated_dn: float = 250.0  # a band mean at least this is clipped (uint8 images)
+    row_time_min_leds: int = 3  # decoded LEDs before a measured row time replaces the camera's
 
     def __post_init__(self) -> None:
         checks = {
@@ -88,6 +89,7 @@ class FrontEndSettings:
             "period_sigma_floor": self.period_sigma_floor > 0,
             "min_id_confidence": 0 <= self.min_id_confidence <= 1,
             "min_period_chi2": self.min_period_chi2 >= 0,
+            "row_time_min_leds": self.row_time_min_leds >= 1,
             "radius_height_tolerance": self.radius_height_tolerance > 0,
             "pixel_sigma_floor_px": self.pixel_sigma_floor_px >= 0,
         }
@@ -118,6 +120,7 @@ class StripeDecode:
     confidence: float  # posterior of the best candidate, 0..1
     best_id: int  # the nearest candidate even when ambiguous (0 if none)
     transitions: int
+    sigma_rows: float = NAN  # of period_rows
 
 
 @dataclass(frozen=True)
@@ -136,6 +139,7 @@ class Detection:
     led_id: int
     id_confidence: float
     stripe_period_rows: float
+    stripe_period_sigma_rows: float
     position_camera_m: FloatArray
     pixel_covariance: FloatArray
     height_from_radius_m: float
@@ -778,12 +782,12 @@ def match_period(
             for i, err in errors.items() if abs(err) <= tol}
     best = min(errors, key=lambda i: abs(errors[i]))
     if not like:
-        return StripeDecode(period, 0, 0.0, 0, transitions)
+        return StripeDecode(period, 0, 0.0, 0, transitions, sigma)
     outlier = math.exp(-0.5 * (tol / rel_sigma) ** 2)
     total = sum(like.values()) + outlier
     conf = like[best] / total
     led_id = best if conf >= settings.min_id_confidence else 0
-    return StripeDecode(period, led_id, conf, best, transitions)
+    return StripeDecode(period, led_id, conf, best, transitions, sigma)
 
 
 @dataclass(frozen=True)
@@ -1078,11 +1082,102 @@ def _detect_in_roi(
     cov = np.nan_to_num(fit.covariance, nan=1.0) + np.eye(2) * floor2
     return Detection(
         u=u, v=v, radius_px=r, led_id=ident.led_id, id_confidence=ident.confidence,
-        stripe_period_rows=ident.period_rows, position_camera_m=pos, pixel_covariance=cov,
+        stripe_period_rows=ident.period_rows, stripe_period_sigma_rows=ident.sigma_rows,
+        position_camera_m=pos, pixel_covariance=cov,
         height_from_radius_m=height_radius, height_from_map_m=height_map,
         radius_consistent=consistent, contrast_dn=plateau - background,
         transitions=ident.transitions,
     )
+
+
+# --- row time from the stripes -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RowTimeEstimate:
+    """A camera's row time measured from the stripe periods of decoded LEDs (``1 / (f P)``)."""
+
+    row_time_s: float
+    sigma_s: float
+    leds_used: int
+    nominal_s: float  # the scenario's value
+
+    @property
+    def relative_error(self) -> float:
+        """(nominal - measured) / measured: how much the scenario's value is too long."""
+        return self.nominal_s / self.row_time_s - 1.0
+
+
+@dataclass
+class RowTimeTracker:
+    """Running weighted mean of ``log(row_time / nominal)`` over decoded LEDs, with a 4-sigma
+    gate once five are in (a blemish or a reflection does not drag it)."""
+
+    nominal_s: float
+    min_rel_sigma: float = 0.002  # one LED's relative period sigma never believed below this
+    sum_w: float = 0.0
+    sum_wx: float = 0.0
+    sum_wxx: float = 0.0
+    count: int = 0
+
+    def add(self, detections: list[Detection], leds: Mapping[int, Led]) -> None:
+        """Fold in every decoded detection with a finite period sigma."""
+        for d in detections:
+            led = leds.get(d.led_id) if d.led_id else None
+            if led is None or not (d.stripe_period_sigma_rows > 0):
+                continue
+            x = math.log(1.0 / (led.frequency_hz * d.stripe_period_rows) / self.nominal_s)
+            rel = max(d.stripe_period_sigma_rows / d.stripe_period_rows, self.min_rel_sigma)
+            if self.count >= 5:
+                mean = self.sum_wx / self.sum_w
+                if abs(x - mean) > 4.0 * math.hypot(rel, 1.0 / math.sqrt(self.sum_w)):
+                    continue
+            w = 1.0 / rel**2
+            self.sum_w, self.sum_wx, self.sum_wxx = (self.sum_w + w, self.sum_wx + w * x,
+                                                     self.sum_wxx + w * x * x)
+            self.count += 1
+
+    def estimate(self) -> RowTimeEstimate | None:
+        """The mean, its sigma scaled up by the scatter when that is larger; None if empty."""
+        if self.count == 0:
+            return None
+        mean = self.sum_wx / self.sum_w
+        sigma = 1.0 / math.sqrt(self.sum_w)
+        if self.count > 1:
+            chi2 = max(self.sum_wxx - self.sum_w * mean**2, 0.0) / (self.count - 1)
+            sigma *= max(1.0, math.sqrt(chi2))
+        row_time = self.nominal_s * math.exp(mean)
+        return RowTimeEstimate(row_time, row_time * sigma, self.count, self.nominal_s)
+
+
+def corrected_camera(camera: Camera, estimate: RowTimeEstimate | None,
+                     settings: FrontEndSettings) -> Camera:
+    """The camera with the measured row time when it rests on enough LEDs and differs from
+    the camera's by more than twice its sigma; else the camera as given."""
+    if estimate is None or estimate.leds_used < settings.row_time_min_leds:
+        return camera
+    if abs(estimate.row_time_s - camera.row_time_s) <= 2.0 * estimate.sigma_s:
+        return camera
+    return replace(camera, row_time_s=estimate.row_time_s)
+
+
+def detect_leds_timed(
+    grey: np.ndarray,
+    camera: Camera,
+    leds: Mapping[int, Led],
+    settings: FrontEndSettings | None = None,
+) -> tuple[list[Detection], RowTimeEstimate | None]:
+    """:func:`detect_leds`, then the row time measured from this image's decoded LEDs; if it
+    is significantly off the camera's, the image is decoded again with it."""
+    settings = settings or FrontEndSettings()
+    found = detect_leds(grey, camera, leds, settings)
+    tracker = RowTimeTracker(camera.row_time_s)
+    tracker.add(found, leds)
+    estimate = tracker.estimate()
+    better = corrected_camera(camera, estimate, settings)
+    if better is not camera:
+        found = detect_leds(grey, better, leds, settings)
+    return found, estimate
 
 
 # --- log to log ----------------------------------------------------------------------------------
@@ -1100,6 +1195,7 @@ class DetectSummary:
     replaced_led_messages: int = 0  # input /<robot>/led messages of robots whose images we read
     per_robot: dict[str, int] = field(default_factory=dict)  # detections per robot
     skipped_robots: list[str] = field(default_factory=list)  # images of robots not in scenario
+    row_time: dict[str, RowTimeEstimate] = field(default_factory=dict)  # measured, per robot
     detect_s: float = 0.0  # time in detect_leds
     elapsed_s: float = 0.0
 
@@ -1122,13 +1218,16 @@ def detect_log(
     Every message is copied through unchanged except the input's ``/<robot>/led`` messages of
     robots whose images are processed (the new ones replace them). The input's embedded
     scenario is carried over (else ``scenario`` is embedded). ``progress(done, total)`` is
-    called per message (total is 0 for an unindexed log).
+    called per message (total is 0 for an unindexed log). Each robot's row time is measured
+    from the stripes as the log goes (:class:`RowTimeTracker`), used once it differs
+    significantly from the scenario's, and reported in the summary.
     """
     settings = settings or FrontEndSettings()
     in_path, out_path = Path(in_path), Path(out_path)
     if in_path.resolve() == out_path.resolve():
         raise FrontEndError(f"{out_path}: is the input log; give another output path")
     summary = DetectSummary()
+    trackers: dict[str, RowTimeTracker] = {}
     start = time.perf_counter()
     with LogReader(in_path) as reader:
         topics = reader.topics()
@@ -1150,7 +1249,7 @@ def detect_log(
                     for record in reader.decode(schema, channel, message):
                         assert isinstance(record, Image)
                         _detect_image(record, channel.topic, scenario, settings, writer, summary,
-                                      in_path)
+                                      in_path, trackers)
                 else:
                     writer.copy_raw(schema, channel, message)
                     summary.copied_messages += 1
@@ -1169,8 +1268,12 @@ def _detect_image(
     writer: LogWriter,
     summary: DetectSummary,
     path: Path,
+    trackers: dict[str, RowTimeTracker],
 ) -> None:
-    camera = scenario.robot(image.robot).camera
+    """Detect the LEDs of one image with the row time measured so far, and fold them in."""
+    nominal = scenario.robot(image.robot).camera
+    tracker = trackers.setdefault(image.robot, RowTimeTracker(nominal.row_time_s))
+    camera = corrected_camera(nominal, tracker.estimate(), settings)
     grey = image.grey()
     t0 = time.perf_counter()
     try:
@@ -1178,6 +1281,10 @@ def _detect_image(
     except FrontEndError as err:
         raise FrontEndError(f"{path}: {topic} at {image.stamp_ns} ns: {err}") from err
     summary.detect_s += time.perf_counter() - t0
+    tracker.add(found, scenario.leds)
+    estimate = tracker.estimate()
+    if estimate is not None:
+        summary.row_time[image.robot] = estimate
     summary.images += 1
     for det in found:
         writer.write(det.to_observation(image.robot, image.stamp_ns, scenario.leds))

@@ -123,6 +123,12 @@ def detect(log_path: Path, out_path: Path, *, scenario_path: Path | None, overwr
     if s.inconsistent:
         warnings.append(f"{s.inconsistent} decoded LEDs have an image radius (eq. 3) that "
                         "disagrees with the map height: wrong IDs or reflections?")
+    for robot, rt in s.row_time.items():
+        if abs(rt.row_time_s - rt.nominal_s) > 2.0 * rt.sigma_s:
+            warnings.append(f"{robot}: the stripes of {rt.leds_used} LEDs give a row time of "
+                            f"{rt.row_time_s:.5e} s (+-{rt.sigma_s:.1e}), the scenario's is "
+                            f"{rt.nominal_s:.5e} s ({100 * rt.relative_error:+.2f} %); the "
+                            "measured one was used: set [camera] row_time to it")
     return JobSummary(line, warnings)
 
 
