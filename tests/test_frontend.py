@@ -10,22 +10,35 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from tool_modules import load_tool
 
 from vo_mrcl.errors import FrontEndError
 from vo_mrcl.frontend import (
     FrontEndSettings,
+    StripeDecode,
+    clean_saturated_rows,
+    combine_decodes,
+    decode_period_fit,
     decode_stripes,
     detect_leds,
+    detect_leds_timed,
     detect_log,
+    ellipse_centre_offset_px,
     find_candidates,
+    fit_stripe_period,
     match_period,
     measure_disk,
+    normalized_profile,
     position_camera,
     row_profile,
+    saturated_radius,
+    stripe_periods_rows,
     stripe_transitions,
 )
+from vo_mrcl.geometry import quat_to_rotation, rotation_to_quat
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.records import Image, LedObservation, Odometry
+from vo_mrcl.render import ImageFormation, project_led, render_image
 from vo_mrcl.scenario import Camera, load_scenario, parse_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -356,3 +369,226 @@ def test_heavy_blur_and_noise_near_black_still_decode(small, phase):
     dets = detect_leds(img, cam, small.leds)
     assert len(dets) == 1 and dets[0].led_id == 2
     assert abs(dets[0].u - 160.0) < 0.3 and abs(dets[0].v - 120.0) < 0.3
+
+
+# --- few stripes, saturation, geometry of real cameras, row time ---------------------------------
+
+
+def square_profile(period: float, rows: int, phase: float, noise: float, seed: int = 0,
+                   lit: float = 150.0, dark: float = 10.0) -> np.ndarray:
+    """A row profile of a 50 % square wave (exposure of one row) with Gaussian noise."""
+    fine = (np.arange(rows * 16) + 0.5) / 16.0
+    on = ((fine + phase) % period) < 0.5 * period
+    duty = on.reshape(rows, 16).mean(axis=1)
+    rng = np.random.default_rng(seed)
+    return dark + (lit - dark) * duty + noise * rng.standard_normal(rows)
+
+
+def test_period_fit_on_three_stripes_and_its_sigma_follows_the_rows():
+    settings = FrontEndSettings()
+    periods = {1: 3.0, 2: 3.6, 3: 4.32, 4: 5.18}  # neighbours 20 % apart
+    errors, sigmas = [], []
+    for seed in range(20):
+        prof = square_profile(3.6, 12, 0.37 * seed, noise=4.0, seed=seed)  # 3.3 periods
+        fit = fit_stripe_period(normalized_profile(prof, 10.0, list(periods.values())),
+                                (0, 12), periods, settings)
+        assert fit is not None
+        errors.append(fit.period_rows - 3.6)
+        sigmas.append(fit.sigma_rows)
+        assert decode_period_fit(fit, periods, settings).led_id in (0, 2)  # never wrong
+        assert decode_period_fit(fit, periods, settings).led_id == 2 or seed > 17
+    z = np.array(errors) / np.array(sigmas)
+    assert np.sqrt(np.mean(z**2)) < 2.0  # the sigma is honest
+    assert np.median(sigmas) / 3.6 < 0.02  # 2 % from 12 rows: enough for 20 % spacing
+    long = [fit_stripe_period(normalized_profile(square_profile(3.6, 48, 0.1 * s, 4.0, s),
+                                                 10.0, list(periods.values())),
+                              (0, 48), periods, settings).sigma_rows for s in range(10)]
+    assert 3.0 < np.median(sigmas) / np.median(long) < 16.0  # N^-1.5: 8 for 4x the rows
+
+
+def test_period_fit_leaves_two_plausible_leds_undecoded():
+    settings = FrontEndSettings()
+    periods = {1: 3.6, 2: 3.75}  # 4 % apart: 12 rows cannot tell them apart
+    for seed in range(10):
+        prof = square_profile(3.6, 12, 0.3 * seed, noise=4.0, seed=seed)
+        fit = fit_stripe_period(normalized_profile(prof, 10.0, [3.6, 3.75]), (0, 12), periods,
+                                settings)
+        dec = decode_period_fit(fit, periods, settings)
+        assert dec.led_id == 0 and dec.best_id in (1, 2)
+
+
+def test_combine_decodes_never_picks_a_side():
+    a = StripeDecode(25.0, 1, 0.99, 1, 6, 0.1)
+    b = StripeDecode(14.0, 2, 0.99, 2, 0, 0.1)
+    none = StripeDecode(math.nan, 0, 0.0, 0, 1)
+    assert combine_decodes(a, b).led_id == 0
+    assert combine_decodes(a, none).led_id == 1
+    assert combine_decodes(none, b).led_id == 2
+    assert combine_decodes(a, replace(a, transitions=0)).led_id == 1
+
+
+SMALL_LED_TOML = SMALL_TOML.replace("radius = 0.25", "radius = 0.06").replace(
+    "frequency = 400.0", "frequency = 2500.0").replace("frequency = 700.0", "frequency = 2000.0"
+    ).replace("exposure = 2.0e-4", "exposure = 1.0e-4")
+
+
+def test_small_led_with_four_stripes_decodes():
+    """r = 7.2 px, stripe periods 4 and 5 rows: under 4 periods across the disk."""
+    scen = parse_scenario(SMALL_LED_TOML, source="small_led.toml")
+    cam = scen.robots[0].camera
+    decoded = 0
+    for k, phase in enumerate(np.linspace(0.0, 4e-4, 8, endpoint=False)):
+        freq = 2500.0 if k % 2 else 2000.0
+        img = synth(cam, [(100.3 + 7 * k, 120.6, 7.2, freq, phase)], noise=2.0, blur=0.5,
+                    seed=k)
+        dets = detect_leds(img, cam, scen.leds)
+        assert len(dets) == 1
+        assert dets[0].led_id in (0, 1 if freq == 2500.0 else 2)  # never wrong
+        decoded += dets[0].led_id != 0
+    assert decoded >= 7
+
+
+def fine_disk(shape: tuple[int, int], u: float, v: float, r: float, gain: float, blur: float,
+              ambient: float = 5.0, noise: float = 1.0, seed: int = 0) -> np.ndarray:
+    """An unstriped disk, blurred on a 4x finer grid and averaged over each pixel, clipped."""
+    n = 4
+    off = (np.arange(n) + 0.5) / n - 0.5
+    ys = (np.arange(shape[0])[:, None] + off).ravel()
+    xs = (np.arange(shape[1])[:, None] + off).ravel()
+    inside = ((xs[None, :] - u) ** 2 + (ys[:, None] - v) ** 2 <= r * r).astype(np.float32)
+    fine = cv2.GaussianBlur(inside * gain, (0, 0), blur * n) if blur > 0 else inside * gain
+    light = fine.reshape(shape[0], n, shape[1], n).mean(axis=(1, 3))
+    rng = np.random.default_rng(seed)
+    return np.clip(np.rint(ambient + light + noise * rng.standard_normal(shape)), 0, 255)
+
+
+@pytest.mark.parametrize(("gain", "blur"), [(600.0, 0.7), (1500.0, 1.5), (900.0, 0.0)])
+def test_saturated_radius_is_unbiased_where_the_half_level_chord_is_not(gain, blur):
+    u, v, r = 60.3, 58.7, 40.0
+    A = fine_disk((120, 120), u, v, r, gain, blur, seed=int(gain)).astype(np.float32)
+    rows = np.arange(round(v - 0.9 * r), round(v + 0.9 * r) + 1)
+    chord = measure_disk(A, 5.0, 255.0, [1000.0], FrontEndSettings())
+    assert chord is not None
+    fitted = saturated_radius(A, chord.u, chord.v, chord.radius_px, rows, 5.0)
+    assert fitted is not None and abs(fitted - r) < 0.1
+    if blur > 0:
+        assert chord.radius_px - r > 0.3  # why the fit: the clipped edge's half level is outside
+
+
+def test_clean_saturated_rows_keep_away_from_stripe_edges():
+    profile = np.full(100, 255.0)
+    profile[40:50] = 30.0  # a dark stripe
+    rows = clean_saturated_rows(profile, 50.0, 50.0, 2.0, 250.0)
+    assert rows.size and not np.any((rows >= 34) & (rows < 56))  # exposure 2 + 4 rows each side
+
+
+def test_centre_under_distortion_tilt_and_readout_motion():
+    """Rendered by vo_mrcl.render (its own geometry): the centre is the LED's projection at the
+    time of its own row, within 0.05 px, where the plain row fit is off by more."""
+    scen = load_scenario(REPO / "graphs" / "paper_two_robot.toml")
+    base = scen.robots[0].camera
+    a = math.radians(2.0)
+    R_tilt = quat_to_rotation((math.sin(a / 2), 0.0, 0.0, math.cos(a / 2)))
+    R_bc = quat_to_rotation(base.quat_base_camera_xyzw) @ R_tilt
+    cam = replace(base, distortion=(-0.12, 0.03, 0.0, 0.0),
+                  quat_base_camera_xyzw=tuple(float(q) for q in rotation_to_quat(R_bc)))
+    led = scen.leds[3]
+    formation = ImageFormation(read_noise_dn=0.0, electrons_per_dn=0.0, blur_sigma_px=0.7)
+
+    start = load_tool("bench_frontend").pose_for_pixel(cam, led, 420.0, 1150.0, 0.3)
+
+    def pose_at(t: float) -> np.ndarray:  # 0.5 m/s along x, turning at 2 rad/s
+        return start + np.array([0.5 * t, 0.0, 2.0 * t])
+
+    img = render_image(cam, [led], pose_at, {3: 1e-4}, formation, np.random.default_rng(0))
+    t = 0.0
+    for _ in range(8):
+        p = project_led(cam, led, pose_at(t))
+        t = p.v * cam.row_time_s + 0.5 * cam.exposure_s
+    assert p.fully_visible and math.hypot(p.u - cam.cx, p.v - cam.cy) > 600  # off-centre
+    dets = detect_leds(img, cam, scen.leds)
+    assert len(dets) == 1 and dets[0].led_id == 3
+    assert math.hypot(dets[0].u - p.u, dets[0].v - p.v) < 0.05
+    x0, y0 = round(p.u) - 130, round(p.v) - 130
+    rough = measure_disk(img[y0:y0 + 260, x0:x0 + 260].astype(np.float32), 2.0, 232.0,
+                         list(stripe_periods_rows(cam, scen.leds).values()), FrontEndSettings())
+    assert rough is not None
+    assert math.hypot(rough.u + x0 - p.u, rough.v + y0 - p.v) > 0.15
+
+
+def test_ellipse_centre_offset_of_a_tilted_camera(small):
+    cam = small.robots[0].camera
+    assert np.allclose(ellipse_centre_offset_px(cam, np.array([200.0, 50.0]), 30.0), 0.0,
+                       atol=1e-9)  # upright: the disk's image is a circle
+    a = math.radians(10.0)
+    tilted = replace(cam, quat_base_camera_xyzw=(math.sin(a / 2), 0.0, 0.0, math.cos(a / 2)))
+    off = ellipse_centre_offset_px(tilted, np.array([cam.cx, cam.cy]), 30.0)
+    # Tilt about x: the offset is along y, about r^2 / f * tan(tilt) = 0.53 px.
+    assert abs(off[0]) < 1e-6 and 0.3 < abs(off[1]) < 0.8
+
+
+def test_row_time_measured_from_the_stripes_and_used(small, tmp_path):
+    true_cam = replace(small.robots[0].camera, row_time_s=1.03e-4)  # the scenario's is 3 % short
+    src = tmp_path / "in.mcap"
+    with LogWriter(src, scenario_text=SMALL_TOML) as w:
+        for i in range(4):
+            disks = [(80.0 + 7 * i, 90.0, 30.0, 400.0, 1e-4 * i),
+                     (240.0, 150.0 - 5 * i, 30.0, 700.0, 3e-4 * i)]
+            w.write(Image.from_grey("r1", 1_000_000_000 + i, synth(true_cam, disks, seed=i)))
+    summary = detect_log(src, tmp_path / "out.mcap", small)
+    estimate = summary.row_time["r1"]
+    assert estimate.leds_used == 8
+    assert estimate.row_time_s == pytest.approx(1.03e-4, rel=0.005)
+    assert abs(estimate.row_time_s - 1.03e-4) < 3.0 * estimate.sigma_s + 1e-7
+    assert estimate.relative_error == pytest.approx(1e-4 / 1.03e-4 - 1.0, abs=0.005)
+    assert summary.decoded == 8
+    dets, single = detect_leds_timed(synth(true_cam, [(160.0, 120.0, 30.0, 400.0, 0.0)]),
+                                     small.robots[0].camera, small.leds)
+    assert single is not None and single.leds_used == 1 and dets[0].led_id == 1
+
+
+def luxapose_downscaled(k: int = 4) -> tuple[np.ndarray, Camera, list, Camera]:
+    """The real photo cropped around its LEDs and area-averaged by k (LEDs at 1/k size), its
+    camera (focal length, principal point and row time scaled), and the full photo's LEDs."""
+    photo = DATA / "luxapose" / "test_rig.jpg"
+    if not photo.exists():
+        pytest.skip(f"real data not present: {photo} (../shared/data is not shipped)")
+    scenario = load_scenario(REPO / "graphs" / "luxapose.toml")
+    cam = scenario.robots[0].camera
+    grey = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
+    x0, y0, x1, y1 = 2600, 900, 5200, 3400
+    small_img = cv2.resize(grey[y0:y1, x0:x1], ((x1 - x0) // k, (y1 - y0) // k),
+                           interpolation=cv2.INTER_AREA)
+    small_cam = replace(cam, width=small_img.shape[1], height=small_img.shape[0],
+                        fx=cam.fx / k, fy=cam.fy / k, cx=(cam.cx - x0 + 0.5) / k - 0.5,
+                        cy=(cam.cy - y0 + 0.5) / k - 0.5, row_time_s=cam.row_time_s * k)
+    full = [(d, (d.u + 0.5 - x0) / k - 0.5, (d.v + 0.5 - y0) / k - 0.5)
+            for d in detect_leds(grey, cam, scenario.leds)]
+    return small_img, small_cam, full, cam
+
+
+def test_luxapose_photo_at_quarter_size_decodes_or_abstains():
+    small_img, small_cam, full, _ = luxapose_downscaled(4)
+    scenario = load_scenario(REPO / "graphs" / "luxapose.toml")
+    assert sorted(d.led_id for d, _, _ in full) == [1, 2, 3, 4, 5]
+    dets, _ = detect_leds_timed(small_img, small_cam, scenario.leds)
+    assert len(dets) == 5
+    for d in dets:
+        truth, u, v = min(full, key=lambda f: math.hypot(f[1] - d.u, f[2] - d.v))
+        assert math.hypot(u - d.u, v - d.v) < 1.0 and 3.5 < d.radius_px < 7.0
+        assert d.led_id in (0, truth.led_id)  # never a wrong ID
+    assert sum(1 for d in dets if d.led_id) >= 3
+
+
+def test_luxapose_row_time_from_its_five_leds():
+    photo = DATA / "luxapose" / "test_rig.jpg"
+    if not photo.exists():
+        pytest.skip(f"real data not present: {photo} (../shared/data is not shipped)")
+    scenario = load_scenario(REPO / "graphs" / "luxapose.toml")
+    grey = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
+    dets, estimate = detect_leds_timed(grey, scenario.robots[0].camera, scenario.leds)
+    assert sorted(d.led_id for d in dets) == [1, 2, 3, 4, 5]
+    assert estimate is not None and estimate.leds_used == 5
+    # Measured: about 1 % longer than the README's 1 / 47540 s, to a few tenths of a percent.
+    assert 0.003 < -estimate.relative_error < 0.02
+    assert estimate.sigma_s / estimate.row_time_s < 0.005

@@ -193,3 +193,32 @@ def test_formation_from_settings():
         ImageFormation(supersampling=0)
     with pytest.raises(ScenarioError, match="read_noise_dn"):
         ImageFormation(read_noise_dn=-1.0)
+
+
+def test_fine_blur_gives_the_blurred_edge_of_a_continuous_gaussian(paper):
+    """A big disk's rim across the centre row against the pixel integral of a Gaussian-blurred
+    step (by hand: the box of one pixel over Phi is psi(z) = z Phi(z) + phi(z))."""
+    base = paper.robots[0].camera
+    led = Led(1, (0.0, 0.0, 2.7), 0.3, 1000.0)  # 300 px in radius
+    cam = replace(base, exposure_s=1.0 / led.frequency_hz)  # no stripes: 50 % everywhere
+    sigma = 0.6
+    fine = replace(CLEAN, blur_sigma_px=sigma, fine_blur=4, supersampling=1)
+    img = render_image(cam, [led], still([0.0, 0.0, 0.0]), {}, fine, np.random.default_rng(0))
+    p = project_led(cam, led, np.zeros(3))
+    row = round(p.v)
+    rim = p.u + math.sqrt(p.radius_px**2 - (row - p.v) ** 2)
+
+    def psi(z: float) -> float:
+        return z * 0.5 * (1 + math.erf(z / math.sqrt(2))) + math.exp(-0.5 * z * z) / math.sqrt(
+            2 * math.pi)
+
+    cols = np.arange(math.floor(rim) - 2, math.floor(rim) + 4)
+    level = 0.5 * CLEAN.led_gain
+    expected = [level * sigma * (psi((rim - c + 0.5) / sigma) - psi((rim - c - 0.5) / sigma))
+                for c in cols]
+    np.testing.assert_allclose(img[row, cols], expected, atol=0.02 * level + 0.5)
+    coarse = replace(fine, fine_blur=1, supersampling=8)
+    img1 = render_image(cam, [led], still([0.0, 0.0, 0.0]), {}, coarse, np.random.default_rng(0))
+    tail = cols[np.array(expected) < 0.1 * level]
+    assert np.max(np.abs(img1[row, tail] - np.array(expected)[np.isin(cols, tail)])) > \
+        np.max(np.abs(img[row, tail] - np.array(expected)[np.isin(cols, tail)]))
