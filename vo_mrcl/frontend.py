@@ -207,7 +207,7 @@ def _background(small: np.ndarray) -> _Background:
     The sigma is the larger of the MAD's and the upper half's spread (the 84th percentile less
     the median): a dark background's noise is clipped at 0 from below, never from above.
     """
-    hist = np.bincount(small.ravel(), minlength=256).astype(np.float64)
+    hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().astype(np.float64)
     cdf = np.cumsum(hist)
     half = 0.5 * cdf[-1]
     median = float(np.searchsorted(cdf, half))
@@ -228,12 +228,13 @@ def find_candidates(
     """Stage 1: padded full-resolution ROIs ``(x0, y0, x1, y1)`` (exclusive ends) of LED blobs."""
     H, W = grey.shape
     k = subsample_factor(camera, leds, settings)
-    if k > 1:
-        small = cv2.resize(grey, (max(1, W // k), max(1, H // k)), interpolation=cv2.INTER_AREA)
+    if k > 1:  # whole k x k blocks: OpenCV's integer-factor area average is the fast one
+        small = cv2.resize(grey[:max(k, H // k * k), :max(k, W // k * k)],
+                           (max(1, W // k), max(1, H // k)), interpolation=cv2.INTER_AREA)
     else:
         small = grey
-    sh, sw = small.shape
-    sx, sy = W / sw, H / sh
+    sh = small.shape[0]
+    sx = sy = float(k)  # a subsampled pixel is a whole k x k block
     bg = _background(small)
     thr = bg.level + max(0.5 * settings.min_contrast_dn, settings.threshold_sigma * bg.sigma)
     mask = (small > thr).astype(np.uint8)
@@ -245,7 +246,12 @@ def find_candidates(
     kh = max(3, min(kh, sh))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((kh, 1), np.uint8))
     mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-    _, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    # Labelling costs per pixel: only the box around the (sparse) blobs is labelled.
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    _, _, stats, _ = cv2.connectedComponentsWithStats(mask[by:by + bh, bx:bx + bw],
+                                                      connectivity=8)
+    stats[:, 0] += bx
+    stats[:, 1] += by
     min_diam_small = 2.0 * settings.min_radius_px / max(sx, sy)
     rois = []
     for x, y, w, h, area in stats[1:]:
@@ -584,6 +590,32 @@ def saturated_radius(
     if not (math.isfinite(r) and abs(r - radius_px) < 0.2 * radius_px + 2):
         return None
     return float(r)
+
+
+def saturated_refit(
+    A: np.ndarray, fit: DiskFit, profile: np.ndarray, background: float, exposure_rows: float,
+    settings: FrontEndSettings,
+) -> DiskFit:
+    """A clipped disk's fit redone on its clean rows (:func:`clean_saturated_rows`) alone.
+
+    A clipped row's half-level chord lies outside the rim by an amount that grows with the
+    row's unclipped level, which is lower at stripe edges; on clean rows it is the same for
+    every row, so their chord ends are concentric with the rim and give the centre, and the
+    rim model (:func:`saturated_radius`) gives the radius. The fit is kept where they fail.
+    """
+    clean = clean_saturated_rows(profile, fit.v, fit.radius_px, exposure_rows,
+                                 settings.saturated_dn)
+    keep = np.isin(np.round(fit.edges_px[:, 1]).astype(int), clean)
+    u, v = fit.u, fit.v
+    if keep.sum() >= 12:
+        centre = fit_conic_centre(fit.edges_px[keep])
+        if centre is not None and math.hypot(centre[0] - u, centre[1] - v) < 0.1 * fit.radius_px:
+            u, v = float(centre[0]), float(centre[1])
+    r = saturated_radius(A, u, v, fit.radius_px, clean, background)
+    if r is None:
+        return fit
+    edges = fit.edges_px[keep] if keep.sum() >= 12 else fit.edges_px
+    return replace(fit, u=u, v=v, radius_px=r, edges_px=edges)
 
 
 # --- stage 3: ID ---------------------------------------------------------------------------------
@@ -1045,6 +1077,10 @@ def _detect_in_roi(
     fit = measure_disk(A, background, plateau, list(periods.values()), settings)
     if fit is None:
         return None
+    profile = row_profile(A, fit.u, fit.v, fit.radius_px)
+    if plateau >= settings.saturated_dn:
+        fit = saturated_refit(A, fit, profile, background,
+                              camera.exposure_s / camera.row_time_s, settings)
     u, v = (float(c) for c in disk_centre(camera, fit, (x0, y0)))
     r = fit.radius_px
     m = settings.border_margin_px
@@ -1052,11 +1088,6 @@ def _detect_in_roi(
             or v + r > H - 1 - m:
         return None
     noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
-    profile = row_profile(A, fit.u, fit.v, r)
-    if plateau >= settings.saturated_dn:
-        clean = clean_saturated_rows(profile, fit.v, r, camera.exposure_s / camera.row_time_s,
-                                     settings.saturated_dn)
-        r = saturated_radius(A, fit.u, fit.v, r, clean, background) or r
     edges = stripe_transitions(profile, background, noise, fit.v, r, list(periods.values()),
                                settings)
     rows = stripe_rows(profile, background, noise, fit.v, r, list(periods.values()), settings)
