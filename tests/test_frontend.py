@@ -15,6 +15,7 @@ from tool_modules import load_tool
 from vo_mrcl.errors import FrontEndError
 from vo_mrcl.frontend import (
     FrontEndSettings,
+    PeriodFit,
     StripeDecode,
     clean_saturated_rows,
     combine_decodes,
@@ -425,6 +426,11 @@ def test_combine_decodes_never_picks_a_side():
     assert combine_decodes(a, none).led_id == 1
     assert combine_decodes(none, b).led_id == 2
     assert combine_decodes(a, replace(a, transitions=0)).led_id == 1
+    # The fit's evidence: the edges' LED ruled out (a missed stripe doubles the period).
+    fit = PeriodFit(14.0, 0.1, 0.4, 30, {1: 20.0, 2: 0.0})
+    assert combine_decodes(a, none, fit).led_id == 0
+    assert combine_decodes(a, b, fit).led_id == 0  # ruled out, but not four times over
+    assert combine_decodes(a, b, replace(fit, chi2_by_id={1: 80.0, 2: 0.0})).led_id == 2
 
 
 SMALL_LED_TOML = SMALL_TOML.replace("radius = 0.25", "radius = 0.06").replace(

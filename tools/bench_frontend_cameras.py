@@ -230,7 +230,7 @@ def report(results: dict) -> str:
     head = (f"{'class':10s} {'vis':>5s} {'fp':>3s} {'wrong':>5s} {'dec%':>7s} {'n>=3':>5s} "
             f"{'dec%>=3':>8s} "
             f"{'c.rms':>6s} {'c.max':>6s} {'r.bias':>7s} {'r.rms':>6s} {'ms.med':>7s} "
-            f"{'ms.p90':>7s}")
+            f"{'ms.p90':>7s} {'cpu.med':>7s}")
     lines = [head]
     for name, s in results["classes"].items():
         lines.append(
@@ -238,7 +238,8 @@ def report(results: dict) -> str:
             f"{100 * s['decoded_rate']:7.2f} "
             f"{s['spans_3_periods']:5d} {100 * s['decoded_rate_3_periods']:8.2f} "
             f"{s['centre_rms_px']:6.3f} {s['centre_max_px']:6.3f} {s['radius_bias_px']:+7.3f} "
-            f"{s['radius_rms_px']:6.3f} {s['ms_median']:7.2f} {s['ms_p90']:7.2f}")
+            f"{s['radius_rms_px']:6.3f} {s['ms_median']:7.2f} {s['ms_p90']:7.2f} "
+            f"{s['cpu_ms_median']:7.2f}")
     return "\n".join(lines)
 
 

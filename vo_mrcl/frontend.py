@@ -944,15 +944,28 @@ def decode_period_fit(
     return dec
 
 
-def combine_decodes(edges: StripeDecode, fitted: StripeDecode) -> StripeDecode:
-    """One ID from the edge-line decode and the sinusoid-fit decode: either decides alone (the
-    edges are best on many sharp stripes, the fit on few); when both decide for different
-    LEDs, neither does."""
+def combine_decodes(
+    edges: StripeDecode, fitted: StripeDecode, fit: PeriodFit | None = None,
+    settings: FrontEndSettings | None = None,
+) -> StripeDecode:
+    """One ID from the edge-line decode and the sinusoid-fit decode (with the fit's evidence).
+
+    Either decides alone (the edges are best on many sharp stripes, the fit on few), except
+    that the edges' LED must not be ruled out by the fit (``min_period_chi2``): on stripes a
+    few rows apart the edges can miss every other stripe and find a consistent, wrong period.
+    When both decide for different LEDs, the fit wins only if it rules the edges' LED out four
+    times over; else neither decides.
+    """
+    settings = settings or FrontEndSettings()
+    chi2_edges = fit.chi2_by_id.get(edges.led_id, 0.0) if fit is not None else 0.0
     if edges.led_id and fitted.led_id and edges.led_id != fitted.led_id:
-        return replace(edges, led_id=0)
-    if edges.led_id or not fitted.led_id:
-        return edges if edges.led_id or math.isfinite(edges.period_rows) else fitted
-    return fitted
+        return fitted if chi2_edges >= 4.0 * settings.min_period_chi2 else replace(fitted,
+                                                                                   led_id=0)
+    if fitted.led_id:
+        return fitted
+    if edges.led_id:
+        return replace(edges, led_id=0) if chi2_edges >= settings.min_period_chi2 else edges
+    return edges if math.isfinite(edges.period_rows) else fitted
 
 
 def stripe_rows(
@@ -1094,7 +1107,7 @@ def _detect_in_roi(
     period_fit = fit_stripe_period(normalized_profile(profile, background, list(periods.values())),
                                    rows, periods, settings)
     ident = combine_decodes(decode_stripes(edges, periods, settings),
-                            decode_period_fit(period_fit, periods, settings))
+                            decode_period_fit(period_fit, periods, settings), period_fit, settings)
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
     radii = {led_.radius_m for led_ in leds.values()}
