@@ -7,24 +7,35 @@ Stages, each a function of its own so that it can be tested on small synthetic i
    vertical kernel as long as the longest half period the scenario's LEDs can draw; each
    connected blob whose fill matches a disk template is a candidate, mapped back to a padded
    ROI at full resolution.
-2. **Geometry** (:func:`measure_disk`): the stripes cut the disk, so the intensity centroid is
-   biased. Each fully lit row gives a sub-pixel chord (left and right half-level crossings of
-   that row's own plateau); the chord midpoints give ``u`` and the chord half-widths
-   ``w(y)^2 = r^2 - (y - v)^2`` give ``v`` and ``r`` by linear least squares. Disks that reach
-   the image border are rejected (contract rule 8).
-3. **ID** (:func:`stripe_transitions`, :func:`decode_stripes`): the row profile over the LED's
-   central columns is split into lit and dark runs with a low threshold (a dim stripe of a
-   bloomed real LED still counts); each run boundary inside the LED is placed where the profile
-   crosses the mean of its two runs; the edges are fitted by a line whose slope is half the
-   stripe period ``1 / (f * row_time)`` rows, and the period is matched to the scenario's LED
-   frequencies with a tolerance and a posterior confidence (``led_id = 0`` when ambiguous).
+2. **Geometry** (:func:`measure_disk`, :func:`disk_centre`): the stripes cut the disk, so the
+   intensity centroid is biased. Each fully lit row gives a sub-pixel chord (left and right
+   half-level crossings of that row's own plateau); the chord midpoints give ``u`` and the
+   chord half-widths ``w(y)^2 = r^2 - (y - v)^2`` give ``v`` and ``r`` by linear least
+   squares. The centre is then refined by an ellipse through the undistorted chord ends
+   (readout motion shears and stretches the disk, distortion bends it), corrected for a
+   tilted camera's ellipse offset and distorted back. A clipped disk (:func:`saturated_refit`)
+   is measured on its clean rows, its radius by a model of the clipped, blurred rim (the
+   half-level chord of a clipped edge lies outside the rim). Disks that reach the image border
+   are rejected (contract rule 8).
+3. **ID** (:func:`stripe_transitions`, :func:`decode_stripes`, :func:`fit_stripe_period`,
+   :func:`combine_decodes`): the row profile over the LED's central columns is split into lit
+   and dark runs with a low threshold (a dim stripe of a bloomed real LED still counts); each
+   run boundary inside the LED is placed where the profile crosses the mean of its two runs;
+   the edges are fitted by a line whose slope is half the stripe period ``1 / (f * row_time)``
+   rows. Independently, a sinusoid scanned over frequency is fitted to the envelope-normalized
+   profile, with a Cramer-Rao sigma (so few stripes still decode) and the chi-square of every
+   mapped LED's period. Each period is matched to the scenario's LED frequencies with a
+   tolerance and a posterior confidence; ``led_id = 0`` when two LEDs stay plausible or the
+   two decodes disagree.
 4. **Position** (:func:`position_camera`): eqs. (1)-(5) in the contract's optical frame (x right,
    y down, z along the optical axis): the ray through the undistorted centre is scaled so that
    the point lies at the LED's known height above the camera (eq. 4 with the camera height from
    the extrinsic); eq. (3) ``H = f R / r`` is kept as a consistency check.
 
 :func:`detect_leds` runs the stages on one image; :func:`detect_log` runs them on every image of
-a log and writes one ``/<robot>/led`` message per detected LED.
+a log and writes one ``/<robot>/led`` message per detected LED. The camera's row time is
+measured from the decoded stripes (:class:`RowTimeTracker`) and used once it is significantly
+off the scenario's (:func:`detect_leds_timed` does so within one image).
 """
 
 from __future__ import annotations
@@ -1055,6 +1066,26 @@ def detect_leds(
     return found
 
 
+def identify(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> StripeDecode:
+    """Stage 3 on one LED's row profile: the edge decode and the sinusoid-fit decode, combined
+    (:func:`combine_decodes`)."""
+    plist = list(periods.values())
+    edges = stripe_transitions(profile, background, noise_dn, v, radius_px, plist, settings)
+    rows = stripe_rows(profile, background, noise_dn, v, radius_px, plist, settings)
+    fit = fit_stripe_period(normalized_profile(profile, background, plist), rows, periods,
+                            settings)
+    return combine_decodes(decode_stripes(edges, periods, settings),
+                           decode_period_fit(fit, periods, settings), fit, settings)
+
+
 def _detect_in_roi(
     grey: np.ndarray,
     roi: tuple[int, int, int, int],
@@ -1101,13 +1132,7 @@ def _detect_in_roi(
             or v + r > H - 1 - m:
         return None
     noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
-    edges = stripe_transitions(profile, background, noise, fit.v, r, list(periods.values()),
-                               settings)
-    rows = stripe_rows(profile, background, noise, fit.v, r, list(periods.values()), settings)
-    period_fit = fit_stripe_period(normalized_profile(profile, background, list(periods.values())),
-                                   rows, periods, settings)
-    ident = combine_decodes(decode_stripes(edges, periods, settings),
-                            decode_period_fit(period_fit, periods, settings), period_fit, settings)
+    ident = identify(profile, background, noise, fit.v, r, periods, settings)
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
     radii = {led_.radius_m for led_ in leds.values()}
