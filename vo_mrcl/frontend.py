@@ -872,11 +872,14 @@ def _correlation_inflation(t: np.ndarray, x: np.ndarray, omega: float, beta: np.
                            ) -> float:
     """Variance inflation ``(1 + rho) / (1 - rho)`` for the lag-1 correlation rho of the fit's
     residuals: a square wave's harmonics and a bloom's shape leave smooth residuals, which
-    carry fewer independent samples than rows."""
+    carry fewer independent samples than rows. A correlation within two sigmas of zero (white
+    noise) is taken as zero."""
     res = x - _sinusoid_design(t, np.array([omega]))[0] @ beta
     den = float(res @ res)
     rho = float(res[1:] @ res[:-1]) / den if den > 0 else 0.0
-    rho = min(max(rho, 0.0), 0.9)
+    if rho < 2.0 / math.sqrt(x.size):  # not significant (white noise: sigma 1 / sqrt(n))
+        return 1.0
+    rho = min(rho, 0.9)
     return (1.0 + rho) / (1.0 - rho)
 
 
@@ -988,13 +991,14 @@ def stripe_rows(
     periods_rows: list[float],
     settings: FrontEndSettings,
 ) -> tuple[int, int]:
-    """ROI rows ``[lo, hi)`` for the sinusoid fit: the LED's lit extent (a bloom shows stripes
-    beyond the fitted disk) or the disk less 1.5 rows at top and bottom, whichever is longer."""
+    """ROI rows ``[lo, hi)`` for the sinusoid fit: the disk less 1.5 rows at top and bottom,
+    or the LED's lit extent less 2 rows at either end where that is longer (a bloom shows
+    stripes beyond the fitted disk; the ends of either fade, which is not a stripe)."""
     half = max(radius_px - 1.5, 0.0)
     lo, hi = max(0, math.ceil(v - half)), min(profile.size, math.floor(v + half) + 1)
     extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
     if extent is not None:
-        lo, hi = min(lo, extent[1]), max(hi, extent[2])
+        lo, hi = min(lo, extent[1] + 2), max(hi, extent[2] - 2)
     return lo, hi
 
 
