@@ -531,15 +531,11 @@ def _edge_response(d: np.ndarray, a: np.ndarray, sigma: np.ndarray
     its derivatives by ``d`` and by ``sigma`` (the box's integral of Phi is ``psi(z) = z Phi(z)
     + phi(z)``, and ``d(sigma psi(x / sigma)) / d sigma = phi(x / sigma)``)."""
     zp, zm = (d + 0.5 * a) / sigma, (d - 0.5 * a) / sigma
-
-    def phi(z: np.ndarray) -> np.ndarray:
-        return np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
-
-    def psi(z: np.ndarray) -> np.ndarray:
-        return z * ndtr(z) + phi(z)
-
-    share = sigma / a * (psi(zp) - psi(zm))
-    return share, (ndtr(zp) - ndtr(zm)) / a, (phi(zp) - phi(zm)) / a
+    norm = 1.0 / math.sqrt(2.0 * math.pi)
+    pp, pm = norm * np.exp(-0.5 * zp * zp), norm * np.exp(-0.5 * zm * zm)
+    cp, cm = ndtr(zp), ndtr(zm)
+    share = sigma / a * (zp * cp + pp - zm * cm - pm)
+    return share, (cp - cm) / a, (pp - pm) / a
 
 
 def _rim_pixels(A: np.ndarray, u: float, v: float, radius_px: float, rows: np.ndarray
@@ -568,6 +564,7 @@ def saturated_radius(
     by about ``s Phi^-1(1 - clip / 2G)``; this model has no such bias. None if it fails."""
     if rows.size < 4:
         return None
+    rows = rows[np.linspace(0, rows.size - 1, min(rows.size, 32)).round().astype(int)]  # speed
     obs, rho, across, along = _rim_pixels(A, u, v, radius_px, rows)
     clip = float(A.max())
 
@@ -591,7 +588,7 @@ def saturated_radius(
         res_t, J_t = residuals(trial)
         if res_t @ res_t < res @ res:
             p, res, J, damping = trial, res_t, J_t, damping * 0.3
-            if abs(step[0]) < 1e-4:
+            if abs(step[0]) < 1e-3:
                 break
         else:
             damping *= 10.0
