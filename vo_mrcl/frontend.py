@@ -491,8 +491,32 @@ def ellipse_centre_offset_px(camera: Camera, centre_ideal: np.ndarray, radius_px
     return np.zeros(2) if centre is None else centre_ideal - centre
 
 
-def disk_centre(camera: Camera, fit: DiskFit, offset_px: tuple[float, float]) -> FloatArray:
-    """The LED centre's pixel (2,) from a disk fit whose ROI starts at ``offset_px``.
+def ellipse_centre_covariance(points: np.ndarray, centre: np.ndarray) -> FloatArray | None:
+    """Covariance (2, 2) of an ellipse's centre fitted to ``points`` (n, 2) whose errors are
+    along the rows (chord ends), to first order about a circle: the distance from the centre
+    is ``r + du cos a + dv sin a + e1 cos 2a + e2 sin 2a`` at the polar angle a, and a point's
+    row error moves it by ``cos a``. The error variance is that of the residuals."""
+    d = points - centre
+    a = np.arctan2(d[:, 1], d[:, 0])
+    J = np.stack([np.cos(a), np.sin(a), np.ones_like(a), np.cos(2 * a), np.sin(2 * a)], 1)
+    w = 1.0 / np.maximum(np.cos(a) ** 2, 0.1)
+    if len(points) <= 6:
+        return None
+    normal = J.T @ (J * w[:, None])
+    try:
+        inv = np.linalg.inv(normal)
+    except np.linalg.LinAlgError:
+        return None
+    rho = np.hypot(d[:, 0], d[:, 1])
+    res = rho - J @ (inv @ (J.T @ (w * rho)))
+    s2 = float(w @ res**2) / (len(points) - 5)
+    return s2 * inv[:2, :2]
+
+
+def disk_centre(camera: Camera, fit: DiskFit, offset_px: tuple[float, float]
+                ) -> tuple[FloatArray, FloatArray]:
+    """The LED centre's pixel (2,) and its covariance (2, 2) from a disk fit whose ROI starts
+    at ``offset_px``.
 
     Large disks: the chord ends are undistorted and fitted by an ellipse (motion during the
     readout shears and stretches the disk; distortion bends it), whose centre is corrected
@@ -500,13 +524,17 @@ def disk_centre(camera: Camera, fit: DiskFit, offset_px: tuple[float, float]) ->
     across them), corrected for the tilt alone.
     """
     uv = np.array([fit.u + offset_px[0], fit.v + offset_px[1]])
-    centre = None
+    centre, cov = None, fit.covariance
     if fit.radius_px >= 15.0 and len(fit.edges_px) >= 12:
-        centre = fit_conic_centre(_ideal_px(camera, fit.edges_px + np.asarray(offset_px)))
+        ideal = _ideal_px(camera, fit.edges_px + np.asarray(offset_px))
+        centre = fit_conic_centre(ideal)
+        if centre is not None:
+            ellipse_cov = ellipse_centre_covariance(ideal, centre)
+            cov = cov if ellipse_cov is None else ellipse_cov
     if centre is None or np.hypot(*(_image_px(camera, centre) - uv)) > 0.2 * fit.radius_px:
-        centre = _ideal_px(camera, uv)
+        centre, cov = _ideal_px(camera, uv), fit.covariance
     centre = centre + ellipse_centre_offset_px(camera, centre, fit.radius_px)
-    return _image_px(camera, centre)
+    return _image_px(camera, centre), cov
 
 
 def clean_saturated_rows(
@@ -1126,7 +1154,8 @@ def _detect_in_roi(
     if plateau >= settings.saturated_dn:
         fit = saturated_refit(A, fit, profile, background,
                               camera.exposure_s / camera.row_time_s, settings)
-    u, v = (float(c) for c in disk_centre(camera, fit, (x0, y0)))
+    centre, centre_cov = disk_centre(camera, fit, (x0, y0))
+    u, v = float(centre[0]), float(centre[1])
     r = fit.radius_px
     m = settings.border_margin_px
     if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
@@ -1149,7 +1178,7 @@ def _detect_in_roi(
         consistent = True
         pos = position_camera(camera, u, v, height_radius)
     floor2 = settings.pixel_sigma_floor_px ** 2
-    cov = np.nan_to_num(fit.covariance, nan=1.0) + np.eye(2) * floor2
+    cov = np.nan_to_num(centre_cov, nan=1.0) + np.eye(2) * floor2
     return Detection(
         u=u, v=v, radius_px=r, led_id=ident.led_id, id_confidence=ident.confidence,
         stripe_period_rows=ident.period_rows, stripe_period_sigma_rows=ident.sigma_rows,
