@@ -470,15 +470,21 @@ def fine_disk(shape: tuple[int, int], u: float, v: float, r: float, gain: float,
 
 @pytest.mark.parametrize(("gain", "blur"), [(600.0, 0.7), (1500.0, 1.5), (900.0, 0.0)])
 def test_saturated_radius_is_unbiased_where_the_half_level_chord_is_not(gain, blur):
-    u, v, r = 60.3, 58.7, 40.0
-    A = fine_disk((120, 120), u, v, r, gain, blur, seed=int(gain)).astype(np.float32)
-    rows = np.arange(round(v - 0.9 * r), round(v + 0.9 * r) + 1)
-    chord = measure_disk(A, 5.0, 255.0, [1000.0], FrontEndSettings())
-    assert chord is not None
-    fitted = saturated_radius(A, chord.u, chord.v, chord.radius_px, rows, 5.0)
-    assert fitted is not None and abs(fitted - r) < 0.1
+    r = 40.0
+    fitted, chords = [], []
+    for k in range(4):  # four sub-pixel positions: the mean is the bias
+        u, v = 60.3 + 0.27 * k, 58.7 - 0.19 * k
+        A = fine_disk((120, 120), u, v, r, gain, blur, seed=k).astype(np.float32)
+        rows = np.arange(round(v - 0.9 * r), round(v + 0.9 * r) + 1)
+        chord = measure_disk(A, 5.0, 255.0, [1000.0], FrontEndSettings())
+        assert chord is not None
+        radius = saturated_radius(A, chord.u, chord.v, chord.radius_px, rows, 5.0)
+        assert radius is not None and abs(radius - r) < 0.25
+        fitted.append(radius - r)
+        chords.append(chord.radius_px - r)
+    assert abs(np.mean(fitted)) < 0.1
     if blur > 0:
-        assert chord.radius_px - r > 0.3  # why the fit: the clipped edge's half level is outside
+        assert np.mean(chords) > 0.3  # why the fit: the clipped edge's half level is outside
 
 
 def test_clean_saturated_rows_keep_away_from_stripe_edges():

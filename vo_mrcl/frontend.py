@@ -568,11 +568,13 @@ def _edge_response(d: np.ndarray, a: np.ndarray, sigma: np.ndarray
 
 def _rim_pixels(A: np.ndarray, u: float, v: float, radius_px: float, rows: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Pixels within 6 columns of the rim in ``rows``: value, distance from (u, v), and the
-    widths (across, along the rim) of a pixel's footprint on the rim's normal."""
+    """Pixels from 5 columns inside to 6 outside the rim in ``rows`` (a clipped edge shows
+    outside): value, distance from (u, v), and the widths (across, along the rim) of a pixel's
+    footprint on the rim's normal."""
     hw = np.sqrt(np.maximum(radius_px**2 - (rows - v) ** 2, 1.0))
-    offs = np.arange(-6, 7)
-    cols = np.concatenate([np.round(u - hw)[:, None] + offs, np.round(u + hw)[:, None] + offs], 1)
+    outward = np.arange(-5, 7)
+    cols = np.concatenate([np.round(u - hw)[:, None] - outward, np.round(u + hw)[:, None]
+                           + outward], 1)
     rr = np.repeat(rows[:, None], cols.shape[1], axis=1)
     inside = (cols >= 0) & (cols < A.shape[1])
     cols, rr = cols[inside].astype(int), rr[inside]
