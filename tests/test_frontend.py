@@ -17,6 +17,7 @@ from vo_mrcl.frontend import (
     FrontEndSettings,
     PeriodFit,
     StripeDecode,
+    apparent_period_rows,
     clean_saturated_rows,
     combine_decodes,
     decode_period_fit,
@@ -604,3 +605,19 @@ def test_luxapose_row_time_from_its_five_leds():
     # Measured: about 1 % longer than the README's 1 / 47540 s, to a few tenths of a percent.
     assert 0.003 < -estimate.relative_error < 0.02
     assert estimate.sigma_s / estimate.row_time_s < 0.005
+
+
+def test_an_led_faster_than_two_rows_is_tried_at_its_alias():
+    assert apparent_period_rows(1.8) == pytest.approx(2.25)  # 0.556 cycles/row -> 0.444
+    assert apparent_period_rows(4.0) == pytest.approx(4.0)
+    settings = FrontEndSettings()
+    periods = {1: 2.25, 2: 1.8, 3: 3.0}  # LED 2 shows as 2.25 rows, like LED 1
+    prof = square_profile(2.25, 24, 0.4, noise=2.0)
+    fit = fit_stripe_period(normalized_profile(prof, 10.0, [2.25, 3.0]), (0, 24), periods,
+                            settings)
+    assert fit is not None and fit.chi2_by_id[2] < 1.0
+    assert decode_period_fit(fit, periods, settings).led_id == 0
+    del periods[2]
+    assert decode_period_fit(fit_stripe_period(normalized_profile(prof, 10.0, [2.25, 3.0]),
+                                               (0, 24), periods, settings),
+                             periods, settings).led_id == 1

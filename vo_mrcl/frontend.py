@@ -865,8 +865,8 @@ class PeriodFit:
     """Stripe period fitted to a row profile, with the evidence for each mapped LED.
 
     ``chi2_by_id`` is the least-squares cost of the best fit inside each LED's period window,
-    less the best overall, in units of the residual variance (0 for the best LED; an LED whose
-    window the scan does not reach is absent).
+    less the best overall, in units of the (inflated) residual variance: 0 for the best LED;
+    an LED faster than two rows is tried at its alias; one the scan does not reach is absent.
     """
 
     period_rows: float
@@ -950,10 +950,19 @@ def fit_stripe_period(
     chi2 = {}
     periods_of = 2.0 * math.pi / omegas
     for i, p in periods_rows.items():
-        inside = np.abs(periods_of / p - 1.0) <= settings.period_tolerance
+        inside = np.abs(periods_of / apparent_period_rows(p) - 1.0) <= settings.period_tolerance
         if inside.any():
             chi2[i] = float(rss[inside].min() - rss[k]) / s2
     return PeriodFit(period, period * sigma_w / w_best, float(np.hypot(*beta[k, 2:])), n, chi2)
+
+
+def apparent_period_rows(period_rows: float) -> float:
+    """The period a row sampling shows: a stripe faster than two rows aliases to the period of
+    its frequency folded into half a cycle per row (an LED the map holds there is a plausible
+    reading of a slow stripe)."""
+    cycles = 1.0 / period_rows
+    folded = abs(cycles - round(cycles))
+    return 1.0 / folded if folded > 0 else math.inf
 
 
 def _parabola_min(w: np.ndarray, y: np.ndarray) -> tuple[float, float]:
