@@ -675,16 +675,19 @@ def _band_mean(csum: np.ndarray, rows: np.ndarray, u: float, half: np.ndarray) -
     return (csum[rows, hi + 1] - csum[rows, lo]) / (hi - lo + 1)
 
 
-def row_profile(A: np.ndarray, u: float, v: float, radius_px: float) -> np.ndarray:
-    """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px).
+def row_profile(A: np.ndarray, u: float, v: float, radius_px: float, rim_px: float = 0.0
+                ) -> np.ndarray:
+    """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px;
+    or the chord less ``rim_px`` at either end where that is wider).
 
     Rows outside the fitted disk use a band of 0.6 r, so an LED whose lit area is larger than
     the disk that was fitted (a bloomed real LED) still shows all its stripes.
     """
     ys = np.arange(A.shape[0])
     dy2 = (ys - v) ** 2
-    band = np.where(dy2 < radius_px**2, 0.6 * np.sqrt(np.maximum(radius_px**2 - dy2, 0.0)),
-                    0.6 * radius_px)
+    chord = np.sqrt(np.maximum(radius_px**2 - dy2, 0.0))  # half the chord
+    inner = np.maximum(0.6 * chord, chord - rim_px) if rim_px > 0 else 0.6 * chord
+    band = np.where(dy2 < radius_px**2, inner, 0.6 * radius_px)
     return _band_mean(_row_cumsum(A), ys, u, np.maximum(band, 1.0))
 
 
@@ -1114,13 +1117,15 @@ def identify(
     radius_px: float,
     periods: Mapping[int, float],
     settings: FrontEndSettings,
+    fit_profile: np.ndarray | None = None,
 ) -> StripeDecode:
-    """Stage 3 on one LED's row profile: the edge decode and the sinusoid-fit decode, combined
-    (:func:`combine_decodes`)."""
+    """Stage 3 on one LED's row profile: the edge decode and the sinusoid-fit decode (on
+    ``fit_profile`` if given: a wider band has less noise), combined (:func:`combine_decodes`)."""
     plist = list(periods.values())
     edges = stripe_transitions(profile, background, noise_dn, v, radius_px, plist, settings)
     rows = stripe_rows(profile, background, noise_dn, v, radius_px, plist, settings)
-    fit = fit_stripe_period(normalized_profile(profile, background, plist), rows, periods,
+    wide = profile if fit_profile is None else fit_profile
+    fit = fit_stripe_period(normalized_profile(wide, background, plist), rows, periods,
                             settings)
     return combine_decodes(decode_stripes(edges, periods, settings),
                            decode_period_fit(fit, periods, settings), fit, settings)
@@ -1173,7 +1178,8 @@ def _detect_in_roi(
             or v + r > H - 1 - m:
         return None
     noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
-    ident = identify(profile, background, noise, fit.v, r, periods, settings)
+    wide = row_profile(A, fit.u, fit.v, r, rim_px=1.5)
+    ident = identify(profile, background, noise, fit.v, r, periods, settings, wide)
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
     radii = {led_.radius_m for led_ in leds.values()}
