@@ -1177,7 +1177,9 @@ def _detect_in_roi(
     if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
             or v + r > H - 1 - m:
         return None
-    noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
+    # Upper spread too: a dark background's noise is clipped at 0 from below, never above.
+    noise = max(1.4826 * float(np.median(np.abs(border - background))),
+                float(np.percentile(border, 84.13)) - background, 0.5)
     wide = row_profile(A, fit.u, fit.v, r, rim_px=1.5)
     ident = identify(profile, background, noise, fit.v, r, periods, settings, wide)
     f = math.sqrt(camera.fx * camera.fy)
