@@ -7,24 +7,35 @@ Stages, each a function of its own so that it can be tested on small synthetic i
    vertical kernel as long as the longest half period the scenario's LEDs can draw; each
    connected blob whose fill matches a disk template is a candidate, mapped back to a padded
    ROI at full resolution.
-2. **Geometry** (:func:`measure_disk`): the stripes cut the disk, so the intensity centroid is
-   biased. Each fully lit row gives a sub-pixel chord (left and right half-level crossings of
-   that row's own plateau); the chord midpoints give ``u`` and the chord half-widths
-   ``w(y)^2 = r^2 - (y - v)^2`` give ``v`` and ``r`` by linear least squares. Disks that reach
-   the image border are rejected (contract rule 8).
-3. **ID** (:func:`stripe_transitions`, :func:`decode_stripes`): the row profile over the LED's
-   central columns is split into lit and dark runs with a low threshold (a dim stripe of a
-   bloomed real LED still counts); each run boundary inside the LED is placed where the profile
-   crosses the mean of its two runs; the edges are fitted by a line whose slope is half the
-   stripe period ``1 / (f * row_time)`` rows, and the period is matched to the scenario's LED
-   frequencies with a tolerance and a posterior confidence (``led_id = 0`` when ambiguous).
+2. **Geometry** (:func:`measure_disk`, :func:`disk_centre`): the stripes cut the disk, so the
+   intensity centroid is biased. Each fully lit row gives a sub-pixel chord (left and right
+   half-level crossings of that row's own plateau); the chord midpoints give ``u`` and the
+   chord half-widths ``w(y)^2 = r^2 - (y - v)^2`` give ``v`` and ``r`` by linear least
+   squares. The centre is then refined by an ellipse through the undistorted chord ends
+   (readout motion shears and stretches the disk, distortion bends it), corrected for a
+   tilted camera's ellipse offset and distorted back. A clipped disk (:func:`saturated_refit`)
+   is measured on its clean rows, its radius by a model of the clipped, blurred rim (the
+   half-level chord of a clipped edge lies outside the rim). Disks that reach the image border
+   are rejected (contract rule 8).
+3. **ID** (:func:`stripe_transitions`, :func:`decode_stripes`, :func:`fit_stripe_period`,
+   :func:`combine_decodes`): the row profile over the LED's central columns is split into lit
+   and dark runs with a low threshold (a dim stripe of a bloomed real LED still counts); each
+   run boundary inside the LED is placed where the profile crosses the mean of its two runs;
+   the edges are fitted by a line whose slope is half the stripe period ``1 / (f * row_time)``
+   rows. Independently, a sinusoid scanned over frequency is fitted to the envelope-normalized
+   profile, with a Cramer-Rao sigma (so few stripes still decode) and the chi-square of every
+   mapped LED's period. Each period is matched to the scenario's LED frequencies with a
+   tolerance and a posterior confidence; ``led_id = 0`` when two LEDs stay plausible or the
+   two decodes disagree.
 4. **Position** (:func:`position_camera`): eqs. (1)-(5) in the contract's optical frame (x right,
    y down, z along the optical axis): the ray through the undistorted centre is scaled so that
    the point lies at the LED's known height above the camera (eq. 4 with the camera height from
    the extrinsic); eq. (3) ``H = f R / r`` is kept as a consistency check.
 
 :func:`detect_leds` runs the stages on one image; :func:`detect_log` runs them on every image of
-a log and writes one ``/<robot>/led`` message per detected LED.
+a log and writes one ``/<robot>/led`` message per detected LED. The camera's row time is
+measured from the decoded stripes (:class:`RowTimeTracker`) and used once it is significantly
+off the scenario's (:func:`detect_leds_timed` does so within one image).
 """
 
 from __future__ import annotations
@@ -33,11 +44,12 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.special import ndtr
 
 from vo_mrcl.errors import FrontEndError, LogError
 from vo_mrcl.geometry import FloatArray, quat_to_rotation
@@ -67,8 +79,11 @@ class FrontEndSettings:
     period_tolerance: float = 0.06  # relative period error accepted for an ID
     period_sigma_floor: float = 0.01  # relative period sigma never believed below this
     min_id_confidence: float = 0.9  # below this the LED is reported with led_id = 0
+    min_period_chi2: float = 16.0  # cost of the runner-up LED's period fit, residual variances
     radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
     pixel_sigma_floor_px: float = 0.005  # added to the fit sigma (calibrated on simulated images)
+    saturated_dn: float = 250.0  # a band mean at least this is clipped (uint8 images)
+    row_time_min_leds: int = 3  # decoded LEDs before a measured row time replaces the camera's
 
     def __post_init__(self) -> None:
         checks = {
@@ -84,6 +99,8 @@ class FrontEndSettings:
             "period_tolerance": 0 < self.period_tolerance < 0.5,
             "period_sigma_floor": self.period_sigma_floor > 0,
             "min_id_confidence": 0 <= self.min_id_confidence <= 1,
+            "min_period_chi2": self.min_period_chi2 >= 0,
+            "row_time_min_leds": self.row_time_min_leds >= 1,
             "radius_height_tolerance": self.radius_height_tolerance > 0,
             "pixel_sigma_floor_px": self.pixel_sigma_floor_px >= 0,
         }
@@ -102,6 +119,7 @@ class DiskFit:
     radius_px: float
     covariance: FloatArray  # (2, 2) of (u, v), px^2
     rows_used: int
+    edges_px: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (n, 2) chord ends
 
 
 @dataclass(frozen=True)
@@ -113,6 +131,7 @@ class StripeDecode:
     confidence: float  # posterior of the best candidate, 0..1
     best_id: int  # the nearest candidate even when ambiguous (0 if none)
     transitions: int
+    sigma_rows: float = NAN  # of period_rows
 
 
 @dataclass(frozen=True)
@@ -131,6 +150,7 @@ class Detection:
     led_id: int
     id_confidence: float
     stripe_period_rows: float
+    stripe_period_sigma_rows: float
     position_camera_m: FloatArray
     pixel_covariance: FloatArray
     height_from_radius_m: float
@@ -174,16 +194,16 @@ def expected_radius_px(camera: Camera, led: Led) -> float:
 
 
 def subsample_factor(camera: Camera, leds: Mapping[int, Led], settings: FrontEndSettings) -> int:
-    """ROI search factor: explicit, or a quarter of half the smallest expected LED radius."""
+    """ROI search factor: explicit, or a third of the smallest expected LED radius."""
     if settings.subsample:
         return settings.subsample
     radii = [r for r in (expected_radius_px(camera, led) for led in leds.values())
              if math.isfinite(r)]
     if not radii:
         return 1
-    # Half the expected radius allows for tilt and a poorly known LED size; 4 subsampled
-    # pixels across that still make a blob the threshold cannot miss.
-    return int(max(1, min(settings.max_subsample, (0.5 * min(radii)) // 4)))
+    # A disk of half the expected radius (tilt, a poorly known LED size) still spans three
+    # subsampled pixels: a blob the threshold cannot miss.
+    return int(max(1, min(settings.max_subsample, min(radii) // 3)))
 
 
 @dataclass(frozen=True)
@@ -193,16 +213,21 @@ class _Background:
 
 
 def _background(small: np.ndarray) -> _Background:
-    """Median and robust sigma of the (mostly LED-free) subsampled image, from its histogram."""
-    hist = np.bincount(small.ravel(), minlength=256).astype(np.float64)
+    """Median and robust sigma of the (mostly LED-free) subsampled image, from its histogram.
+
+    The sigma is the larger of the MAD's and the upper half's spread (the 84th percentile less
+    the median): a dark background's noise is clipped at 0 from below, never from above.
+    """
+    hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().astype(np.float64)
     cdf = np.cumsum(hist)
     half = 0.5 * cdf[-1]
     median = float(np.searchsorted(cdf, half))
+    upper = float(np.searchsorted(cdf, 0.8413 * cdf[-1])) - median
     dev = np.abs(np.arange(256) - median)
     order = np.argsort(dev, kind="stable")
     mad_idx = np.searchsorted(np.cumsum(hist[order]), half)
     mad = float(dev[order[min(mad_idx, 255)]])
-    return _Background(median, max(1.4826 * mad, 0.5))
+    return _Background(median, max(1.4826 * mad, upper, 0.5))
 
 
 def find_candidates(
@@ -214,12 +239,13 @@ def find_candidates(
     """Stage 1: padded full-resolution ROIs ``(x0, y0, x1, y1)`` (exclusive ends) of LED blobs."""
     H, W = grey.shape
     k = subsample_factor(camera, leds, settings)
-    if k > 1:
-        small = cv2.resize(grey, (max(1, W // k), max(1, H // k)), interpolation=cv2.INTER_AREA)
+    if k > 1:  # whole k x k blocks: OpenCV's integer-factor area average is the fast one
+        small = cv2.resize(grey[:max(k, H // k * k), :max(k, W // k * k)],
+                           (max(1, W // k), max(1, H // k)), interpolation=cv2.INTER_AREA)
     else:
         small = grey
-    sh, sw = small.shape
-    sx, sy = W / sw, H / sh
+    sh = small.shape[0]
+    sx = sy = float(k)  # a subsampled pixel is a whole k x k block
     bg = _background(small)
     thr = bg.level + max(0.5 * settings.min_contrast_dn, settings.threshold_sigma * bg.sigma)
     mask = (small > thr).astype(np.uint8)
@@ -231,7 +257,12 @@ def find_candidates(
     kh = max(3, min(kh, sh))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((kh, 1), np.uint8))
     mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-    _, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    # Labelling costs per pixel: only the box around the (sparse) blobs is labelled.
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    _, _, stats, _ = cv2.connectedComponentsWithStats(mask[by:by + bh, bx:bx + bw],
+                                                      connectivity=8)
+    stats[:, 0] += bx
+    stats[:, 1] += by
     min_diam_small = 2.0 * settings.min_radius_px / max(sx, sy)
     rois = []
     for x, y, w, h, area in stats[1:]:
@@ -401,8 +432,228 @@ def measure_disk(
         if res is None:
             return None
         u, v, r, cov = res
-        fit = DiskFit(u, v, r, cov, int(ok.sum()))
+        yk = ys[lit][ok].astype(float)
+        ends = np.concatenate([np.stack([left[ok], yk], 1), np.stack([right[ok], yk], 1)])
+        fit = DiskFit(u, v, r, cov, int(ok.sum()), ends)
     return fit
+
+
+def fit_conic_centre(points: np.ndarray) -> FloatArray | None:
+    """Centre (2,) of the conic ``a x^2 + b xy + c y^2 + d x + e y + f = 0`` nearest (in the
+    algebraic sense) to ``points`` (n, 2); None unless it is an ellipse."""
+    if len(points) < 8:
+        return None
+    mean = points.mean(axis=0)
+    scale = float(points.std()) or 1.0
+    x, y = ((points - mean) / scale).T
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    a, b, c, d, e, _ = np.linalg.svd(design, full_matrices=False)[2][-1]
+    if b * b - 4 * a * c >= 0:
+        return None
+    centre = np.linalg.solve(np.array([[2 * a, b], [b, 2 * c]]), -np.array([d, e]))
+    return mean + scale * centre
+
+
+def _ideal_px(camera: Camera, uv: np.ndarray) -> FloatArray:
+    """Pixels (..., 2) of a distortion-free camera with the same fx, fy, cx, cy."""
+    xy = camera.normalized(uv)
+    return np.stack([camera.fx * xy[..., 0] + camera.cx, camera.fy * xy[..., 1] + camera.cy], -1)
+
+
+def _image_px(camera: Camera, ideal: np.ndarray) -> FloatArray:
+    """Inverse of :func:`_ideal_px`: the camera's own (distorted) pixels (..., 2)."""
+    ray = np.stack([(ideal[..., 0] - camera.cx) / camera.fx, (ideal[..., 1] - camera.cy)
+                    / camera.fy, np.ones(ideal.shape[:-1])], -1)
+    return camera.project(ray)
+
+
+def ellipse_centre_offset_px(camera: Camera, centre_ideal: np.ndarray, radius_px: float
+                             ) -> FloatArray:
+    """Image of a horizontal disk's centre, less the centre of the disk's image (ideal px).
+
+    A disk parallel to the image plane images to a circle centred on its centre's image; with
+    the camera tilted off vertical the image is an ellipse whose centre is off by about
+    ``r^2 / f * tilt``. Found by projecting the rim of a disk of ``radius_px`` at that pixel.
+    """
+    up = quat_to_rotation(camera.quat_base_camera_xyzw).T @ np.array([0.0, 0.0, 1.0])
+    f = math.sqrt(camera.fx * camera.fy)
+    ray = np.array([(centre_ideal[0] - camera.cx) / camera.fx,
+                    (centre_ideal[1] - camera.cy) / camera.fy, 1.0])
+    e1 = np.cross(up, [0.0, 1.0, 0.0] if abs(up[1]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    a = np.linspace(0.0, 2.0 * math.pi, 24, endpoint=False)
+    radius = radius_px / f * float(ray @ up) / float(np.linalg.norm(ray))
+    rim = ray + radius * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+    uv = np.stack([camera.fx * rim[:, 0] / rim[:, 2] + camera.cx,
+                   camera.fy * rim[:, 1] / rim[:, 2] + camera.cy], 1)
+    centre = fit_conic_centre(uv)
+    return np.zeros(2) if centre is None else centre_ideal - centre
+
+
+def ellipse_centre_covariance(points: np.ndarray, centre: np.ndarray) -> FloatArray | None:
+    """Covariance (2, 2) of an ellipse's centre fitted to ``points`` (n, 2) whose errors are
+    along the rows (chord ends), to first order about a circle: the distance from the centre
+    is ``r + du cos a + dv sin a + e1 cos 2a + e2 sin 2a`` at the polar angle a, and a point's
+    row error moves it by ``cos a``. The error variance is that of the residuals."""
+    d = points - centre
+    a = np.arctan2(d[:, 1], d[:, 0])
+    J = np.stack([np.cos(a), np.sin(a), np.ones_like(a), np.cos(2 * a), np.sin(2 * a)], 1)
+    w = 1.0 / np.maximum(np.cos(a) ** 2, 0.1)
+    if len(points) <= 6:
+        return None
+    normal = J.T @ (J * w[:, None])
+    try:
+        inv = np.linalg.inv(normal)
+    except np.linalg.LinAlgError:
+        return None
+    rho = np.hypot(d[:, 0], d[:, 1])
+    res = rho - J @ (inv @ (J.T @ (w * rho)))
+    s2 = float(w @ res**2) / (len(points) - 5)
+    return s2 * inv[:2, :2]
+
+
+def disk_centre(camera: Camera, fit: DiskFit, offset_px: tuple[float, float]
+                ) -> tuple[FloatArray, FloatArray]:
+    """The LED centre's pixel (2,) and its covariance (2, 2) from a disk fit whose ROI starts
+    at ``offset_px``.
+
+    Large disks: the chord ends are undistorted and fitted by an ellipse (motion during the
+    readout shears and stretches the disk; distortion bends it), whose centre is corrected
+    for the tilt and distorted back. Small disks keep the row fit (distortion is near affine
+    across them), corrected for the tilt alone.
+    """
+    uv = np.array([fit.u + offset_px[0], fit.v + offset_px[1]])
+    centre, cov = None, fit.covariance
+    if fit.radius_px >= 15.0 and len(fit.edges_px) >= 12:
+        ideal = _ideal_px(camera, fit.edges_px + np.asarray(offset_px))
+        centre = fit_conic_centre(ideal)
+        if centre is not None:
+            ellipse_cov = ellipse_centre_covariance(ideal, centre)
+            cov = cov if ellipse_cov is None else ellipse_cov
+    if centre is None or np.hypot(*(_image_px(camera, centre) - uv)) > 0.2 * fit.radius_px:
+        centre, cov = _ideal_px(camera, uv), fit.covariance
+    centre = centre + ellipse_centre_offset_px(camera, centre, fit.radius_px)
+    return _image_px(camera, centre), cov
+
+
+def clean_saturated_rows(
+    profile: np.ndarray, v: float, radius_px: float, exposure_rows: float, saturated_dn: float
+) -> np.ndarray:
+    """ROI rows of the disk whose central band is clipped and that lie at least the exposure
+    plus four rows from any unclipped row: every pixel of them saw the LED for the whole
+    exposure, whatever the blur (up to about 2 px) spreads in from a stripe edge."""
+    clipped = profile >= saturated_dn
+    trim = math.ceil(exposure_rows) + 4
+    dark = ~clipped.astype(bool)
+    near_dark = cv2.dilate(dark.astype(np.uint8).reshape(-1, 1),
+                           np.ones((2 * trim + 1, 1), np.uint8)).ravel().astype(bool)
+    rows = np.flatnonzero(clipped & ~near_dark)
+    return rows[np.abs(rows - v) <= 0.9 * radius_px]
+
+
+def _edge_response(d: np.ndarray, a: np.ndarray, sigma: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pixel's share of a blurred straight edge ``d`` px inside it: a box of width ``a``
+    (the pixel across the edge) convolved with a Gaussian of ``sigma``. Returns the share and
+    its derivatives by ``d`` and by ``sigma`` (the box's integral of Phi is ``psi(z) = z Phi(z)
+    + phi(z)``, and ``d(sigma psi(x / sigma)) / d sigma = phi(x / sigma)``)."""
+    zp, zm = (d + 0.5 * a) / sigma, (d - 0.5 * a) / sigma
+    norm = 1.0 / math.sqrt(2.0 * math.pi)
+    pp, pm = norm * np.exp(-0.5 * zp * zp), norm * np.exp(-0.5 * zm * zm)
+    cp, cm = ndtr(zp), ndtr(zm)
+    share = sigma / a * (zp * cp + pp - zm * cm - pm)
+    return share, (cp - cm) / a, (pp - pm) / a
+
+
+def _rim_pixels(A: np.ndarray, u: float, v: float, radius_px: float, rows: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels from 5 columns inside to 6 outside the rim in ``rows`` (a clipped edge shows
+    outside): value, distance from (u, v), and the widths (across, along the rim) of a pixel's
+    footprint on the rim's normal."""
+    hw = np.sqrt(np.maximum(radius_px**2 - (rows - v) ** 2, 1.0))
+    outward = np.arange(-5, 7)
+    cols = np.concatenate([np.round(u - hw)[:, None] - outward, np.round(u + hw)[:, None]
+                           + outward], 1)
+    rr = np.repeat(rows[:, None], cols.shape[1], axis=1)
+    inside = (cols >= 0) & (cols < A.shape[1])
+    cols, rr = cols[inside].astype(int), rr[inside]
+    rho = np.hypot(cols - u, rr - v)
+    cos_a = np.abs(cols - u) / np.maximum(rho, 1e-9)
+    sin_a = np.abs(rr - v) / np.maximum(rho, 1e-9)
+    return A[rr, cols].astype(float), rho, np.maximum(cos_a, sin_a), np.minimum(cos_a, sin_a)
+
+
+def saturated_radius(
+    A: np.ndarray, u: float, v: float, radius_px: float, rows: np.ndarray, background: float
+) -> float | None:
+    """Radius of a clipped disk, by fitting ``min(clip, b + G E(r - rho))`` to the pixels near
+    its rim in ``rows``; E is a pixel's share of the blurred edge (:func:`_edge_response`; the
+    footprint's width along the rim joins the blur as a variance), G the unclipped level and
+    the blur are fitted with r. A half-level crossing of a clipped edge lies outside the rim
+    by about ``s Phi^-1(1 - clip / 2G)``; this model has no such bias. None if it fails."""
+    if rows.size < 4:
+        return None
+    rows = rows[np.linspace(0, rows.size - 1, min(rows.size, 32)).round().astype(int)]  # speed
+    obs, rho, across, along = _rim_pixels(A, u, v, radius_px, rows)
+    clip = float(A.max())
+
+    def residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sig_eff = np.sqrt(p[1] ** 2 + along**2 / 12.0)
+        share, d_d, d_s = _edge_response(p[0] - rho, across, sig_eff)
+        model = background + p[2] * share
+        free = model < clip
+        J = np.stack([p[2] * d_d, p[2] * d_s * p[1] / sig_eff, share], 1) * free[:, None]
+        return np.where(free, model, clip) - obs, J
+
+    p = np.array([radius_px, 1.0, 2.0 * (clip - background)])  # r, blur sigma, unclipped level
+    res, J = residuals(p)
+    damping = 1e-3
+    for _ in range(30):  # Levenberg-Marquardt
+        H = J.T @ J
+        step = np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), -J.T @ res)
+        trial = p + step
+        trial[1] = max(trial[1], 0.05)
+        trial[2] = max(trial[2], clip - background)
+        res_t, J_t = residuals(trial)
+        if res_t @ res_t < res @ res:
+            p, res, J, damping = trial, res_t, J_t, damping * 0.3
+            if abs(step[0]) < 1e-3:
+                break
+        else:
+            damping *= 10.0
+            if damping > 1e6:
+                break
+    r = float(p[0])
+    if not (math.isfinite(r) and abs(r - radius_px) < 0.2 * radius_px + 2):
+        return None
+    return float(r)
+
+
+def saturated_refit(
+    A: np.ndarray, fit: DiskFit, profile: np.ndarray, background: float, exposure_rows: float,
+    settings: FrontEndSettings,
+) -> DiskFit:
+    """A clipped disk's fit redone on its clean rows (:func:`clean_saturated_rows`) alone.
+
+    A clipped row's half-level chord lies outside the rim by an amount that grows with the
+    row's unclipped level, which is lower at stripe edges; on clean rows it is the same for
+    every row, so their chord ends are concentric with the rim and give the centre, and the
+    rim model (:func:`saturated_radius`) gives the radius. The fit is kept where they fail.
+    """
+    clean = clean_saturated_rows(profile, fit.v, fit.radius_px, exposure_rows,
+                                 settings.saturated_dn)
+    keep = np.isin(np.round(fit.edges_px[:, 1]).astype(int), clean)
+    u, v = fit.u, fit.v
+    if keep.sum() >= 12:
+        centre = fit_conic_centre(fit.edges_px[keep])
+        if centre is not None and math.hypot(centre[0] - u, centre[1] - v) < 0.1 * fit.radius_px:
+            u, v = float(centre[0]), float(centre[1])
+    r = saturated_radius(A, u, v, fit.radius_px, clean, background)
+    if r is None:
+        return fit
+    edges = fit.edges_px[keep] if keep.sum() >= 12 else fit.edges_px
+    return replace(fit, u=u, v=v, radius_px=r, edges_px=edges)
 
 
 # --- stage 3: ID ---------------------------------------------------------------------------------
@@ -424,16 +675,19 @@ def _band_mean(csum: np.ndarray, rows: np.ndarray, u: float, half: np.ndarray) -
     return (csum[rows, hi + 1] - csum[rows, lo]) / (hi - lo + 1)
 
 
-def row_profile(A: np.ndarray, u: float, v: float, radius_px: float) -> np.ndarray:
-    """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px).
+def row_profile(A: np.ndarray, u: float, v: float, radius_px: float, rim_px: float = 0.0
+                ) -> np.ndarray:
+    """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px;
+    or the chord less ``rim_px`` at either end where that is wider).
 
     Rows outside the fitted disk use a band of 0.6 r, so an LED whose lit area is larger than
     the disk that was fitted (a bloomed real LED) still shows all its stripes.
     """
     ys = np.arange(A.shape[0])
     dy2 = (ys - v) ** 2
-    band = np.where(dy2 < radius_px**2, 0.6 * np.sqrt(np.maximum(radius_px**2 - dy2, 0.0)),
-                    0.6 * radius_px)
+    chord = np.sqrt(np.maximum(radius_px**2 - dy2, 0.0))  # half the chord
+    inner = np.maximum(0.6 * chord, chord - rim_px) if rim_px > 0 else 0.6 * chord
+    band = np.where(dy2 < radius_px**2, inner, 0.6 * radius_px)
     return _band_mean(_row_cumsum(A), ys, u, np.maximum(band, 1.0))
 
 
@@ -444,6 +698,55 @@ def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
     change = np.flatnonzero(np.diff(lit.astype(np.int8))) + 1
     bounds = [0, *change.tolist(), lit.size]
     return [(a, b, bool(lit[a])) for a, b in itertools.pairwise(bounds)]
+
+
+def _lit_extent(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods_rows: list[float],
+    settings: FrontEndSettings,
+) -> tuple[list[tuple[int, int, bool]], int, int] | None:
+    """Lit and dark runs of the row profile and the LED's rows ``[top, bottom)``: its lit runs
+    (joined across dark gaps of at most 1.5 half periods) and the fitted disk less 1.5 rows at
+    top and bottom. None if no lit run is near the centre."""
+    h = profile.size
+    contrast = float(profile.max()) - background
+    if contrast <= 0 or not periods_rows:
+        return None
+    # Lit: above a low floor (a dim stripe of a bloomed LED next to a bright one still counts)
+    # and above half the local envelope over the shortest period (blur that fills the dark
+    # gaps between fast stripes does not join them).
+    floor = max(settings.stripe_floor * contrast, 3.0 * noise_dn)
+    env = _running_max(profile, max(3, round(min(periods_rows))))
+    lit = (profile - background > floor) & (profile - background > 0.5 * (env - background))
+    half_min = 0.5 * min(periods_rows)
+    half_max = 0.5 * max(periods_rows)
+    min_run = max(1, round(0.3 * half_min))
+    # Chatter at a threshold crossing: merge runs shorter than a third of the shortest stripe.
+    merged: list[list] = []
+    for a, b, state in _runs(lit):
+        if merged and (b - a < min_run or merged[-1][2] == state):
+            merged[-1][1] = b
+            continue
+        merged.append([a, b, state])
+    runs = [(a, b, s) for a, b, s in merged]
+    centre = min(max(round(v), 0), h - 1)
+    idx = next((i for i, (a, b, s) in enumerate(runs) if s and a - half_max <= centre < b
+                + half_max), None)
+    if idx is None:
+        return None
+    lo = hi = idx
+    gap = 1.5 * half_max + 2
+    while lo - 2 >= 0 and runs[lo - 1][1] - runs[lo - 1][0] <= gap and runs[lo - 2][2]:
+        lo -= 2
+    while hi + 2 < len(runs) and runs[hi + 1][1] - runs[hi + 1][0] <= gap and runs[hi + 2][2]:
+        hi += 2
+    top = min(runs[lo][0], math.ceil(v - radius_px + 1.5))
+    bottom = max(runs[hi][1], math.floor(v + radius_px - 1.5) + 1)
+    return runs, max(top, 0), min(bottom, h)
 
 
 def stripe_transitions(
@@ -457,49 +760,15 @@ def stripe_transitions(
 ) -> np.ndarray:
     """Sub-row positions (ROI rows) of the stripe edges of one LED, in order.
 
-    Rows are split into lit and dark runs (see below); each edge is then placed where the
-    profile crosses the mean of the two runs it separates, which is unbiased for a symmetric
-    exposure ramp. Only boundaries strictly inside the LED count: the LED spans its lit runs
-    (joined across dark gaps of at most 1.5 half periods) and the fitted disk less 1.5 rows at
-    top and bottom, so the disk's own top and bottom edges are never taken for stripe edges.
+    Rows are split into lit and dark runs (:func:`_lit_extent`); each edge is then placed where
+    the profile crosses the mean of the two runs it separates, which is unbiased for a
+    symmetric exposure ramp. Only boundaries strictly inside the LED's extent count, so the
+    disk's own top and bottom edges are never taken for stripe edges.
     """
-    h = profile.size
-    contrast = float(profile.max()) - background
-    if contrast <= 0 or not periods_rows:
+    extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
+    if extent is None:
         return np.zeros(0)
-    # Lit: above a low floor (a dim stripe of a bloomed LED next to a bright one still counts)
-    # and above half the local envelope over the shortest period (blur that fills the dark
-    # gaps between fast stripes does not join them).
-    floor = max(settings.stripe_floor * contrast, 3.0 * noise_dn)
-    env = _running_max(profile, max(3, round(min(periods_rows))))
-    lit = (profile - background > floor) & (profile - background > 0.5 * (env - background))
-    half_min = 0.5 * min(periods_rows)
-    half_max = 0.5 * max(periods_rows)
-    min_run = max(1, round(0.3 * half_min))
-    runs = _runs(lit)
-    # Chatter at a threshold crossing: merge runs shorter than a third of the shortest stripe.
-    merged: list[list] = []
-    for a, b, state in runs:
-        if merged and (b - a < min_run or merged[-1][2] == state):
-            merged[-1][1] = b
-            continue
-        merged.append([a, b, state])
-    runs = [(a, b, s) for a, b, s in merged]
-    # The LED's lit extent: lit runs joined across dark gaps no longer than a half period.
-    centre = min(max(round(v), 0), h - 1)
-    idx = next((i for i, (a, b, s) in enumerate(runs) if s and a - half_max <= centre < b
-                + half_max), None)
-    if idx is None:
-        return np.zeros(0)
-    lo = hi = idx
-    gap = 1.5 * half_max + 2
-    while lo - 2 >= 0 and runs[lo - 1][1] - runs[lo - 1][0] <= gap and runs[lo - 2][2]:
-        lo -= 2
-    while hi + 2 < len(runs) and runs[hi + 1][1] - runs[hi + 1][0] <= gap and runs[hi + 2][2]:
-        hi += 2
-    top = min(runs[lo][0], math.ceil(v - radius_px + 1.5))
-    bottom = max(runs[hi][1], math.floor(v + radius_px - 1.5) + 1)
-    top, bottom = max(top, 0), min(bottom, h)
+    runs, top, bottom = extent
     inner = [r for r in runs if r[1] > top and r[0] < bottom]
     edges = []
     for (a0, b0, _), (a1, b1, _) in itertools.pairwise(inner):
@@ -586,12 +855,198 @@ def match_period(
             for i, err in errors.items() if abs(err) <= tol}
     best = min(errors, key=lambda i: abs(errors[i]))
     if not like:
-        return StripeDecode(period, 0, 0.0, 0, transitions)
+        return StripeDecode(period, 0, 0.0, 0, transitions, sigma)
     outlier = math.exp(-0.5 * (tol / rel_sigma) ** 2)
     total = sum(like.values()) + outlier
     conf = like[best] / total
     led_id = best if conf >= settings.min_id_confidence else 0
-    return StripeDecode(period, led_id, conf, best, transitions)
+    return StripeDecode(period, led_id, conf, best, transitions, sigma)
+
+
+@dataclass(frozen=True)
+class PeriodFit:
+    """Stripe period fitted to a row profile, with the evidence for each mapped LED.
+
+    ``chi2_by_id`` is the least-squares cost of the best fit inside each LED's period window,
+    less the best overall, in units of the (inflated) residual variance: 0 for the best LED;
+    an LED faster than two rows is tried at its alias; one the scan does not reach is absent.
+    """
+
+    period_rows: float
+    sigma_rows: float
+    amplitude: float  # of the sinusoid, in units of the lit envelope
+    rows: int
+    chi2_by_id: dict[int, float]
+
+
+def _sinusoid_design(t: np.ndarray, omegas: np.ndarray) -> np.ndarray:
+    """(K, N, 4) columns offset, slope, cos, sin for each frequency in ``omegas`` (K,)."""
+    wt = omegas[:, None] * t[None, :]
+    return np.stack([np.ones_like(wt), np.broadcast_to(t, wt.shape), np.cos(wt), np.sin(wt)],
+                    axis=-1)
+
+
+def _sinusoid_rss(t: np.ndarray, x: np.ndarray, omegas: np.ndarray) -> tuple[np.ndarray,
+                                                                             np.ndarray]:
+    """Residual sum of squares (K,) of ``x ~ c0 + c1 t + a cos(w t) + b sin(w t)`` for each w,
+    and the coefficients (K, 4)."""
+    cols = _sinusoid_design(t, omegas)
+    gram = np.einsum("kni,knj->kij", cols, cols) + np.eye(4) * 1e-9
+    rhs = np.einsum("kni,n->ki", cols, x)
+    beta = np.linalg.solve(gram, rhs[..., None])[..., 0]
+    rss = float(x @ x) - np.einsum("ki,ki->k", beta, rhs)
+    return np.maximum(rss, 0.0), beta
+
+
+def _correlation_inflation(t: np.ndarray, x: np.ndarray, omega: float, beta: np.ndarray
+                           ) -> float:
+    """Variance inflation ``(1 + rho) / (1 - rho)`` for the lag-1 correlation rho of the fit's
+    residuals: a square wave's harmonics and a bloom's shape leave smooth residuals, which
+    carry fewer independent samples than rows. A correlation within two sigmas of zero (white
+    noise) is taken as zero."""
+    res = x - _sinusoid_design(t, np.array([omega]))[0] @ beta
+    den = float(res @ res)
+    rho = float(res[1:] @ res[:-1]) / den if den > 0 else 0.0
+    if rho < 2.0 / math.sqrt(x.size):  # not significant (white noise: sigma 1 / sqrt(n))
+        return 1.0
+    rho = min(rho, 0.9)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def fit_stripe_period(
+    profile: np.ndarray,
+    rows: tuple[int, int],
+    periods_rows: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> PeriodFit | None:
+    """Stripe period by a least-squares sinusoid scanned over frequency (few stripes suffice).
+
+    The profile's rows ``rows[0]:rows[1]`` are fitted by an offset, a slope and one sinusoid for
+    every frequency of a grid eight times finer than the window's resolution, reaching a third
+    beyond the map's shortest and longest periods; the best is refined by a parabola. Its
+    variance is the Cramer-Rao one of that fit, ``2 s^2 / RSS''`` with ``s^2`` the residual
+    variance (the square wave's harmonics count as noise) inflated for the residuals' lag-1
+    correlation, so the sigma shrinks with the number of rows as ``N^-1.5``. None if fewer than
+    6 rows or no map period fits.
+    """
+    lo, hi = rows
+    n = hi - lo
+    if n < 6 or not periods_rows:
+        return None
+    x = np.asarray(profile[lo:hi], dtype=float)
+    t = np.arange(n, dtype=float) - 0.5 * (n - 1)
+    w_lo = 2.0 * math.pi / (1.35 * max(periods_rows.values()))
+    w_hi = min(2.0 * math.pi / (0.75 * min(periods_rows.values())), 0.95 * math.pi)
+    step = 2.0 * math.pi / n / 8.0
+    if w_hi <= w_lo + 2 * step:
+        return None
+    omegas = np.arange(w_lo, w_hi + step, step)
+    rss, beta = _sinusoid_rss(t, x, omegas)
+    k = int(np.argmin(rss[1:-1])) + 1 if omegas.size >= 3 else int(np.argmin(rss))
+    w_best, curv = _parabola_min(omegas[k - 1:k + 2], rss[k - 1:k + 2])
+    if not (curv > 0 and math.isfinite(w_best)):
+        return None
+    inflation = _correlation_inflation(t, x, float(omegas[k]), beta[k])
+    s2 = max(float(rss[k]) / (n - 5), 1e-12) * inflation
+    sigma_w = math.sqrt(2.0 * s2 / curv)
+    period = 2.0 * math.pi / w_best
+    chi2 = {}
+    periods_of = 2.0 * math.pi / omegas
+    for i, p in periods_rows.items():
+        inside = np.abs(periods_of / apparent_period_rows(p) - 1.0) <= settings.period_tolerance
+        if inside.any():
+            chi2[i] = float(rss[inside].min() - rss[k]) / s2
+    return PeriodFit(period, period * sigma_w / w_best, float(np.hypot(*beta[k, 2:])), n, chi2)
+
+
+def apparent_period_rows(period_rows: float) -> float:
+    """The period a row sampling shows: a stripe faster than two rows aliases to the period of
+    its frequency folded into half a cycle per row (an LED the map holds there is a plausible
+    reading of a slow stripe)."""
+    cycles = 1.0 / period_rows
+    folded = abs(cycles - round(cycles))
+    return 1.0 / folded if folded > 0 else math.inf
+
+
+def _parabola_min(w: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Vertex abscissa and second derivative of the parabola through three points."""
+    if w.size < 3:
+        return NAN, NAN
+    (w0, w1, w2), (y0, y1, y2) = w, y
+    d01, d12, d02 = (y1 - y0) / (w1 - w0), (y2 - y1) / (w2 - w1), w2 - w0
+    curv = 2.0 * (d12 - d01) / d02
+    if curv <= 0:
+        return NAN, curv
+    vertex = 0.5 * (w0 + w1) - d01 / curv  # d01 is the slope at the midpoint of w0, w1
+    return float(np.clip(vertex, w0, w2)), float(curv)
+
+
+def decode_period_fit(
+    fit: PeriodFit | None,
+    periods_rows: Mapping[int, float],
+    settings: FrontEndSettings,
+) -> StripeDecode:
+    """The ID of a fitted period: :func:`match_period` on its sigma, and only if every other
+    mapped LED's best fit costs at least ``min_period_chi2`` more (else two are plausible)."""
+    if fit is None:
+        return StripeDecode(NAN, 0, 0.0, 0, 0)
+    dec = match_period(fit.period_rows, fit.sigma_rows, periods_rows, settings)
+    others = [c for i, c in fit.chi2_by_id.items() if i != dec.best_id]
+    if dec.led_id and others and min(others) < settings.min_period_chi2:
+        return replace(dec, led_id=0)
+    return dec
+
+
+def combine_decodes(
+    edges: StripeDecode, fitted: StripeDecode, fit: PeriodFit | None = None,
+    settings: FrontEndSettings | None = None,
+) -> StripeDecode:
+    """One ID from the edge-line decode and the sinusoid-fit decode (with the fit's evidence).
+
+    Either decides alone (the edges are best on many sharp stripes, the fit on few), except
+    that the edges' LED must not be ruled out by the fit (``min_period_chi2``): on stripes a
+    few rows apart the edges can miss every other stripe and find a consistent, wrong period.
+    When both decide for different LEDs, the fit wins only if it rules the edges' LED out four
+    times over; else neither decides.
+    """
+    settings = settings or FrontEndSettings()
+    chi2_edges = fit.chi2_by_id.get(edges.led_id, 0.0) if fit is not None else 0.0
+    if edges.led_id and fitted.led_id and edges.led_id != fitted.led_id:
+        return fitted if chi2_edges >= 4.0 * settings.min_period_chi2 else replace(fitted,
+                                                                                   led_id=0)
+    if fitted.led_id:
+        return fitted
+    if edges.led_id:
+        return replace(edges, led_id=0) if chi2_edges >= settings.min_period_chi2 else edges
+    return edges if math.isfinite(edges.period_rows) else fitted
+
+
+def stripe_rows(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods_rows: list[float],
+    settings: FrontEndSettings,
+) -> tuple[int, int]:
+    """ROI rows ``[lo, hi)`` for the sinusoid fit: the disk less 1.5 rows at top and bottom,
+    or the LED's lit extent less 2 rows at either end where that is longer (a bloom shows
+    stripes beyond the fitted disk; the ends of either fade, which is not a stripe)."""
+    half = max(radius_px - 1.5, 0.0)
+    lo, hi = max(0, math.ceil(v - half)), min(profile.size, math.floor(v + half) + 1)
+    extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
+    if extent is not None:
+        lo, hi = min(lo, extent[1] + 2), max(hi, extent[2] - 2)
+    return lo, hi
+
+
+def normalized_profile(profile: np.ndarray, background: float, periods_rows: list[float]
+                       ) -> np.ndarray:
+    """Row profile over its lit envelope (0 dark, 1 lit): a bloom's dim stripes and a
+    saturated core's clipped ones weigh alike in the sinusoid fit."""
+    env = _running_max(profile, math.ceil(max(periods_rows)) + 2)
+    return (profile - background) / np.maximum(env - background, 1.0)
 
 
 # --- stage 4: camera-frame position --------------------------------------------------------------
@@ -654,6 +1109,28 @@ def detect_leds(
     return found
 
 
+def identify(
+    profile: np.ndarray,
+    background: float,
+    noise_dn: float,
+    v: float,
+    radius_px: float,
+    periods: Mapping[int, float],
+    settings: FrontEndSettings,
+    fit_profile: np.ndarray | None = None,
+) -> StripeDecode:
+    """Stage 3 on one LED's row profile: the edge decode and the sinusoid-fit decode (on
+    ``fit_profile`` if given: a wider band has less noise), combined (:func:`combine_decodes`)."""
+    plist = list(periods.values())
+    edges = stripe_transitions(profile, background, noise_dn, v, radius_px, plist, settings)
+    rows = stripe_rows(profile, background, noise_dn, v, radius_px, plist, settings)
+    wide = profile if fit_profile is None else fit_profile
+    fit = fit_stripe_period(normalized_profile(wide, background, plist), rows, periods,
+                            settings)
+    return combine_decodes(decode_stripes(edges, periods, settings),
+                           decode_period_fit(fit, periods, settings), fit, settings)
+
+
 def _detect_in_roi(
     grey: np.ndarray,
     roi: tuple[int, int, int, int],
@@ -689,16 +1166,22 @@ def _detect_in_roi(
     fit = measure_disk(A, background, plateau, list(periods.values()), settings)
     if fit is None:
         return None
-    u, v, r = fit.u + x0, fit.v + y0, fit.radius_px
+    profile = row_profile(A, fit.u, fit.v, fit.radius_px)
+    if plateau >= settings.saturated_dn:
+        fit = saturated_refit(A, fit, profile, background,
+                              camera.exposure_s / camera.row_time_s, settings)
+    centre, centre_cov = disk_centre(camera, fit, (x0, y0))
+    u, v = float(centre[0]), float(centre[1])
+    r = fit.radius_px
     m = settings.border_margin_px
     if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
             or v + r > H - 1 - m:
         return None
-    noise = max(1.4826 * float(np.median(np.abs(border - background))), 0.5)
-    profile = row_profile(A, fit.u, fit.v, r)
-    edges = stripe_transitions(profile, background, noise, fit.v, r, list(periods.values()),
-                               settings)
-    ident = decode_stripes(edges, periods, settings)
+    # Upper spread too: a dark background's noise is clipped at 0 from below, never above.
+    noise = max(1.4826 * float(np.median(np.abs(border - background))),
+                float(np.percentile(border, 84.13)) - background, 0.5)
+    wide = row_profile(A, fit.u, fit.v, r, rim_px=1.5)
+    ident = identify(profile, background, noise, fit.v, r, periods, settings, wide)
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
     radii = {led_.radius_m for led_ in leds.values()}
@@ -714,14 +1197,105 @@ def _detect_in_roi(
         consistent = True
         pos = position_camera(camera, u, v, height_radius)
     floor2 = settings.pixel_sigma_floor_px ** 2
-    cov = np.nan_to_num(fit.covariance, nan=1.0) + np.eye(2) * floor2
+    cov = np.nan_to_num(centre_cov, nan=1.0) + np.eye(2) * floor2
     return Detection(
         u=u, v=v, radius_px=r, led_id=ident.led_id, id_confidence=ident.confidence,
-        stripe_period_rows=ident.period_rows, position_camera_m=pos, pixel_covariance=cov,
+        stripe_period_rows=ident.period_rows, stripe_period_sigma_rows=ident.sigma_rows,
+        position_camera_m=pos, pixel_covariance=cov,
         height_from_radius_m=height_radius, height_from_map_m=height_map,
         radius_consistent=consistent, contrast_dn=plateau - background,
         transitions=ident.transitions,
     )
+
+
+# --- row time from the stripes -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RowTimeEstimate:
+    """A camera's row time measured from the stripe periods of decoded LEDs (``1 / (f P)``)."""
+
+    row_time_s: float
+    sigma_s: float
+    leds_used: int
+    nominal_s: float  # the scenario's value
+
+    @property
+    def relative_error(self) -> float:
+        """(nominal - measured) / measured: how much the scenario's value is too long."""
+        return self.nominal_s / self.row_time_s - 1.0
+
+
+@dataclass
+class RowTimeTracker:
+    """Running weighted mean of ``log(row_time / nominal)`` over decoded LEDs, with a 4-sigma
+    gate once five are in (a blemish or a reflection does not drag it)."""
+
+    nominal_s: float
+    min_rel_sigma: float = 0.002  # one LED's relative period sigma never believed below this
+    sum_w: float = 0.0
+    sum_wx: float = 0.0
+    sum_wxx: float = 0.0
+    count: int = 0
+
+    def add(self, detections: list[Detection], leds: Mapping[int, Led]) -> None:
+        """Fold in every decoded detection with a finite period sigma."""
+        for d in detections:
+            led = leds.get(d.led_id) if d.led_id else None
+            if led is None or not (d.stripe_period_sigma_rows > 0):
+                continue
+            x = math.log(1.0 / (led.frequency_hz * d.stripe_period_rows) / self.nominal_s)
+            rel = max(d.stripe_period_sigma_rows / d.stripe_period_rows, self.min_rel_sigma)
+            if self.count >= 5:
+                mean = self.sum_wx / self.sum_w
+                if abs(x - mean) > 4.0 * math.hypot(rel, 1.0 / math.sqrt(self.sum_w)):
+                    continue
+            w = 1.0 / rel**2
+            self.sum_w, self.sum_wx, self.sum_wxx = (self.sum_w + w, self.sum_wx + w * x,
+                                                     self.sum_wxx + w * x * x)
+            self.count += 1
+
+    def estimate(self) -> RowTimeEstimate | None:
+        """The mean, its sigma scaled up by the scatter when that is larger; None if empty."""
+        if self.count == 0:
+            return None
+        mean = self.sum_wx / self.sum_w
+        sigma = 1.0 / math.sqrt(self.sum_w)
+        if self.count > 1:
+            chi2 = max(self.sum_wxx - self.sum_w * mean**2, 0.0) / (self.count - 1)
+            sigma *= max(1.0, math.sqrt(chi2))
+        row_time = self.nominal_s * math.exp(mean)
+        return RowTimeEstimate(row_time, row_time * sigma, self.count, self.nominal_s)
+
+
+def corrected_camera(camera: Camera, estimate: RowTimeEstimate | None,
+                     settings: FrontEndSettings) -> Camera:
+    """The camera with the measured row time when it rests on enough LEDs and differs from
+    the camera's by more than twice its sigma; else the camera as given."""
+    if estimate is None or estimate.leds_used < settings.row_time_min_leds:
+        return camera
+    if abs(estimate.row_time_s - camera.row_time_s) <= 2.0 * estimate.sigma_s:
+        return camera
+    return replace(camera, row_time_s=estimate.row_time_s)
+
+
+def detect_leds_timed(
+    grey: np.ndarray,
+    camera: Camera,
+    leds: Mapping[int, Led],
+    settings: FrontEndSettings | None = None,
+) -> tuple[list[Detection], RowTimeEstimate | None]:
+    """:func:`detect_leds`, then the row time measured from this image's decoded LEDs; if it
+    is significantly off the camera's, the image is decoded again with it."""
+    settings = settings or FrontEndSettings()
+    found = detect_leds(grey, camera, leds, settings)
+    tracker = RowTimeTracker(camera.row_time_s)
+    tracker.add(found, leds)
+    estimate = tracker.estimate()
+    better = corrected_camera(camera, estimate, settings)
+    if better is not camera:
+        found = detect_leds(grey, better, leds, settings)
+    return found, estimate
 
 
 # --- log to log ----------------------------------------------------------------------------------
@@ -739,6 +1313,7 @@ class DetectSummary:
     replaced_led_messages: int = 0  # input /<robot>/led messages of robots whose images we read
     per_robot: dict[str, int] = field(default_factory=dict)  # detections per robot
     skipped_robots: list[str] = field(default_factory=list)  # images of robots not in scenario
+    row_time: dict[str, RowTimeEstimate] = field(default_factory=dict)  # measured, per robot
     detect_s: float = 0.0  # time in detect_leds
     elapsed_s: float = 0.0
 
@@ -761,13 +1336,16 @@ def detect_log(
     Every message is copied through unchanged except the input's ``/<robot>/led`` messages of
     robots whose images are processed (the new ones replace them). The input's embedded
     scenario is carried over (else ``scenario`` is embedded). ``progress(done, total)`` is
-    called per message (total is 0 for an unindexed log).
+    called per message (total is 0 for an unindexed log). Each robot's row time is measured
+    from the stripes as the log goes (:class:`RowTimeTracker`), used once it differs
+    significantly from the scenario's, and reported in the summary.
     """
     settings = settings or FrontEndSettings()
     in_path, out_path = Path(in_path), Path(out_path)
     if in_path.resolve() == out_path.resolve():
         raise FrontEndError(f"{out_path}: is the input log; give another output path")
     summary = DetectSummary()
+    trackers: dict[str, RowTimeTracker] = {}
     start = time.perf_counter()
     with LogReader(in_path) as reader:
         topics = reader.topics()
@@ -789,7 +1367,7 @@ def detect_log(
                     for record in reader.decode(schema, channel, message):
                         assert isinstance(record, Image)
                         _detect_image(record, channel.topic, scenario, settings, writer, summary,
-                                      in_path)
+                                      in_path, trackers)
                 else:
                     writer.copy_raw(schema, channel, message)
                     summary.copied_messages += 1
@@ -808,8 +1386,12 @@ def _detect_image(
     writer: LogWriter,
     summary: DetectSummary,
     path: Path,
+    trackers: dict[str, RowTimeTracker],
 ) -> None:
-    camera = scenario.robot(image.robot).camera
+    """Detect the LEDs of one image with the row time measured so far, and fold them in."""
+    nominal = scenario.robot(image.robot).camera
+    tracker = trackers.setdefault(image.robot, RowTimeTracker(nominal.row_time_s))
+    camera = corrected_camera(nominal, tracker.estimate(), settings)
     grey = image.grey()
     t0 = time.perf_counter()
     try:
@@ -817,6 +1399,10 @@ def _detect_image(
     except FrontEndError as err:
         raise FrontEndError(f"{path}: {topic} at {image.stamp_ns} ns: {err}") from err
     summary.detect_s += time.perf_counter() - t0
+    tracker.add(found, scenario.leds)
+    estimate = tracker.estimate()
+    if estimate is not None:
+        summary.row_time[image.robot] = estimate
     summary.images += 1
     for det in found:
         writer.write(det.to_observation(image.robot, image.stamp_ns, scenario.leds))

@@ -85,13 +85,21 @@ def log_summary(log_path: Path) -> JobSummary:
 def image_detector(scenario: Scenario, source: str | Path = "") -> Detector:
     """The LED front end as an observations-stage detector: (robot, image) -> observations.
 
-    Errors name ``source`` (the log), the image topic and its stamp."""
-    from vo_mrcl.frontend import detect_leds
+    Errors name ``source`` (the log), the image topic and its stamp. Each robot's row time is
+    measured from the stripes as the images come and used once significantly off (as in
+    ``detect``)."""
+    from vo_mrcl.frontend import FrontEndSettings, RowTimeTracker, corrected_camera, detect_leds
+
+    settings = FrontEndSettings()
+    trackers: dict[str, RowTimeTracker] = {}
 
     def detect(robot: str, image: Image) -> list[LedObservation]:
-        camera = scenario.robot(robot).camera
+        nominal = scenario.robot(robot).camera
+        tracker = trackers.setdefault(robot, RowTimeTracker(nominal.row_time_s))
+        camera = corrected_camera(nominal, tracker.estimate(), settings)
         try:
-            found = detect_leds(image.grey(), camera, scenario.leds)
+            found = detect_leds(image.grey(), camera, scenario.leds, settings)
+            tracker.add(found, scenario.leds)
         except FrontEndError as err:
             topic = f"/{robot}/camera/image_raw" + ("/compressed" if image.compressed else "")
             raise FrontEndError(f"{source}: {topic} at {image.stamp_ns} ns: {err}") from err
@@ -123,6 +131,12 @@ def detect(log_path: Path, out_path: Path, *, scenario_path: Path | None, overwr
     if s.inconsistent:
         warnings.append(f"{s.inconsistent} decoded LEDs have an image radius (eq. 3) that "
                         "disagrees with the map height: wrong IDs or reflections?")
+    for robot, rt in s.row_time.items():
+        if abs(rt.row_time_s - rt.nominal_s) > 2.0 * rt.sigma_s:
+            warnings.append(f"{robot}: the stripes of {rt.leds_used} LEDs give a row time of "
+                            f"{rt.row_time_s:.5e} s (+-{rt.sigma_s:.1e}), the scenario's is "
+                            f"{rt.nominal_s:.5e} s ({100 * rt.relative_error:+.2f} %); the "
+                            "measured one was used: set [camera] row_time to it")
     return JobSummary(line, warnings)
 
 
