@@ -208,3 +208,16 @@ def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> No
     for r in tree:
         assert np.all(np.linalg.eigvalsh(extra[r.name]) > -1e-15)
         assert np.max(extra[r.name][:, 2, 2]) > 0
+
+
+def test_exact_odometry_keeps_no_calibration_and_biased_keeps_its_terms(biased) -> None:
+    # Terms the data do not show to differ from none (2 standard errors) stay none: exact
+    # wheels get no calibration fitted to the LED noise; a 1 % wheel difference keeps its turn
+    # per metre (checked by value in test_batch_accuracy_and_calibration).
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 60.0, seed=1), seed=1)
+    est = smooth_graph(obs, covariances=False)
+    for name in ("robot1", "robot2"):
+        assert est.info["calibration"][name] == list(NO_CALIBRATION), est.info["calibration"]
+    _, with_bias = biased
+    assert with_bias.info["calibration"]["robot2"][2] != 0.0

@@ -45,6 +45,7 @@ CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than thi
 # benchmark logs and cost a third more iterations.
 FINAL_TOL = 1e-5
 INTERMEDIATE_TOL = 1e-3
+CALIBRATION_SIGNIFICANCE = 2.0  # standard errors by which a calibration term must differ from none
 NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) ends the noise rounds
 CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
 
@@ -114,7 +115,7 @@ def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> No
     for r in tree:
         r.leds.active &= ~health.in_disagreement(r.stamps_ns[r.leds.node], r.leds.active)
     try:
-        step = sub.calibration_step(sub.graph(), values, tree)
+        step = sub.calibration_step(sub.graph(), values, tree, CALIBRATION_SIGNIFICANCE)
     finally:
         for r in tree:
             r.leds.active = active[r.name]

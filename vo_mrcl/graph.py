@@ -701,11 +701,19 @@ class Problem:
                              shape=(m, NC * len(tree)))
 
     def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         tree: list[RobotNodes]) -> FloatArray:
+                         tree: list[RobotNodes], significance: float = 0.0) -> FloatArray:
         """Gauss-Newton step (R, 4) of every robot's odometry calibration, jointly with the
-        poses (see :meth:`calibration_system`)."""
+        poses (see :meth:`calibration_system`). With ``significance`` > 0, a term the data do
+        not show to differ from none by that many standard errors is set to none (the batch:
+        four terms fitted to the noise of exact odometry made it worse, e.g. 1.17 against
+        0.47 mm on ten robots)."""
         _, schur, rhs = self.calibration_system(graph, values, tree)
-        return np.linalg.solve(schur, rhs).reshape(len(tree), NC)
+        theta = np.concatenate([r.calibration for r in tree])
+        none = np.tile(NO_CALIBRATION, len(tree))
+        new = theta + np.linalg.solve(schur, rhs)
+        sigma = np.sqrt(np.diag(np.linalg.inv(schur)))
+        new = np.where(np.abs(new - none) > significance * sigma, new, none)
+        return (new - theta).reshape(len(tree), NC)
 
     def calibration_covariances(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                                 tree: list[RobotNodes]) -> dict[str, FloatArray]:
