@@ -14,10 +14,11 @@ Factors (all C++, so linearization never calls Python):
 - initial relative pose (the paper's T21/Q21, eq. 9): a ``BetweenFactorPose2`` between the first
   poses of a robot and its reference robot, with the scenario's sigmas.
 
-Systematic odometry error (wheel radius errors: distance scale, yaw-rate scale and a yaw drift
-per metre) is estimated per robot by alternation: solve the C++ graph with the current
-calibration, fit the calibration to the solved increments by linear least squares (the exact
-minimiser of the odometry cost for fixed poses), correct the increments and re-solve.
+Systematic odometry error (wheel radius errors: distance scale, turn scale, turn per metre and
+metres per turn) is estimated per robot by a Gauss-Newton step of the calibration jointly with
+the poses (:meth:`Problem.calibration_system`: the poses eliminated by a sparse factorization),
+between solves of the C++ graph; the same system gives the calibration's share of the pose
+covariances.
 
 Seeding: a given seed trajectory with its covariance (the batch passes the EKF's forward pass),
 which also gates the LED observations (:meth:`Problem.seed_gate`); without one, odometry mapped
@@ -30,6 +31,7 @@ import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -679,7 +681,7 @@ class Problem:
         rhs = B.T @ b - AtB.T @ Y[:, -1] - prior * (theta - theta0)
         return Y[:, :-1], schur, rhs
 
-    def _calibration_columns(self, tree: list[RobotNodes], m: int):  # -> scipy csc_matrix
+    def _calibration_columns(self, tree: list[RobotNodes], m: int) -> Any:  # scipy csc_matrix
         """Whitened Jacobian (m, 4R) of the linearized graph's rows in the calibration terms:
         nonzero on the odometry rows, which come first in each robot's block of factors."""
         import scipy.sparse as sp
