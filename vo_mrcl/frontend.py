@@ -51,11 +51,11 @@ import cv2
 import numpy as np
 from scipy.special import ndtr
 
-from vo_mrcl.errors import FrontEndError, LogError
+from vo_mrcl.errors import FrontEndError
 from vo_mrcl.geometry import FloatArray, quat_to_rotation
 from vo_mrcl.logio import LogReader, LogWriter, parse_topic
 from vo_mrcl.records import Image, LedObservation
-from vo_mrcl.scenario import Camera, Led, Scenario, parse_scenario
+from vo_mrcl.scenario import Camera, Led, Scenario
 
 NAN = float("nan")
 
@@ -1410,12 +1410,3 @@ def _detect_image(
     summary.decoded += sum(1 for d in found if d.led_id)
     summary.inconsistent += sum(1 for d in found if d.led_id and not d.radius_consistent)
     summary.per_robot[image.robot] = summary.per_robot.get(image.robot, 0) + len(found)
-
-
-def scenario_from_log(path: str | Path) -> Scenario:
-    """The scenario embedded in a log (for ``detect`` without ``--scenario``)."""
-    with LogReader(path) as reader:
-        text = reader.scenario_text()
-    if text is None:
-        raise LogError(f"{path}: has no embedded scenario.toml; pass a scenario file")
-    return parse_scenario(text, source=f"{path}:scenario.toml")

@@ -45,7 +45,6 @@ from vo_mrcl.geometry import (
     se2_between,
     se2_compose,
     se2_inverse,
-    wrap_angle,
 )
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
 from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
@@ -228,34 +227,6 @@ def correct_increments(inc: FloatArray, calib: FloatArray) -> FloatArray:
     tx = s_d * inc[:, 0] + k * inc[:, 2] * np.cos(half)
     ty = s_d * inc[:, 1] + k * inc[:, 2] * np.sin(half)
     return np.stack([cr * tx - sr * ty, sr * tx + cr * ty, dth], axis=-1)
-
-
-def fit_calibration(raw_inc: FloatArray, solved_inc: FloatArray, sigmas: FloatArray
-                    ) -> FloatArray:
-    """Least-squares calibration (4,) mapping raw increments (K, 3) to solved ones (K, 3).
-
-    Linear in the calibration: translation = s_d * raw translation + k * raw turn (along the
-    chord), turn = s_a * raw turn + c * raw distance; weighted by the odometry sigmas (K, 3)
-    with the weak ridge prior of the batch step. For fixed poses it minimizes the odometry cost,
-    so it is cheap enough to run online on a recent window of estimates.
-    """
-    p = np.asarray(CALIB_PRIOR_SIGMA) ** -2.0
-    half = 0.5 * raw_inc[:, 2]
-    chord = np.stack([np.cos(half), np.sin(half)], -1)
-    # Translation: two unknowns (s_d, k), stacked over x and y.
-    A = np.concatenate([np.stack([raw_inc[:, 0], raw_inc[:, 2] * chord[:, 0]], -1),
-                        np.stack([raw_inc[:, 1], raw_inc[:, 2] * chord[:, 1]], -1)])
-    b = np.concatenate([solved_inc[:, 0], solved_inc[:, 1]])
-    w = np.concatenate([sigmas[:, 0], sigmas[:, 1]]) ** -2.0
-    N = A.T @ (A * w[:, None]) + np.diag([p[0], p[3]])
-    s_d, k = np.linalg.solve(N, A.T @ (w * b) + np.array([p[0], 0.0]))
-    d = np.sign(raw_inc[:, 0]) * np.hypot(raw_inc[:, 0], raw_inc[:, 1])
-    A = np.stack([raw_inc[:, 2], d], -1)
-    turn = raw_inc[:, 2] + wrap_angle(solved_inc[:, 2] - raw_inc[:, 2])
-    w = sigmas[:, 2] ** -2.0
-    N = A.T @ (A * w[:, None]) + np.diag([p[1], p[2]])
-    s_a, c = np.linalg.solve(N, A.T @ (w * turn) + np.array([p[1], 0.0]))
-    return np.array([s_d, s_a, c, k])
 
 
 def increment_sensitivity(raw_inc: FloatArray, calib: FloatArray) -> FloatArray:

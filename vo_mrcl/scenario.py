@@ -237,9 +237,6 @@ class Scenario:
     def names(self) -> list[str]:
         return [robot.name for robot in self.robots]
 
-    def led_frequencies(self) -> dict[int, float]:
-        return {led_id: led.frequency_hz for led_id, led in self.leds.items()}
-
 
 # --- allowed values of the settings ------------------------------------------------------------
 
