@@ -14,8 +14,9 @@ import pytest
 from scipy.stats import chi2
 from shared import GRAPHS
 
-from vo_mrcl import factors, gating, online
+from vo_mrcl import factors, gating
 from vo_mrcl.batch import smooth_graph
+from vo_mrcl.geometry import se2_adjoint, se2_inverse
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
@@ -127,10 +128,13 @@ def test_contradicting_ids_are_never_a_wrong_ok(paper_log: Path) -> None:
 
 
 def test_online_covariance_is_carried_by_gtsams_adjoint() -> None:
-    # x_i = x_{i-1} z: a body error d of x_{i-1} is Ad(z^-1) d at x_i.
+    # x_i = x_{i-1} z: a body error d of x_{i-1} is Ad(z^-1) d at x_i (what online propagates).
     rng = np.random.default_rng(1)
-    for z in rng.normal(size=(20, 3)):
-        A = online._adjoint_inverse(z)
+    zs = rng.normal(size=(20, 3))
+    batch = se2_adjoint(zs)  # vectorized over the poses
+    for z, Ad in zip(zs, batch, strict=True):
+        assert np.allclose(Ad, gtsam.Pose2(*z).AdjointMap())
+        A = se2_adjoint(se2_inverse(z))
         assert np.allclose(A, gtsam.Pose2(*z).inverse().AdjointMap())
         d = 1e-6 * rng.normal(size=3)
         moved = gtsam.Pose2(*z).inverse().compose(gtsam.Pose2.Expmap(d)).compose(gtsam.Pose2(*z))

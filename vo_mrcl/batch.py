@@ -108,12 +108,12 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
 
 def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> None:
     """One joint calibration step of the tree's robots, from the LED observations outside the
-    spans where the estimate disagrees with them (:func:`health.in_disagreement`): a stretch of
+    spans where the estimate disagrees with them (:func:`health.disagreeing`): a stretch of
     wrong ids the estimate partly followed would otherwise bend the calibration of the whole
     robot."""
     active = {r.name: r.leds.active.copy() for r in tree}
     for r in tree:
-        r.leds.active &= ~health.in_disagreement(r.stamps_ns[r.leds.node], r.leds.active)
+        r.leds.active &= ~health.disagreeing(r)
     try:
         step = sub.calibration_step(sub.graph(), values, tree, CALIBRATION_SIGNIFICANCE)
     finally:
@@ -132,7 +132,7 @@ def _noise_round(sub: Problem, tree: list[RobotNodes], values: gtsam.Values,
     would carry them to the other robots."""
     changed = False
     for r in tree:
-        if health.in_disagreement(r.stamps_ns[r.leds.node], r.leds.active).any():
+        if health.disagreeing(r).any():
             continue
         new = odometry_variance_scales(sub, r, values, marginals)
         if new is None:
@@ -163,12 +163,15 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
             break
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
         _calibrate(sub, tree, values)
+    marginals = None  # of the current solution, once computed
     for _ in range(max(0, problem.solver.odometry_noise_rounds)):
         t = time.perf_counter()
-        changed = _noise_round(sub, tree, values, gtsam.Marginals(graph, values))
+        marginals = gtsam.Marginals(graph, values)
+        changed = _noise_round(sub, tree, values, marginals)
         problem.info["noise_s"] = problem.info.get("noise_s", 0.0) + time.perf_counter() - t
         if not changed:
             break
+        marginals = None
         if rounds:
             _calibrate(sub, tree, values)
         graph = sub.graph()
@@ -180,7 +183,6 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     covs: dict[str, FloatArray] = {}
     if covariances:
         t = time.perf_counter()
-        marginals = gtsam.Marginals(graph, values)
         body = marginal_covariances(graph, values, tree, marginals)
         if rounds:
             extra = sub.calibration_covariances(graph, values, tree)

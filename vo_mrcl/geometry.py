@@ -103,6 +103,17 @@ def se2_between(T_w_a: ArrayLike, T_w_b: ArrayLike) -> FloatArray:
     return se2_compose(se2_inverse(T_w_a), T_w_b)
 
 
+def se2_adjoint(T_a_b: ArrayLike) -> FloatArray:
+    """Adjoints (..., 3, 3) of poses (x, y, yaw), T Exp(d) = Exp(Ad d) T, in GTSAM's tangent
+    order (vx, vy, w): they carry a body-tangent error across a motion."""
+    a = np.asarray(T_a_b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    Ad = np.zeros((*a.shape[:-1], 3, 3))
+    Ad[..., 0, 0], Ad[..., 0, 1], Ad[..., 1, 0], Ad[..., 1, 1] = c, -s, s, c
+    Ad[..., 0, 2], Ad[..., 1, 2], Ad[..., 2, 2] = a[..., 1], -a[..., 0], 1.0
+    return Ad
+
+
 def _planar_rotations(poses: FloatArray) -> FloatArray:
     """blockdiag(R(yaw), 1) (N, 3, 3) of poses (N, 3): body tangent (vx, vy, w) to world."""
     c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vo_mrcl.geometry import FloatArray
-from vo_mrcl.graph import LedMeasurements, footprint_misses
+from vo_mrcl.graph import LedMeasurements, RobotNodes, footprint_misses
 
 # Within DEGRADED_WINDOW_S around an observation, at least DEGRADED_MIN_OBSERVATIONS LED
 # observations of which more than DEGRADED_REJECTED_SHARE disagree with the estimate.
@@ -55,14 +55,13 @@ def disagreement_spans(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_]
     return np.stack([np.maximum(starts, t[0]), np.minimum(ends, t[-1])], axis=-1)
 
 
-def in_disagreement(stamps_ns: NDArray[np.int64], accepted: NDArray[np.bool_]
-                    ) -> NDArray[np.bool_]:
-    """Which observations (M,) lie in a :func:`disagreement_spans` span: where the estimate may
-    have followed wrong LEDs part of the way, so its residuals say nothing about the noise or
-    the odometry calibration."""
-    t = np.asarray(stamps_ns, np.int64)
+def disagreeing(r: RobotNodes) -> NDArray[np.bool_]:
+    """Which of ``r``'s LED measurements (M,) lie in a :func:`disagreement_spans` span of its
+    current gating: where the estimate may have followed wrong LEDs part of the way, so their
+    residuals say nothing about the noise or the odometry calibration."""
+    t = r.stamps_ns[r.leds.node]
     inside = np.zeros(len(t), bool)
-    for a, b in disagreement_spans(t, accepted):
+    for a, b in disagreement_spans(t, r.leds.active):
         inside |= (t >= a) & (t <= b)
     return inside
 

@@ -24,11 +24,11 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from vo_mrcl import health
 from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
 from vo_mrcl.gating import chi2_threshold
-from vo_mrcl.geometry import FloatArray, se2_between
+from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_between
 from vo_mrcl.graph import Problem, RobotNodes
-from vo_mrcl.health import in_disagreement
 from vo_mrcl.metrics import spread_sample
 from vo_mrcl.scenario import NoiseSettings
 
@@ -123,15 +123,6 @@ def _chain(inc: FloatArray) -> FloatArray:
     return np.stack([x, y, yaw], -1)
 
 
-def _adjoints(T: FloatArray) -> FloatArray:
-    """SE(2) adjoints (K, 3, 3) of poses (K, 3): T Exp(d) = Exp(Ad d) T."""
-    c, s = np.cos(T[:, 2]), np.sin(T[:, 2])
-    Ad = np.zeros((len(T), 3, 3))
-    Ad[:, 0, 0], Ad[:, 0, 1], Ad[:, 1, 0], Ad[:, 1, 1] = c, -s, s, c
-    Ad[:, 0, 2], Ad[:, 1, 2], Ad[:, 2, 2] = T[:, 1], -T[:, 0], 1.0
-    return Ad
-
-
 def _carried(inc: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
              end: NDArray[np.int64], legs: int) -> FloatArray:
     """Covariances (5, legs, 3, 3) at their ends of legs made of increments ``inc`` (K, 3) with
@@ -139,7 +130,7 @@ def _carried(inc: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
     ``end`` (legs,) each leg's last node."""
     chain = _chain(inc)
     idx = np.flatnonzero(leg_of >= 0)
-    Ad = _adjoints(se2_between(chain[end[leg_of[idx]]], chain[idx + 1]))
+    Ad = se2_adjoint(se2_between(chain[end[leg_of[idx]]], chain[idx + 1]))
     cov = np.zeros((len(terms), legs, 3, 3))
     for t in range(len(terms)):
         np.add.at(cov[t], leg_of[idx], np.einsum("kij,kj,klj->kil", Ad, terms[t, idx], Ad))
@@ -156,10 +147,10 @@ def leg_covariance_of_chain(inc: FloatArray, terms: FloatArray) -> FloatArray:
 def odometry_legs(problem: Problem, r: RobotNodes, at_most: int = LEG_SAMPLE) -> Legs:
     """An even sample of robot ``r``'s legs in which it moved (see :class:`Legs`), at its
     current calibration; the increments of a leg are carried to its end by their adjoints.
-    Nodes where the estimate disagrees with the LEDs (:func:`health.in_disagreement`) make no
+    Nodes where the estimate disagrees with the LEDs (:func:`health.disagreeing`) make no
     legs; nor do stops (a robot standing still says nothing about its odometry noise)."""
     m = r.leds
-    nodes = np.unique(m.node[m.active & ~in_disagreement(r.stamps_ns[m.node], m.active)])
+    nodes = np.unique(m.node[m.active & ~health.disagreeing(r)])
     raw, corr, _ = problem.odometry(r)
     travel = np.concatenate([[0.0], np.cumsum(np.hypot(raw[:, 0], raw[:, 1])
                                               + MOVED_M_PER_RAD * np.abs(raw[:, 2]))])
@@ -235,15 +226,15 @@ def odometry_variance_scales(problem: Problem, r: RobotNodes, values: gtsam.Valu
         idx, fixed = np.flatnonzero(free), np.flatnonzero(~free)
         Si = np.linalg.inv(S[np.ix_(idx, idx)])
         est = Si @ (q[idx] - f[idx] - S[np.ix_(idx, fixed)] @ theta[fixed])
-        # Standard error of each scale (Fisher information S/2) relative to the larger of its
+        # Standard error of each scale (Fisher information S/2), relative to the larger of its
         # estimate and its current value: a component the model underrates must be free to grow.
-        rel = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0)) / np.maximum(np.abs(est), theta[idx])
+        std = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0))
+        rel = std / np.maximum(np.abs(est), theta[idx])
         worst = int(np.argmax(rel))
         if rel[worst] <= MAX_RELATIVE_ERROR:
             # A scale moves only where the data contradict it (beyond SIGNIFICANCE standard
             # errors): residuals of a model that is right up to small systematic errors would
             # otherwise nudge it on every log.
-            std = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0))
             moved = np.abs(est - theta[idx]) > SIGNIFICANCE * std
             new[idx] = np.where(moved, np.clip(est, *SCALE_RANGE), theta[idx])
             break

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from vo_mrcl import gating, health
 from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
-from vo_mrcl.geometry import FloatArray, se2_compose, world_covariances
+from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_compose, se2_inverse, world_covariances
 from vo_mrcl.graph import (
     LedMeasurements,
     Problem,
@@ -503,7 +503,7 @@ class _Gates:
         """Carry ``r``'s covariance along the odometry edge (z, sigmas)."""
         P = self.cov.get(r.name)
         if P is not None:
-            A = _adjoint_inverse(z)
+            A = se2_adjoint(se2_inverse(z))  # the previous pose's error, carried to the next
             self.cov[r.name] = A @ P @ A.T + np.diag(sigmas ** 2)
 
     def _passes(self, r: RobotNodes, idx: NDArray[np.int64], pred: FloatArray
@@ -562,14 +562,6 @@ class _Gates:
         P = self.cov.get(r.name, np.diag(np.square(gating.RELOCALIZE_SIGMA)))
         self.cov[r.name] = np.linalg.inv(np.linalg.inv(P) + info)
         return [int(j) for j in ok], back
-
-
-def _adjoint_inverse(z: FloatArray) -> FloatArray:
-    """Adjoint (3, 3) of the inverse of planar motion ``z``: carries a body-tangent error of
-    the previous pose to the next one (x_i = x_{i-1} z), GTSAM's (vx, vy, w) order."""
-    c, s = np.cos(z[2]), np.sin(z[2])
-    x, y = z[0], z[1]
-    return np.array([[c, s, s * x - c * y], [-s, c, c * x + s * y], [0.0, 0.0, 1.0]])
 
 
 def _onto_leds(r: RobotNodes, rows: NDArray[np.int64], pred: FloatArray) -> FloatArray:
