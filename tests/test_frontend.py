@@ -16,10 +16,12 @@ from vo_mrcl.errors import FrontEndError
 from vo_mrcl.frontend import (
     FrontEndSettings,
     PeriodFit,
+    RowTimeEstimate,
     StripeDecode,
     apparent_period_rows,
     clean_saturated_rows,
     combine_decodes,
+    corrected_camera,
     decode_period_fit,
     decode_stripes,
     detect_leds,
@@ -617,3 +619,18 @@ def test_an_led_faster_than_two_rows_is_tried_at_its_alias():
     assert decode_period_fit(fit_stripe_period(normalized_profile(prof, 10.0, [2.25, 3.0]),
                                                (0, 24), periods, settings),
                              periods, settings).led_id == 1
+
+
+def test_a_measured_row_time_replaces_the_nominal_only_on_enough_leds() -> None:
+    # One rule for the camera used and the detect warning: significantly off (2 sigma) and on
+    # at least row_time_min_leds decoded LEDs.
+    settings = FrontEndSettings()
+    cam = load_scenario(GRAPHS / "paper_two_robot.toml").robots[0].camera
+    off = cam.row_time_s * 1.02
+    few = RowTimeEstimate(off, 1e-3 * off, settings.row_time_min_leds - 1, cam.row_time_s)
+    enough = replace(few, leds_used=settings.row_time_min_leds)
+    within = replace(enough, sigma_s=0.011 * off)
+    assert not few.replaces_nominal(settings) and corrected_camera(cam, few, settings) is cam
+    assert not within.replaces_nominal(settings)
+    assert enough.replaces_nominal(settings)
+    assert corrected_camera(cam, enough, settings).row_time_s == off

@@ -17,7 +17,6 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
-from rich.markup import escape
 from rich.progress import (
     BarColumn,
     Progress,
@@ -26,6 +25,7 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+from rich.text import Text
 
 from vo_mrcl.errors import VoMrclError
 from vo_mrcl.report import TableModel
@@ -38,7 +38,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Multi-robot cooperative localization from visible light and odometry.")
 console = Console(stderr=True)
 # Piped output gets a wide table rather than rich's 80-column default.
-out = Console(width=None if sys.stdout.isatty() else 200)
+# Nothing printed on stdout is markup: paths and messages print as they are.
+out = Console(width=None if sys.stdout.isatty() else 200, markup=False)
 _state = {"debug": False, "quiet": False}
 
 
@@ -90,7 +91,7 @@ def _run(job: Callable[[], None]) -> None:
     except VoMrclError as err:
         if _state["debug"]:
             traceback.print_exc()
-        console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        _say("error:", "red", str(err))
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
         console.print("interrupted; no output was written")
@@ -100,16 +101,19 @@ def _run(job: Callable[[], None]) -> None:
     except Exception as err:
         if _state["debug"]:
             traceback.print_exc()
-        console.print(f"[red]internal error:[/red] {type(err).__name__}: {escape(str(err))} "
-                      "(a bug: rerun with --debug and report it)", highlight=False,
-                      soft_wrap=True)
+        _say("internal error:", "red",
+             f"{type(err).__name__}: {err} (a bug: rerun with --debug and report it)")
         raise typer.Exit(1) from None
+
+
+def _say(label: str, style: str, text: str) -> None:
+    """One line on stderr: a coloured label, then ``text`` as it is (never read as markup)."""
+    console.print(Text.assemble((label, style), " ", text), highlight=False, soft_wrap=True)
 
 
 def _warn(lines: Sequence[str]) -> None:
     for line in lines:
-        console.print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False,
-                      soft_wrap=True)
+        _say("warning:", "yellow", line)
 
 
 # --- commands ----------------------------------------------------------------------------------
@@ -345,8 +349,8 @@ def convert_bag(
             text = load_scenario(scenario).text
         summary = bag.convert_bag(inputs, out_path, bag.parse_mappings(maps or []), text,
                                   overwrite=force)
-        out.print(bag.format_summary(summary), markup=False, highlight=False)
-        out.print(f"wrote {out_path}", markup=False, highlight=False)
+        out.print(bag.format_summary(summary), highlight=False)
+        out.print(f"wrote {out_path}", highlight=False)
 
     _run(job)
 
@@ -385,7 +389,7 @@ def convert_mrclam(
             odom_rate_hz=odom_rate, relative_sigma=mrclam.parse_relative_sigma(relative_sigma))
         summary, _ = mrclam.convert_mrclam(data or mrclam.DEFAULT_DATA, out_path, robots,
                                            options, scenario_out, overwrite=force)
-        out.print(mrclam.format_summary(summary), markup=False, highlight=False)
+        out.print(mrclam.format_summary(summary), highlight=False)
         out.print(f"wrote {out_path}" + (f" and {scenario_out}" if scenario_out else ""),
                   highlight=False)
 

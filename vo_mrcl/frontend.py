@@ -1225,6 +1225,12 @@ class RowTimeEstimate:
         """(nominal - measured) / measured: how much the scenario's value is too long."""
         return self.nominal_s / self.row_time_s - 1.0
 
+    def replaces_nominal(self, settings: FrontEndSettings) -> bool:
+        """Whether the measured row time is used instead of the scenario's: it rests on enough
+        LEDs and differs from the nominal by more than twice its sigma."""
+        return (self.leds_used >= settings.row_time_min_leds
+                and abs(self.row_time_s - self.nominal_s) > 2.0 * self.sigma_s)
+
 
 @dataclass
 class RowTimeTracker:
@@ -1270,11 +1276,9 @@ class RowTimeTracker:
 
 def corrected_camera(camera: Camera, estimate: RowTimeEstimate | None,
                      settings: FrontEndSettings) -> Camera:
-    """The camera with the measured row time when it rests on enough LEDs and differs from
-    the camera's by more than twice its sigma; else the camera as given."""
-    if estimate is None or estimate.leds_used < settings.row_time_min_leds:
-        return camera
-    if abs(estimate.row_time_s - camera.row_time_s) <= 2.0 * estimate.sigma_s:
+    """The camera with the measured row time where it replaces the nominal
+    (:meth:`RowTimeEstimate.replaces_nominal`); else the camera as given."""
+    if estimate is None or not estimate.replaces_nominal(settings):
         return camera
     return replace(camera, row_time_s=estimate.row_time_s)
 

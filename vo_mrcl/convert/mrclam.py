@@ -72,7 +72,7 @@ from vo_mrcl.geometry import (
     wrap_angle,
     yaw_to_quat,
 )
-from vo_mrcl.logio import LogWriter
+from vo_mrcl.logio import LogWriter, topic_for
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry, Record, StaticTransform
 
 # ../shared/data/mrclam6 beside the repository checkout (vo_mrcl/convert/ is two down).
@@ -569,14 +569,9 @@ def convert(dataset: Dataset, out_path: Path, options: ConversionOptions = Conve
         summary.messages["/tf_static"] += 1
         for record in heapq.merge(*streams, key=lambda r: r.stamp_ns):
             log.write(record)
-            summary.messages[_topic(record)] += 1
+            summary.messages[topic_for(record)] += 1
     summary.seconds = time.perf_counter() - started
     return summary, text
-
-
-def _topic(record: Record) -> str:
-    kind = {Odometry: "odom", GroundTruth: "ground_truth", LedObservation: "led"}[type(record)]
-    return f"/{record.robot}/{kind}"
 
 
 # --- option values and the whole job (the CLI's ``convert mrclam``) -------------------------------
