@@ -34,6 +34,7 @@ from vo_mrcl.frontend import (
     measure_disk,
     normalized_profile,
     position_camera,
+    row_cumsum,
     row_profile,
     saturated_radius,
     stripe_periods_rows,
@@ -149,7 +150,7 @@ def test_disk_centre_and_radius_despite_stripes(small, phase):
     img = synth(cam, [(u, v, r, 400.0, phase)], noise=0.5)
     x0, y0 = 100, 60
     A = img[y0:y0 + 110, x0:x0 + 110].astype(np.float32)
-    fit = measure_disk(A, 5.0, 205.0, [25.0, 14.3], FrontEndSettings())
+    fit = measure_disk(A, row_cumsum(A), 5.0, 205.0, [25.0, 14.3], FrontEndSettings())
     assert fit is not None
     assert abs(fit.u + x0 - u) < 0.1
     assert abs(fit.v + y0 - v) < 0.15
@@ -205,7 +206,7 @@ def test_stripe_transitions_on_a_rendered_disk(small):
     u, v, r, phase = 150.0, 110.0, 30.0, 4.4e-4
     img = synth(cam, [(u, v, r, 700.0, phase)], noise=0.5)
     A = img.astype(np.float32)
-    prof = row_profile(A, u, v, r)
+    prof = row_profile(row_cumsum(A), u, v, r)
     edges = stripe_transitions(prof, 5.0, 0.5, v, r, [25.0, 14.2857], FrontEndSettings())
     # True edges: the square wave switches every half period, in time phase + k * row_time plus
     # half the exposure (the ramp's midpoint).
@@ -426,7 +427,7 @@ def test_combine_decodes_never_picks_a_side():
     assert combine_decodes(none, b).led_id == 2
     assert combine_decodes(a, replace(a, transitions=0)).led_id == 1
     # The fit's evidence: the edges' LED ruled out (a missed stripe doubles the period).
-    fit = PeriodFit(14.0, 0.1, 0.4, 30, {1: 20.0, 2: 0.0})
+    fit = PeriodFit(14.0, 0.1, {1: 20.0, 2: 0.0})
     assert combine_decodes(a, none, fit).led_id == 0
     assert combine_decodes(a, b, fit).led_id == 0  # ruled out, but not four times over
     assert combine_decodes(a, b, replace(fit, chi2_by_id={1: 80.0, 2: 0.0})).led_id == 2
@@ -475,7 +476,7 @@ def test_saturated_radius_is_unbiased_where_the_half_level_chord_is_not(gain, bl
         u, v = 60.3 + 0.27 * k, 58.7 - 0.19 * k
         A = fine_disk((120, 120), u, v, r, gain, blur, seed=k).astype(np.float32)
         rows = np.arange(round(v - 0.9 * r), round(v + 0.9 * r) + 1)
-        chord = measure_disk(A, 5.0, 255.0, [1000.0], FrontEndSettings())
+        chord = measure_disk(A, row_cumsum(A), 5.0, 255.0, [1000.0], FrontEndSettings())
         assert chord is not None
         radius = saturated_radius(A, chord.u, chord.v, chord.radius_px, rows, 5.0)
         assert radius is not None and abs(radius - r) < 0.25
@@ -521,7 +522,8 @@ def test_centre_under_distortion_tilt_and_readout_motion():
     assert len(dets) == 1 and dets[0].led_id == 3
     assert math.hypot(dets[0].u - p.u, dets[0].v - p.v) < 0.05
     x0, y0 = round(p.u) - 130, round(p.v) - 130
-    rough = measure_disk(img[y0:y0 + 260, x0:x0 + 260].astype(np.float32), 2.0, 232.0,
+    roi = img[y0:y0 + 260, x0:x0 + 260].astype(np.float32)
+    rough = measure_disk(roi, row_cumsum(roi), 2.0, 232.0,
                          list(stripe_periods_rows(cam, scen.leds).values()), FrontEndSettings())
     assert rough is not None
     assert math.hypot(rough.u + x0 - p.u, rough.v + y0 - p.v) > 0.15

@@ -245,7 +245,7 @@ def find_candidates(
     else:
         small = grey
     sh = small.shape[0]
-    sx = sy = float(k)  # a subsampled pixel is a whole k x k block
+    # A subsampled pixel is a whole k x k block of the image.
     bg = _background(small)
     thr = bg.level + max(0.5 * settings.min_contrast_dn, settings.threshold_sigma * bg.sigma)
     mask = (small > thr).astype(np.uint8)
@@ -253,7 +253,7 @@ def find_candidates(
         return [], bg
     periods = stripe_periods_rows(camera, leds)
     half_period = 0.5 * max(periods.values()) if periods else 0.0
-    kh = math.ceil(half_period / sy) + 2
+    kh = math.ceil(half_period / k) + 2
     kh = max(3, min(kh, sh))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((kh, 1), np.uint8))
     mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
@@ -263,7 +263,7 @@ def find_candidates(
                                                       connectivity=8)
     stats[:, 0] += bx
     stats[:, 1] += by
-    min_diam_small = 2.0 * settings.min_radius_px / max(sx, sy)
+    min_diam_small = 2.0 * settings.min_radius_px / k
     rois = []
     for x, y, w, h, area in stats[1:]:
         # Disk template: a blob no smaller than the smallest LED, round, and filling its ellipse
@@ -273,12 +273,12 @@ def find_candidates(
         if area < settings.min_fill * math.pi / 4 * w * h:
             continue
         # The blob already holds the dilation's ring; a disk larger than it grows its ROI.
-        pad_x = 0.1 * w * sx + sx + 4
-        pad_y = 0.1 * h * sy + sy + 4
-        x0 = max(0, int(x * sx - pad_x))
-        y0 = max(0, int(y * sy - pad_y))
-        x1 = min(W, math.ceil((x + w) * sx + pad_x))
-        y1 = min(H, math.ceil((y + h) * sy + pad_y))
+        pad_x = 0.1 * w * k + k + 4
+        pad_y = 0.1 * h * k + k + 4
+        x0 = max(0, int(x * k - pad_x))
+        y0 = max(0, int(y * k - pad_y))
+        x1 = min(W, math.ceil((x + w) * k + pad_x))
+        y1 = min(H, math.ceil((y + h) * k + pad_y))
         rois.append((x0, y0, x1, y1))
     return rois, bg
 
@@ -376,12 +376,14 @@ def _fit_circle_rows(
 
 def measure_disk(
     A: np.ndarray,
+    csum: np.ndarray,
     background: float,
     plateau: float,
     periods_rows: list[float],
     settings: FrontEndSettings,
 ) -> DiskFit | None:
-    """Stage 2 on one ROI ``A`` (h, w) float: the disk in ROI pixels, or None.
+    """Stage 2 on one ROI ``A`` (h, w) float, with its :func:`row_cumsum` ``csum``: the disk in
+    ROI pixels, or None.
 
     ``plateau`` is the lit level, ``periods_rows`` the scenario's stripe periods (they set the
     window of the lit-row envelope, so a row at a stripe edge is not taken for a lit row).
@@ -407,7 +409,6 @@ def measure_disk(
     else:
         u, v, r = rough[0], rough[1], rough[2]
     window = math.ceil(max(periods_rows)) + 3 if periods_rows else int(2 * r)
-    csum = _row_cumsum(A)
     fit: DiskFit | None = None
     for _ in range(2):  # pass 2 twice: the second uses the refined circle for the masks
         y_lo = max(0, math.ceil(v - r))
@@ -659,7 +660,7 @@ def saturated_refit(
 # --- stage 3: ID ---------------------------------------------------------------------------------
 
 
-def _row_cumsum(A: np.ndarray) -> np.ndarray:
+def row_cumsum(A: np.ndarray) -> np.ndarray:
     """(h, w + 1) running sums along each row, for O(1) band means."""
     out = np.zeros((A.shape[0], A.shape[1] + 1))
     np.cumsum(A, axis=1, out=out[:, 1:])
@@ -675,20 +676,21 @@ def _band_mean(csum: np.ndarray, rows: np.ndarray, u: float, half: np.ndarray) -
     return (csum[rows, hi + 1] - csum[rows, lo]) / (hi - lo + 1)
 
 
-def row_profile(A: np.ndarray, u: float, v: float, radius_px: float, rim_px: float = 0.0
+def row_profile(csum: np.ndarray, u: float, v: float, radius_px: float, rim_px: float = 0.0
                 ) -> np.ndarray:
-    """Mean of each ROI row (h,) over a central band of the disk (0.6 of the chord, >= 1 px;
-    or the chord less ``rim_px`` at either end where that is wider).
+    """Mean of each ROI row (h,), from the ROI's :func:`row_cumsum`, over a central band of the
+    disk (0.6 of the chord, >= 1 px; or the chord less ``rim_px`` at either end where that is
+    wider).
 
     Rows outside the fitted disk use a band of 0.6 r, so an LED whose lit area is larger than
     the disk that was fitted (a bloomed real LED) still shows all its stripes.
     """
-    ys = np.arange(A.shape[0])
+    ys = np.arange(csum.shape[0])
     dy2 = (ys - v) ** 2
     chord = np.sqrt(np.maximum(radius_px**2 - dy2, 0.0))  # half the chord
     inner = np.maximum(0.6 * chord, chord - rim_px) if rim_px > 0 else 0.6 * chord
     band = np.where(dy2 < radius_px**2, inner, 0.6 * radius_px)
-    return _band_mean(_row_cumsum(A), ys, u, np.maximum(band, 1.0))
+    return _band_mean(csum, ys, u, np.maximum(band, 1.0))
 
 
 def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
@@ -700,6 +702,10 @@ def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
     return [(a, b, bool(lit[a])) for a, b in itertools.pairwise(bounds)]
 
 
+# Lit and dark runs (start, end, lit) of a row profile and the LED's rows [top, bottom).
+LitExtent = tuple[list[tuple[int, int, bool]], int, int] | None
+
+
 def _lit_extent(
     profile: np.ndarray,
     background: float,
@@ -708,7 +714,7 @@ def _lit_extent(
     radius_px: float,
     periods_rows: list[float],
     settings: FrontEndSettings,
-) -> tuple[list[tuple[int, int, bool]], int, int] | None:
+) -> LitExtent:
     """Lit and dark runs of the row profile and the LED's rows ``[top, bottom)``: its lit runs
     (joined across dark gaps of at most 1.5 half periods) and the fitted disk less 1.5 rows at
     top and bottom. None if no lit run is near the centre."""
@@ -765,7 +771,13 @@ def stripe_transitions(
     symmetric exposure ramp. Only boundaries strictly inside the LED's extent count, so the
     disk's own top and bottom edges are never taken for stripe edges.
     """
-    extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
+    return _edges_within(profile, _lit_extent(profile, background, noise_dn, v, radius_px,
+                                              periods_rows, settings))
+
+
+def _edges_within(profile: np.ndarray,
+                  extent: LitExtent) -> np.ndarray:
+    """:func:`stripe_transitions` given the profile's lit ``extent`` (runs, top, bottom)."""
     if extent is None:
         return np.zeros(0)
     runs, top, bottom = extent
@@ -874,8 +886,6 @@ class PeriodFit:
 
     period_rows: float
     sigma_rows: float
-    amplitude: float  # of the sinusoid, in units of the lit envelope
-    rows: int
     chi2_by_id: dict[int, float]
 
 
@@ -956,7 +966,7 @@ def fit_stripe_period(
         inside = np.abs(periods_of / apparent_period_rows(p) - 1.0) <= settings.period_tolerance
         if inside.any():
             chi2[i] = float(rss[inside].min() - rss[k]) / s2
-    return PeriodFit(period, period * sigma_w / w_best, float(np.hypot(*beta[k, 2:])), n, chi2)
+    return PeriodFit(period, period * sigma_w / w_best, chi2)
 
 
 def apparent_period_rows(period_rows: float) -> float:
@@ -1021,21 +1031,14 @@ def combine_decodes(
     return edges if math.isfinite(edges.period_rows) else fitted
 
 
-def stripe_rows(
-    profile: np.ndarray,
-    background: float,
-    noise_dn: float,
-    v: float,
-    radius_px: float,
-    periods_rows: list[float],
-    settings: FrontEndSettings,
-) -> tuple[int, int]:
-    """ROI rows ``[lo, hi)`` for the sinusoid fit: the disk less 1.5 rows at top and bottom,
-    or the LED's lit extent less 2 rows at either end where that is longer (a bloom shows
-    stripes beyond the fitted disk; the ends of either fade, which is not a stripe)."""
+def stripe_rows(rows: int, v: float, radius_px: float,
+                extent: LitExtent) -> tuple[int, int]:
+    """ROI rows ``[lo, hi)`` (of ``rows``) for the sinusoid fit: the disk less 1.5 rows at top
+    and bottom, or the LED's lit ``extent`` (:func:`_lit_extent`) less 2 rows at either end
+    where that is longer (a bloom shows stripes beyond the fitted disk; the ends of either
+    fade, which is not a stripe)."""
     half = max(radius_px - 1.5, 0.0)
-    lo, hi = max(0, math.ceil(v - half)), min(profile.size, math.floor(v + half) + 1)
-    extent = _lit_extent(profile, background, noise_dn, v, radius_px, periods_rows, settings)
+    lo, hi = max(0, math.ceil(v - half)), min(rows, math.floor(v + half) + 1)
     if extent is not None:
         lo, hi = min(lo, extent[1] + 2), max(hi, extent[2] - 2)
     return lo, hi
@@ -1122,8 +1125,9 @@ def identify(
     """Stage 3 on one LED's row profile: the edge decode and the sinusoid-fit decode (on
     ``fit_profile`` if given: a wider band has less noise), combined (:func:`combine_decodes`)."""
     plist = list(periods.values())
-    edges = stripe_transitions(profile, background, noise_dn, v, radius_px, plist, settings)
-    rows = stripe_rows(profile, background, noise_dn, v, radius_px, plist, settings)
+    extent = _lit_extent(profile, background, noise_dn, v, radius_px, plist, settings)
+    edges = _edges_within(profile, extent)
+    rows = stripe_rows(profile.size, v, radius_px, extent)
     wide = profile if fit_profile is None else fit_profile
     fit = fit_stripe_period(normalized_profile(wide, background, plist), rows, periods,
                             settings)
@@ -1163,10 +1167,11 @@ def _detect_in_roi(
         y1 = min(H, y1 + dy) if grow[3] else y1
     else:
         return None
-    fit = measure_disk(A, background, plateau, list(periods.values()), settings)
+    csum = row_cumsum(A)
+    fit = measure_disk(A, csum, background, plateau, list(periods.values()), settings)
     if fit is None:
         return None
-    profile = row_profile(A, fit.u, fit.v, fit.radius_px)
+    profile = row_profile(csum, fit.u, fit.v, fit.radius_px)
     if plateau >= settings.saturated_dn:
         fit = saturated_refit(A, fit, profile, background,
                               camera.exposure_s / camera.row_time_s, settings)
@@ -1180,7 +1185,7 @@ def _detect_in_roi(
     # Upper spread too: a dark background's noise is clipped at 0 from below, never above.
     noise = max(1.4826 * float(np.median(np.abs(border - background))),
                 float(np.percentile(border, 84.13)) - background, 0.5)
-    wide = row_profile(A, fit.u, fit.v, r, rim_px=1.5)
+    wide = row_profile(csum, fit.u, fit.v, r, rim_px=1.5)
     ident = identify(profile, background, noise, fit.v, r, periods, settings, wide)
     f = math.sqrt(camera.fx * camera.fy)
     led = leds.get(ident.led_id) if ident.led_id else None
