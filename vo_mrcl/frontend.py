@@ -227,7 +227,14 @@ def _background(small: np.ndarray) -> _Background:
     order = np.argsort(dev, kind="stable")
     mad_idx = np.searchsorted(np.cumsum(hist[order]), half)
     mad = float(dev[order[min(mad_idx, 255)]])
-    return _Background(median, max(1.4826 * mad, upper, 0.5))
+    return _Background(median, _noise_sigma(mad, upper))
+
+
+def _noise_sigma(mad: float, upper: float) -> float:
+    """Robust noise sigma from a level's median absolute deviation and its upper spread (84th
+    percentile less median): the larger of the two, since a dark background's noise is clipped
+    at 0 from below, never from above; at least half a DN."""
+    return max(1.4826 * mad, upper, 0.5)
 
 
 def find_candidates(
@@ -1182,9 +1189,8 @@ def _detect_in_roi(
     if r < settings.min_radius_px or u - r < m or v - r < m or u + r > W - 1 - m \
             or v + r > H - 1 - m:
         return None
-    # Upper spread too: a dark background's noise is clipped at 0 from below, never above.
-    noise = max(1.4826 * float(np.median(np.abs(border - background))),
-                float(np.percentile(border, 84.13)) - background, 0.5)
+    noise = _noise_sigma(float(np.median(np.abs(border - background))),
+                         float(np.percentile(border, 84.13)) - background)
     wide = row_profile(csum, fit.u, fit.v, r, rim_px=1.5)
     ident = identify(profile, background, noise, fit.v, r, periods, settings, wide)
     f = math.sqrt(camera.fx * camera.fy)
@@ -1288,6 +1294,30 @@ def corrected_camera(camera: Camera, estimate: RowTimeEstimate | None,
     return replace(camera, row_time_s=estimate.row_time_s)
 
 
+@dataclass
+class RowTimedDetector:
+    """:func:`detect_leds` on each robot's images in time order, with the robot's row time
+    measured from its stripes as they come (:class:`RowTimeTracker`) and used once it
+    replaces the scenario's (:meth:`RowTimeEstimate.replaces_nominal`)."""
+
+    scenario: Scenario
+    settings: FrontEndSettings = field(default_factory=FrontEndSettings)
+    trackers: dict[str, RowTimeTracker] = field(default_factory=dict)
+
+    def detect(self, robot: str, grey: np.ndarray) -> list[Detection]:
+        nominal = self.scenario.robot(robot).camera
+        tracker = self.trackers.setdefault(robot, RowTimeTracker(nominal.row_time_s))
+        camera = corrected_camera(nominal, tracker.estimate(), self.settings)
+        found = detect_leds(grey, camera, self.scenario.leds, self.settings)
+        tracker.add(found, self.scenario.leds)
+        return found
+
+    def row_time(self, robot: str) -> RowTimeEstimate | None:
+        """The robot's row time measured so far (None before its first decoded LED)."""
+        tracker = self.trackers.get(robot)
+        return tracker.estimate() if tracker is not None else None
+
+
 def detect_leds_timed(
     grey: np.ndarray,
     camera: Camera,
@@ -1354,7 +1384,7 @@ def detect_log(
     if in_path.resolve() == out_path.resolve():
         raise FrontEndError(f"{out_path}: is the input log; give another output path")
     summary = DetectSummary()
-    trackers: dict[str, RowTimeTracker] = {}
+    detector = RowTimedDetector(scenario, settings)
     start = time.perf_counter()
     with LogReader(in_path) as reader:
         topics = reader.topics()
@@ -1375,8 +1405,7 @@ def detect_log(
                     summary.copied_messages += 1
                     for record in reader.decode(schema, channel, message):
                         assert isinstance(record, Image)
-                        _detect_image(record, channel.topic, scenario, settings, writer, summary,
-                                      in_path, trackers)
+                        _detect_image(record, channel.topic, detector, writer, summary, in_path)
                 else:
                     writer.copy_raw(schema, channel, message)
                     summary.copied_messages += 1
@@ -1390,31 +1419,25 @@ def detect_log(
 def _detect_image(
     image: Image,
     topic: str,
-    scenario: Scenario,
-    settings: FrontEndSettings,
+    detector: RowTimedDetector,
     writer: LogWriter,
     summary: DetectSummary,
     path: Path,
-    trackers: dict[str, RowTimeTracker],
 ) -> None:
     """Detect the LEDs of one image with the row time measured so far, and fold them in."""
-    nominal = scenario.robot(image.robot).camera
-    tracker = trackers.setdefault(image.robot, RowTimeTracker(nominal.row_time_s))
-    camera = corrected_camera(nominal, tracker.estimate(), settings)
     grey = image.grey()
     t0 = time.perf_counter()
     try:
-        found = detect_leds(grey, camera, scenario.leds, settings)
+        found = detector.detect(image.robot, grey)
     except FrontEndError as err:
         raise FrontEndError(f"{path}: {topic} at {image.stamp_ns} ns: {err}") from err
     summary.detect_s += time.perf_counter() - t0
-    tracker.add(found, scenario.leds)
-    estimate = tracker.estimate()
+    estimate = detector.row_time(image.robot)
     if estimate is not None:
         summary.row_time[image.robot] = estimate
     summary.images += 1
     for det in found:
-        writer.write(det.to_observation(image.robot, image.stamp_ns, scenario.leds))
+        writer.write(det.to_observation(image.robot, image.stamp_ns, detector.scenario.leds))
     summary.detections += len(found)
     summary.decoded += sum(1 for d in found if d.led_id)
     summary.inconsistent += sum(1 for d in found if d.led_id and not d.radius_consistent)

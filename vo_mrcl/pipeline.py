@@ -88,18 +88,13 @@ def image_detector(scenario: Scenario, source: str | Path = "") -> Detector:
     Errors name ``source`` (the log), the image topic and its stamp. Each robot's row time is
     measured from the stripes as the images come and used once significantly off (as in
     ``detect``)."""
-    from vo_mrcl.frontend import FrontEndSettings, RowTimeTracker, corrected_camera, detect_leds
+    from vo_mrcl.frontend import RowTimedDetector
 
-    settings = FrontEndSettings()
-    trackers: dict[str, RowTimeTracker] = {}
+    detector = RowTimedDetector(scenario)
 
     def detect(robot: str, image: Image) -> list[LedObservation]:
-        nominal = scenario.robot(robot).camera
-        tracker = trackers.setdefault(robot, RowTimeTracker(nominal.row_time_s))
-        camera = corrected_camera(nominal, tracker.estimate(), settings)
         try:
-            found = detect_leds(image.grey(), camera, scenario.leds, settings)
-            tracker.add(found, scenario.leds)
+            found = detector.detect(robot, image.grey())
         except FrontEndError as err:
             topic = f"/{robot}/camera/image_raw" + ("/compressed" if image.compressed else "")
             raise FrontEndError(f"{source}: {topic} at {image.stamp_ns} ns: {err}") from err
