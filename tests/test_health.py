@@ -126,7 +126,8 @@ def test_filters_report_a_robot_whose_leds_never_agree(clean: Observations, meth
             outside &= (e.stamps_ns < a) | (e.stamps_ns > b)
         assert e.horizontal_m[outside].max() < 0.1, (method, name)
     assert est.robots["robot1"].status == "ok"
-    assert "never confirmed" in est.robots["robot2"].reason
+    r2 = est.robots["robot2"]
+    assert r2.degraded_intervals_ns[:, 1].max() == r2.trajectory.stamps_ns[-1], r2.reason
 
 
 @pytest.mark.parametrize("seed", [0, 1, 3, 4])

@@ -13,7 +13,7 @@ from vo_mrcl.batch import smooth_graph
 from vo_mrcl.geometry import se2_between
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import OdometryTrack
-from vo_mrcl.online import run_online
+from vo_mrcl.online import MARGINALIZE_EVERY, run_online
 from vo_mrcl.scenario import Robot
 
 
@@ -23,7 +23,7 @@ def run():
     sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0,
                      odometry_noise_rounds=0)
     obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=2), seed=2, wheel_noise=0.001)
-    return obs, smooth_graph(obs, covariances=False), run_online(obs)
+    return obs, smooth_graph(obs, covariances=False), run_online(obs, fixed_lag_s=0.0)
 
 
 def test_batch_and_online_agree_on_the_smoothed_trajectory(run) -> None:
@@ -66,6 +66,32 @@ def test_fixed_lag_variant_gives_every_pose() -> None:
         tr = res.smoothed.robots[name].trajectory
         assert np.all(np.isfinite(tr.poses))
         assert pose_errors(tr, obs.ground_truth[name]).horizontal_m.mean() < 0.02
+
+
+def test_fixed_lag_smooths_the_gaps_and_is_never_worse_than_the_filter() -> None:
+    # 12 s of every 30 s without LEDs and a random wheel error: the filter dead-reckons
+    # through each gap; a lag longer than the gap corrects it once the LEDs are back, a short
+    # lag less so. Per robot the smoothed estimate is never worse (to 1 %), over all robots it
+    # is better. The window stays bounded.
+    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0)
+    total = {"long": 0.0, "filtered": 0.0}
+    for seed in (1, 2, 3):
+        obs = gs.simulate(sc, gs.moving_paths(2, 120.0, seed=seed), seed=seed,
+                          wheel_noise=0.005, dropout_fraction=0.4, dropout_period_s=30.0)
+        long = run_online(obs, fixed_lag_s=20.0, covariances=False)
+        short = run_online(obs, fixed_lag_s=1.0, covariances=False)
+        for name in ("robot1", "robot2"):
+            truth = obs.ground_truth[name]
+            err = {k: pose_errors(t.robots[name].trajectory, truth).horizontal_m.mean()
+                   for k, t in (("long", long.smoothed), ("short", short.smoothed),
+                                ("filtered", long.filtered))}
+            assert err["long"] <= 1.01 * min(err["filtered"], err["short"]), (seed, name, err)
+            total["long"] += err["long"]
+            total["filtered"] += err["filtered"]
+        rate_hz = len(long.smoothed.robots["robot1"].trajectory) / 120.0
+        bound = 2 * 20.0 * (1 + MARGINALIZE_EVERY) * rate_hz * 1.2  # full history: 2 * 120 s
+        assert 0 < long.smoothed.info["window_poses_max"] <= bound
+    assert total["long"] < 0.95 * total["filtered"], total
 
 
 def test_online_unobservable_robot() -> None:
@@ -122,7 +148,7 @@ def test_online_waits_for_a_chained_robots_reference_to_start() -> None:
         leds=[o for o in ro.leds if o.stamp_ns >= late],
         frame_stamps_ns=ro.frame_stamps_ns[ro.frame_stamps_ns >= late])
     assert obs.robots["robot3"].odometry.start_ns < late
-    for lag in (None, 3.0):
+    for lag in (0.0, 3.0):
         res = run_online(obs, fixed_lag_s=lag, covariances=False)
         for name in ("robot1", "robot2", "robot3"):
             r = res.smoothed.robots[name]

@@ -9,9 +9,10 @@ Logs are regenerated every run (seeded) with vo_mrcl.simulate from the recipes o
 outliers and the robot-count scaling use the in-memory simulator vo_mrcl.observation_sim.
 ``--cache DIR`` keeps the simulated logs there and reuses them (default: a temporary folder).
 
-Methods: ``closed-form`` (the paper's), ``graph`` (batch LM), ``online`` (fixed-lag iSAM2, 3 s;
-its causal ``online-filtered`` estimate is scored too) and ``ekf`` (centralized EKF over all
-robots' poses), on the same observations with the scenario noise of tools/bench_graph.py.
+Methods: ``closed-form`` (the paper's), ``graph`` (batch LM), ``online`` (fixed-lag iSAM2, the
+default 60 s; its causal ``online-filtered`` estimate is scored too) and ``ekf`` (centralized
+EKF over all robots' poses), on the same observations with the scenario noise of
+tools/bench_graph.py.
 
 Speed: LED front end ms/frame (detect_log on a short image log); batch seconds and seconds per
 1000 poses at 1k, 5k, 20k and 50k poses (prefixes of long logs; --quick: 1k and 5k) beside one
@@ -49,11 +50,11 @@ from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
 from vo_mrcl.ekf import run_ekf  # noqa: E402
 from vo_mrcl.observations import Observations  # noqa: E402
 from vo_mrcl.online import run_online  # noqa: E402
-from vo_mrcl.scenario import load_scenario  # noqa: E402
+from vo_mrcl.scenario import SolverSettings, load_scenario  # noqa: E402
 from vo_mrcl.simulate import simulate  # noqa: E402
 
 METHODS = ("closed-form", "graph", "online", "online-filtered", "ekf")
-LAG_S = 3.0
+LAG_S = SolverSettings().fixed_lag_s  # online: the default window
 
 
 def peak_rss_mb() -> float:
@@ -347,8 +348,8 @@ def markdown(R: dict) -> str:
         L.append(f"| {s['poses']} | {s['batch_s']:.2f} | {s['s_per_1000_poses']:.3f} | "
                  f"{s['cpp_one_lm_s']:.2f} | {s['ratio_to_cpp']:.2f} | "
                  f"{s['realtime_factor']:.0f} | {s['peak_rss_mb']:.0f} |")
-    L += ["", "Per-update latency on the drift log (online = fixed-lag iSAM2 3 s; ekf = one "
-          "filter step):", "",
+    L += ["", f"Per-update latency on the drift log (online = fixed-lag iSAM2 {LAG_S:g} s; "
+          "ekf = one filter step):", "",
           "| method | updates | p50 ms | p99 ms | first min p50 | last min p50 | real-time "
           "factor |", "|---|---|---|---|---|---|---|"]
     for meth, v in sp["online_latency"].items():

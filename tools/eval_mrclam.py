@@ -147,7 +147,7 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
             ests = [smooth_graph(observations)]
         elif method == "online":
             from vo_mrcl.online import run_online
-            r = run_online(observations, fixed_lag_s=3.0, covariances=False)
+            r = run_online(observations, covariances=False)
             ests = [r.smoothed, r.filtered]
             if r.latencies_s.size:
                 extra = {"update_p50_ms": 1e3 * float(np.median(r.latencies_s)),
@@ -157,9 +157,8 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
                              f"{', '.join(METHODS)}")
         seconds = time.perf_counter() - t0
         for est in ests:
-            label = "online (fixed lag 3 s)" if est.method == "online" else (
-                "online-filtered (fixed lag 3 s)" if est.method == "online-filtered"
-                else est.method)
+            lag = f" (fixed lag {est.info['fixed_lag_s']:g} s)" if "fixed_lag_s" in est.info else ""
+            label = est.method + lag if est.method.startswith("online") else est.method
             out[label] = {"score": score(est, observations), "seconds": seconds, **extra,
                           **{k: est.info[k] for k in ESTIMATED if k in est.info}}
             ov = out[label]["score"]["overall"]

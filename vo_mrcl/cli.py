@@ -256,7 +256,8 @@ def online(
     log: LogArg,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
     fixed_lag: Annotated[float | None, typer.Option(
-        "--fixed-lag", help="Keep only the last S seconds in the smoother (unbounded runs).")
+        "--fixed-lag", help="Smoothing window in seconds (default: the scenario's [solver] "
+        "fixed_lag_s, 60); 0 keeps the whole history.")
     ] = None,
     scenario: ScenarioOpt = None,
     force: ForceOpt = False,

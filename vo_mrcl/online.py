@@ -14,13 +14,13 @@ calibration step is taken (as in batch); new edges use the new calibration, with
 by its uncertainty. This periodic refit is timed separately from the per-update latency (a live
 system runs it beside the filter).
 
-Outputs the estimate available right after each node's update (``online-filtered``), the final
+Outputs the estimate available right after each node's update (``online-filtered``), the
 smoothed one (``online``) and the latency of every update (``update`` plus reading the new
-poses). Full iSAM2 keeps every robot's newest pose last in the ordering; at the end of the run
-the smoothed estimate re-solves the whole graph with the final calibration. ``fixed_lag_s`` > 0
-uses GTSAM's IncrementalFixedLagSmoother, which marginalizes poses older than the lag: bounded
-memory and time for unbounded runs (the smoothed estimate of a pose is then its last one in the
-window, and there are no smoothed covariances).
+poses). ``fixed_lag_s`` > 0 (the default, 60 s) bounds memory and time for unbounded runs: the
+poses older than the lag are marginalized, and a pose's smoothed estimate is its estimate when
+it leaves the window, with every observation up to the lag after it (a robot coming back from
+an excursion corrects the whole excursion). ``fixed_lag_s`` = 0 keeps the whole history in
+iSAM2 and re-solves it at the end with the final calibration (with smoothed covariances).
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_compose, se2_inverse, world_covariances
 from vo_mrcl.graph import (
+    ROBOT_KEY_SHIFT,
     LedMeasurements,
     Problem,
     RobotNodes,
@@ -65,15 +66,15 @@ ONLINE_CALIB_WINDOW_S = 120.0  # online odometry calibration: fit on this much r
 CALIB_SIGMA_UNFITTED = 0.02  # relative odometry error assumed before the first calibration fit
 CALIB_SIGMA_FITTED = 0.002  # ... and after it
 ANCHOR_SIGMA = (0.005, 0.005, 0.005)  # calibration window: prior on its first poses
-TIP_ORDERING = True  # full iSAM2: keep the robots' newest poses last (False: GTSAM's default)
-LAG_MARGIN_S = 0.3  # fixed lag: read a pose this long before it leaves the window
+MARGINALIZE_EVERY = 0.5  # fixed lag: marginalize the poses older than the lag every half lag
+NODE_MASK = (1 << ROBOT_KEY_SHIFT) - 1
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
 RELINEARIZE_SKIP = 10  # iSAM2: check for relinearization every this many updates
 NIS_WINDOW = 50  # a robot's last innovations, whose median scales its gate (consistency)
 NIS_CLIP = 100.0  # bounds what one blunder adds to that window
 
 
-def _isam2_params(fixed_lag: bool = False) -> gtsam.ISAM2Params:
+def _isam2() -> gtsam.ISAM2:
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(0.01)
     # The relinearization check scans every variable's delta: every 10th update (GTSAM's
@@ -82,34 +83,36 @@ def _isam2_params(fixed_lag: bool = False) -> gtsam.ISAM2Params:
     # The estimate of a new pose only needs back-substitution near the root of the Bayes tree;
     # the default wildfire threshold (1e-3) walks most of the history after every update.
     params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(WILDFIRE))
-    # The fixed-lag smoother removes factors every update: reuse their slots, or the factor
-    # list (and every pass over it) grows with the run's length. Full iSAM2 never removes
-    # any, and the slot search would scan the whole factor list on every update.
-    params.findUnusedFactorSlots = fixed_lag
-    return params
-
-
-def _isam2() -> gtsam.ISAM2:
-    return gtsam.ISAM2(_isam2_params())
+    return gtsam.ISAM2(params)
 
 
 class _Engine:
-    """Either full iSAM2 or the fixed-lag smoother, behind one small interface."""
+    """iSAM2 with every robot's newest pose last in the elimination order; with a lag, the
+    poses older than it are marginalized every ``MARGINALIZE_EVERY`` lag (the window holds
+    1-1.5 lags).
+
+    Marginalizing rebuilds iSAM2 on the window, with each robot's share of the removed past as
+    a Gaussian prior on its oldest kept pose (the robots' correlation through that past is
+    dropped, so that their chains stay apart in the Bayes tree). A chunk's poses are read from
+    a full back-substitution just before they go (``retired``): their smoothed estimate, with
+    every observation up to the lag after them."""
 
     def __init__(self, fixed_lag_s: float | None) -> None:
         self.lag = fixed_lag_s if fixed_lag_s and fixed_lag_s > 0 else None
-        if self.lag:
-            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, _isam2_params(True))
-        else:
-            self.isam = _isam2()
+        self.isam = _isam2()
         self.tips: dict[int, int] = {}  # robot index -> newest key
+        self.window: dict[int, float] = {}  # keys not yet marginalized -> time (s)
+        self.factors: list[tuple[list[int], gtsam.NonlinearFactor]] = []  # the window's
+        self.retired: list[tuple[int, FloatArray]] = []  # marginalized keys and final poses
+        self.window_max = 0  # most poses the window has held
+        self.next_cut_s = -np.inf
 
     def _tip_params(self, new_keys: list[int]) -> gtsam.ISAM2UpdateParams:
         """Keep every robot's newest pose last in the elimination order and re-eliminate the
         previous tips: with chains joined at their start (the relative-pose prior), iSAM2's
         default ordering otherwise re-eliminates a path through the whole history."""
         for k in new_keys:
-            self.tips[k >> 40] = k
+            self.tips[k >> ROBOT_KEY_SHIFT] = max(k, self.tips.get(k >> ROBOT_KEY_SHIFT, k))
         params = gtsam.ISAM2UpdateParams()
         groups = gtsam.KeyGroupMap()
         for k in self.tips.values():
@@ -124,32 +127,78 @@ class _Engine:
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                stamps: dict[int, float]) -> None:
-        if self.lag:
-            ts = gtsam.FixedLagSmootherKeyTimestampMap()
-            for k, t in stamps.items():
-                ts.insert((k, t))
-            self.smoother.update(graph, values, ts)
-        else:
-            if TIP_ORDERING:
-                self.isam.update(graph, values, self._tip_params(list(values.keys())))
-            else:
-                self.isam.update(graph, values)
+        self.isam.update(graph, values, self._tip_params(list(values.keys())))
+        if self.lag is None:
+            return
+        self.factors.extend((list(graph.at(i).keys()), graph.at(i)) for i in range(graph.size()))
+        self.window.update(stamps)
+        self.window_max = max(self.window_max, len(self.window))
+        now_s = max(stamps.values())
+        if now_s >= self.next_cut_s:
+            self._marginalize(now_s - self.lag)
+            self.next_cut_s = now_s + MARGINALIZE_EVERY * self.lag
 
-    def pose(self, key: int) -> FloatArray | None:
-        if self.lag:
-            try:
-                p = self.smoother.calculateEstimatePose2(key)
-            except (RuntimeError, IndexError):  # already marginalized out (gtsam raises both)
-                return None
-        else:
-            p = self.isam.calculateEstimatePose2(key)
+    def _marginalize(self, before_s: float) -> None:
+        """Marginalize the poses older than ``before_s`` (never a robot's newest)."""
+        tips = set(self.tips.values())
+        old = {k for k, t in self.window.items() if t < before_s and k not in tips}
+        if not old:
+            return
+        estimate = self.isam.calculateBestEstimate()
+        gone = gtsam.NonlinearFactorGraph()
+        kept = [(keys, f) for keys, f in self.factors if not any(k in old for k in keys)]
+        for keys, f in self.factors:
+            if any(k in old for k in keys):
+                gone.add(f)
+        for k in sorted(old):
+            p = estimate.atPose2(k)
+            self.retired.append((k, np.array([p.x(), p.y(), p.theta()])))
+            del self.window[k]
+        kept += [([f.keys()[0]], f) for f in _marginal_priors(gone, estimate, old)]
+        graph = gtsam.NonlinearFactorGraph()
+        for _, f in kept:
+            graph.add(f)
+        values = gtsam.Values()
+        for k in sorted(self.window):
+            values.insert(k, estimate.atPose2(k))
+        self.factors = kept
+        self.isam = _isam2()
+        self.isam.update(graph, values, self._tip_params(list(values.keys())))
+
+    def pose(self, key: int) -> FloatArray:
+        p = self.isam.calculateEstimatePose2(key)
         return np.array([p.x(), p.y(), p.theta()])
 
     def estimate(self) -> gtsam.Values:
         """Full estimate with complete back-substitution (no wildfire shortcut)."""
-        if self.lag:
-            return self.smoother.calculateEstimate()
         return self.isam.calculateBestEstimate()
+
+
+def _marginal_priors(gone: gtsam.NonlinearFactorGraph, estimate: gtsam.Values,
+                     old: set[int]) -> list[gtsam.NonlinearFactor]:
+    """What the factors ``gone`` say about the kept poses they touch, once the ``old`` poses
+    are eliminated: a Gaussian prior on each kept pose (its marginal; cross terms dropped)."""
+    order = gtsam.Ordering()
+    for k in sorted(old):
+        order.push_back(k)
+    _, rest = gone.linearize(estimate).eliminatePartialSequential(order)
+    boundary = sorted(int(k) for k in rest.keyVector())
+    if not boundary:
+        return []
+    kept = gtsam.Ordering()
+    for k in boundary:
+        kept.push_back(k)
+    A, b = rest.jacobian(kept)
+    # A direction the past leaves free gets a vanishing information, not an infinite one.
+    cov = np.linalg.inv(A.T @ A + 1e-9 * np.eye(A.shape[1]))
+    delta = cov @ (A.T @ b)
+    priors = []
+    for j, k in enumerate(boundary):
+        s = slice(3 * j, 3 * j + 3)
+        mean = estimate.atPose2(k).retract(delta[s])
+        model = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov[s, s] + cov[s, s].T))
+        priors.append(gtsam.PriorFactorPose2(k, mean, model))
+    return priors
 
 
 def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
@@ -186,7 +235,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     gates = _Gates(problem)
     latencies: list[float] = []
     update_ns: list[int] = []
-    leaving = {r.name: 0 for r in robots}
+    robot_by_index = {r.index + 1: r.name for r in robots}
     fitted: set[str] = set()  # robots whose odometry calibration has been fitted once
     calib_s: list[float] = []  # wall time of each periodic calibration refit
     calib_period_ns = int(problem.solver.online_calibration_period_s * 1e9)
@@ -236,9 +285,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                             batch.graph.add(link_factors[name])
                         waited = pending.pop(name, None)
                         if waited is not None:
-                            # GTSAM's fixed-lag smoother fails ("remove variables ... that are
-                            # not unused") marginalizing poses inserted after newer poses of
-                            # their tree: date the waiting poses to when they join.
+                            # Date the waiting poses to when they join, so that they stay in
+                            # the window for the lag after that.
                             waited.stamps = dict.fromkeys(waited.stamps, (stamp - t_ref) * 1e-9)
                         batch.merge(waited)
             places.setdefault(tree, set()).update(batch.places)
@@ -255,25 +303,12 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             t0 = time.perf_counter()
             engine.update(batch.graph, batch.values, batch.stamps)
             for r, i in batch.nodes:
-                p = engine.pose(r.key(i))
-                if p is not None:
-                    latest[r.name][i] = p
-                    filtered[r.name][i] = p
+                latest[r.name][i] = filtered[r.name][i] = engine.pose(r.key(i))
             latencies.append(time.perf_counter() - t0)
             update_ns.append(int(stamp))
-            if engine.lag:
-                # A pose's smoothed estimate is its last one in the window: read each pose once
-                # more just before the smoother marginalizes it (O(1) per update).
-                horizon = stamp - int((engine.lag - LAG_MARGIN_S) * 1e9)
-                for r in [n for n in robots if tree_of[n.name] == tree]:
-                    k = leaving[r.name]
-                    while k < len(r.stamps_ns) and r.stamps_ns[k] <= horizon and \
-                            np.isfinite(latest[r.name][k, 0]):
-                        p = engine.pose(r.key(k))
-                        if p is not None:
-                            latest[r.name][k] = p
-                        k += 1
-                    leaving[r.name] = k
+            for key, p in engine.retired:
+                latest[robot_by_index[key >> ROBOT_KEY_SHIFT]][key & NODE_MASK] = p
+            engine.retired.clear()
         if calib_period_ns and stamp >= next_calib:
             next_calib = stamp + calib_period_ns
             t0 = time.perf_counter()
@@ -320,10 +355,10 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         P = latest[r.name].copy()
         if smoothed_values is not None:
             keys = np.asarray(smoothed_values.keys(), np.int64)
-            sel = (keys >> 40) == r.index + 1
+            sel = (keys >> ROBOT_KEY_SHIFT) == r.index + 1
             if np.any(sel):
                 allp = gtsam.utilities.extractPose2(smoothed_values)
-                P[keys[sel] & ((1 << 40) - 1)] = allp[sel]
+                P[keys[sel] & NODE_MASK] = allp[sel]
         C = world_covariances(P, body_covs[r.name]) if r.name in body_covs else None
         smoothed[r.name] = (P, C)
         F = filtered[r.name]
@@ -333,6 +368,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
         smoothed_jumps[r.name] = [health.smoothed_back(j, r.stamps_ns, P[:, :2], F[:, :2])
                                   for j in gates.logs[r.name].history]
     info = {"updates": len(latencies), "fixed_lag_s": fixed_lag_s or 0.0,
+            "window_poses_max": engine.window_max,
             "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
             "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
             "rejected": {r.name: r.rejected for r in robots},

@@ -149,7 +149,7 @@ class SolverSettings:
     pairing_tolerance_s: float = 0.05  # closed form: max time between paired observations
     closed_form_timing: str = "image"  # closed form: odometry at the image stamp (paper) | pixel
     closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
-    fixed_lag_s: float = 0.0  # online: 0 = full iSAM2, > 0 = fixed-lag window
+    fixed_lag_s: float = 60.0  # online: the smoothing window (s); 0 = full iSAM2, no window
     gate_distance_m: float = 0.5  # online, graph fallback: footprint this far from its LED: reject
     calibration_rounds: int = 1  # graph: solve/refit rounds of the odometry calibration (0 = off)
     lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
