@@ -11,11 +11,17 @@ import pytest
 from scipy.stats import chi2
 
 from vo_mrcl import observation_sim as gs
-from vo_mrcl.batch import smooth_graph
+from vo_mrcl.batch import _lm, seeded_problem, smooth_graph
 from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
 from vo_mrcl.geometry import se2_between
 from vo_mrcl.metrics import pose_errors
-from vo_mrcl.noise_scale import MIN_FACTORS, _chain, leg_covariance_of_chain, robust_scale
+from vo_mrcl.noise_scale import (
+    MIN_FACTORS,
+    _chain,
+    joint_marginals,
+    leg_covariance_of_chain,
+    robust_scale,
+)
 from vo_mrcl.observations import Observations
 from vo_mrcl.scenario import NoiseSettings
 
@@ -49,6 +55,24 @@ def test_led_scale_is_the_true_over_the_claimed_pixel_noise(claimed: float) -> N
     for name in obs.robots:
         # One-shot (the odometry model is not re-estimated with it): within 25 %.
         assert scales[name]["led"] == pytest.approx(1.0 / claimed, rel=0.25), scales
+
+
+def test_joint_marginals_are_gtsams() -> None:
+    # Pairs near and far apart, across robots and in either key order, against
+    # gtsam.Marginals on the whole solved graph.
+    obs = gs.simulate(gs.scenario(2), gs.moving_paths(2, 20.0, seed=3), seed=3)
+    problem = seeded_problem(obs)
+    graph = problem.graph()
+    values, _ = _lm(graph, problem.values(problem.seeds), 50)
+    r1, r2 = problem.active
+    n = len(r1.stamps_ns)
+    pairs = [(r1.key(0), r1.key(1)), (r1.key(3), r1.key(n - 1)), (r1.key(40), r2.key(9)),
+             (r2.key(30), r2.key(2)), (r2.key(5), r2.key(6))]
+    marginals = gtsam.Marginals(graph, values)
+    for pair, C in zip(pairs, joint_marginals(graph, values, pairs), strict=True):
+        want = marginals.jointMarginalCovariance(gtsam.KeyVector(pair)).fullMatrix()
+        np.testing.assert_allclose(C, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+    assert joint_marginals(graph, values, []).shape == (0, 6, 6)
 
 
 def test_legs_carry_the_increment_noise_to_their_end() -> None:

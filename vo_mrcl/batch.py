@@ -84,11 +84,9 @@ def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
 
 
 def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         robots: list[RobotNodes], marginals: gtsam.Marginals | None = None
-                         ) -> dict[str, FloatArray]:
+                         robots: list[RobotNodes]) -> dict[str, FloatArray]:
     """Body-frame marginal covariances (N, 3, 3) of every pose, from one Bayes tree."""
-    if marginals is None:
-        marginals = gtsam.Marginals(graph, values)
+    marginals = gtsam.Marginals(graph, values)
     out = {}
     for r in robots:
         out[r.name] = np.stack([marginals.marginalCovariance(k) for k in r.keys])
@@ -123,18 +121,18 @@ def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> No
         r.calibration = r.calibration + d
 
 
-def _noise_round(sub: Problem, tree: list[RobotNodes], values: gtsam.Values,
-                 marginals: gtsam.Marginals) -> bool:
+def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFactorGraph,
+                 values: gtsam.Values) -> bool:
     """Re-estimate every robot's odometry variance scales at the solution; True if any
     changed by more than ``NOISE_CHANGE`` (then the solution must be redone). A robot whose
     estimate disagrees with its LEDs somewhere keeps its noise: the outliers it partly followed
     strain its whole solution, a looser odometry would let them pull harder and a stiffer one
     would carry them to the other robots."""
+    robots = [r for r in tree if not health.disagreeing(r).any()]
     changed = False
-    for r in tree:
-        if health.disagreeing(r).any():
-            continue
-        new = odometry_variance_scales(sub, r, values, marginals)
+    scales = odometry_variance_scales(sub, robots, graph, values)
+    for r in robots:
+        new = scales[r.name]
         if new is None:
             continue
         ratio = new / r.odometry_variance_scale
@@ -163,15 +161,12 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
             break
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
         _calibrate(sub, tree, values)
-    marginals = None  # of the current solution, once computed
     for _ in range(max(0, problem.solver.odometry_noise_rounds)):
         t = time.perf_counter()
-        marginals = gtsam.Marginals(graph, values)
-        changed = _noise_round(sub, tree, values, marginals)
+        changed = _noise_round(sub, tree, graph, values)
         problem.info["noise_s"] = problem.info.get("noise_s", 0.0) + time.perf_counter() - t
         if not changed:
             break
-        marginals = None
         if rounds:
             _calibrate(sub, tree, values)
         graph = sub.graph()
@@ -183,7 +178,7 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     covs: dict[str, FloatArray] = {}
     if covariances:
         t = time.perf_counter()
-        body = marginal_covariances(graph, values, tree, marginals)
+        body = marginal_covariances(graph, values, tree)
         if rounds:
             extra = sub.calibration_covariances(graph, values, tree)
             body = {name: c + extra[name] for name, c in body.items()}

@@ -37,8 +37,8 @@ MIN_FACTORS = 30  # fewer usable factors than this: no estimate
 # Factors per robot evaluated, evenly spread: a joint marginal of two poses costs ~10 ms, and a
 # few hundred dof already give the scale within ~10 %.
 LED_SAMPLE = 400
-# Odometry legs per robot: each costs a joint marginal (~5 ms); with 100 instead of 200 the
-# 20-minute robustness logs lost ~25 % of their accuracy.
+# Odometry legs per robot, evenly spread: with 100 instead of 200 the 20-minute robustness logs
+# lost ~25 % of their accuracy.
 LEG_SAMPLE = 200
 MOVED_M = 1e-3  # a leg with less travel (distance + MOVED_M_PER_RAD * turn) is a stop
 MOVED_M_PER_RAD = 0.1
@@ -166,20 +166,39 @@ def odometry_legs(problem: Problem, r: RobotNodes, at_most: int = LEG_SAMPLE) ->
                 _carried(corr, terms, leg_of, end, len(start)))
 
 
-def leg_residuals(legs: Legs, r: RobotNodes, values: gtsam.Values, marginals: gtsam.Marginals,
+def joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                    pairs: list[tuple[int, int]]) -> FloatArray:
+    """Joint marginal covariances (P, 6, 6) of the key ``pairs`` at ``values`` (each in its
+    pair's order), what ``gtsam.Marginals.jointMarginalCovariance`` gives. Every variable that
+    is in no pair is eliminated once, and the joints come from the small Bayes tree of those
+    left: a joint from the whole tree costs ~1-5 ms each, from the small one ~0.1 ms."""
+    if not pairs:
+        return np.zeros((0, 6, 6))
+    keys = np.asarray(values.keys(), dtype=np.int64)
+    others = keys[~np.isin(keys, np.asarray(pairs, dtype=np.int64))]
+    _, rest = graph.linearize(values).eliminatePartialMultifrontal(others.tolist())
+    small = rest.eliminateMultifrontal()
+    return np.stack([small.jointMarginalCovariance(list(pair)).fullMatrix() for pair in pairs])
+
+
+def leg_pairs(legs: Legs, r: RobotNodes) -> list[tuple[int, int]]:
+    """The keys (start, end) of each leg of robot ``r``."""
+    return [(r.key(int(a)), r.key(int(b))) for a, b in zip(legs.start, legs.end, strict=True)]
+
+
+def leg_residuals(legs: Legs, r: RobotNodes, values: gtsam.Values, joints: FloatArray,
                   covariance: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Residuals (L, 3) of the legs at ``values`` (tangent at the leg's motion) and their
     covariances (L, 3, 3): the leg's own ``covariance`` (L, 3, 3) less the part the estimate
-    absorbed (the joint marginal of its two poses carried through the leg's Jacobian)."""
+    absorbed (the joint marginal (L, 6, 6) of its two poses carried through the leg's
+    Jacobian)."""
     unit = gtsam.noiseModel.Unit.Create(3)
     v = np.zeros((len(legs.start), 3))
     Sv = np.zeros_like(covariance)
-    for k, (a, b) in enumerate(zip(legs.start, legs.end, strict=True)):
-        keys = [r.key(int(a)), r.key(int(b))]
-        f = gtsam.BetweenFactorPose2(keys[0], keys[1], gtsam.Pose2(*legs.motion[k]), unit)
+    for k, (a, b) in enumerate(leg_pairs(legs, r)):
+        f = gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*legs.motion[k]), unit)
         H, rhs = f.linearize(values).jacobian()
-        C = marginals.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
-        v[k], Sv[k] = -rhs, covariance[k] - H @ C @ H.T
+        v[k], Sv[k] = -rhs, covariance[k] - H @ joints[k] @ H.T
     return v, Sv
 
 
@@ -195,21 +214,37 @@ def _inlier_legs(v: FloatArray, W: FloatArray, Sv: FloatArray) -> NDArray[np.boo
     return ratio <= chi2_threshold(CAP_PROBABILITY, 3) * s2
 
 
-def odometry_variance_scales(problem: Problem, r: RobotNodes, values: gtsam.Values,
-                             marginals: gtsam.Marginals) -> FloatArray | None:
-    """New variance scales (4,) of robot ``r``'s odometry components from its legs' residuals at
-    the solution (None: too few legs), by one Fisher-scoring step of restricted maximum
-    likelihood: S theta = q, S_kj = sum tr(P Q_k P Q_j), q_k = sum (W v)' Q_k (W v), with W the
-    leg's information and P = W Sigma_v W. Components the legs do not determine (relative
-    standard error above ``MAX_RELATIVE_ERROR``, e.g. turns of a robot that never turns in
-    place) keep their scale, as do those left out of ``ESTIMATED_COMPONENTS``."""
-    legs = odometry_legs(problem, r)
-    if len(legs.start) < MIN_FACTORS:
-        return None
+def odometry_variance_scales(problem: Problem, robots: list[RobotNodes],
+                             graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+                             ) -> dict[str, FloatArray | None]:
+    """New variance scales (4,) of each robot's odometry components from its legs' residuals
+    at the solution ``values`` of ``graph`` (None: too few legs); the joint marginals of all
+    the robots' legs come from one elimination (:func:`joint_marginals`)."""
+    legs = {r.name: odometry_legs(problem, r) for r in robots}
+    usable = [r for r in robots if len(legs[r.name].start) >= MIN_FACTORS]
+    joints = joint_marginals(graph, values,
+                             [pair for r in usable for pair in leg_pairs(legs[r.name], r)])
+    out: dict[str, FloatArray | None] = {r.name: None for r in robots}
+    first = 0
+    for r in usable:
+        n = len(legs[r.name].start)
+        out[r.name] = _scoring_step(r, legs[r.name], values, joints[first:first + n])
+        first += n
+    return out
+
+
+def _scoring_step(r: RobotNodes, legs: Legs, values: gtsam.Values, joints: FloatArray
+                  ) -> FloatArray:
+    """New variance scales (4,) of robot ``r`` from its ``legs`` and their joint marginals
+    (L, 6, 6), by one Fisher-scoring step of restricted maximum likelihood: S theta = q,
+    S_kj = sum tr(P Q_k P Q_j), q_k = sum (W v)' Q_k (W v), with W the leg's information and
+    P = W Sigma_v W. Components the legs do not determine (relative standard error above
+    ``MAX_RELATIVE_ERROR``, e.g. turns of a robot that never turns in place) keep their scale,
+    as do those left out of ``ESTIMATED_COMPONENTS``."""
     theta = r.odometry_variance_scale
     Q = legs.terms[1:]  # (4, L, 3, 3) at unit scale
     cov = legs.terms[0] + np.tensordot(theta, Q, axes=1)
-    v, Sv = leg_residuals(legs, r, values, marginals, cov)
+    v, Sv = leg_residuals(legs, r, values, joints, cov)
     W = np.linalg.inv(cov)
     keep = _inlier_legs(v, W, Sv)
     W, Sv, v, Q = W[keep], Sv[keep], v[keep], Q[:, keep]
