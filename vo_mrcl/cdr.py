@@ -166,15 +166,35 @@ def encode_pose_stamped(record: GroundTruth, frame_id: str = "world") -> bytes:
     return b"".join(parts)
 
 
+def encode_poses_with_covariance(stamps_ns: np.ndarray, frame_id: str, positions_m: np.ndarray,
+                                  quats_xyzw: np.ndarray, covariances: np.ndarray
+                                  ) -> list[bytes]:
+    """``geometry_msgs/PoseWithCovarianceStamped`` of N poses (``positions_m`` (N, 3),
+    ``quats_xyzw`` (N, 4), row-major ``covariances`` (N, 36)): the estimate messages of an
+    output log. With one frame id every message has the same layout, so all N are the rows of
+    one numpy record array instead of N rounds of packing."""
+    name = frame_id.encode("utf-8") + b"\x00"
+    pad = -(12 + len(name)) % 8
+    layout = [("encapsulation", "V4"), ("sec", "<i4"), ("nanosec", "<u4"), ("length", "<u4"),
+              ("name", f"V{len(name)}"), *([("pad", f"V{pad}")] if pad else []),
+              ("values", "<f8", (43,))]
+    rows = np.zeros(len(stamps_ns), np.dtype(layout))
+    rows["encapsulation"] = np.void(_ENCAPSULATION_LE)
+    rows["sec"], rows["nanosec"] = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+    rows["length"] = len(name)
+    rows["name"] = np.void(name)
+    rows["values"] = np.concatenate([positions_m, quats_xyzw, covariances], axis=1)
+    data, size = rows.tobytes(), rows.dtype.itemsize
+    return [data[k:k + size] for k in range(0, len(data), size)]
+
+
 def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[float, ...],
                                 quat_xyzw: tuple[float, ...], covariance: tuple[float, ...]
                                 ) -> bytes:
-    """``geometry_msgs/PoseWithCovarianceStamped``: the estimate messages of an output log."""
-    parts = [_ENCAPSULATION_LE]
-    n = _put_header(parts, 0, stamp_ns, frame_id)
-    _pad_to(parts, n, 8)
-    parts.append(struct.pack("<7d36d", *position_m, *quat_xyzw, *covariance))
-    return b"".join(parts)
+    """One ``geometry_msgs/PoseWithCovarianceStamped`` (see
+    :func:`encode_poses_with_covariance`)."""
+    return encode_poses_with_covariance(np.array([stamp_ns]), frame_id, np.array([position_m]),
+                                        np.array([quat_xyzw]), np.array([covariance]))[0]
 
 
 def encode_path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions_m: np.ndarray,

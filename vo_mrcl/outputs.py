@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from vo_mrcl.cdr import encode_path, encode_pose_with_covariance
+from vo_mrcl.cdr import encode_path, encode_poses_with_covariance
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, read_tum, write_tum
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
@@ -53,6 +53,7 @@ REPORT_JSON = "report.json"
 ESTIMATES_MCAP = "estimates.mcap"
 # Variance given to the pose components a planar estimate does not estimate (z, roll, pitch).
 UNESTIMATED_VARIANCE = 1e6
+PAYLOAD_BLOCK = 4096  # pose messages encoded at once: fast, and bounded memory on long runs
 MAX_TRUTH_PATH_POSES = 5000  # the truth Path is decimated to at most this many poses
 
 
@@ -319,29 +320,34 @@ def _pose_dict(x: float, y: float, z: float, q: np.ndarray) -> dict[str, Any]:
                             "w": float(q[3])}}
 
 
-def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
-    """Row-major 6x6 covariance of (x, y, z, roll, pitch, yaw) from the 3x3 of (x, y, yaw);
-    z, roll and pitch get :data:`UNESTIMATED_VARIANCE`. All zero when ``cov_xyyaw`` is None
-    (ROS: unknown)."""
-    full = np.zeros((6, 6))
+def covariances_6x6(cov_xyyaw: np.ndarray | None, n: int) -> np.ndarray:
+    """Row-major 6x6 covariances (n, 36) of (x, y, z, roll, pitch, yaw) from the (n, 3, 3) of
+    (x, y, yaw); z, roll and pitch get :data:`UNESTIMATED_VARIANCE`. All zero when
+    ``cov_xyyaw`` is None (ROS: unknown)."""
+    full = np.zeros((n, 6, 6))
     if cov_xyyaw is not None:
-        idx = [0, 1, 5]
-        full[np.ix_(idx, idx)] = cov_xyyaw
-        for i in (2, 3, 4):
-            full[i, i] = UNESTIMATED_VARIANCE
-    return [float(v) for v in full.ravel()]
+        idx = np.array([0, 1, 5])
+        full[:, idx[:, None], idx] = cov_xyyaw
+        full[:, [2, 3, 4], [2, 3, 4]] = UNESTIMATED_VARIANCE
+    return full.reshape(n, 36)
+
+
+def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
+    """:func:`covariances_6x6` of one pose."""
+    return covariances_6x6(None if cov_xyyaw is None else cov_xyyaw[None], 1)[0].tolist()
 
 
 def pose_payloads(trajectory: Trajectory, frame_id: str = "world") -> Iterator[bytes]:
-    """CDR ``PoseWithCovarianceStamped``, one per pose, encoded as they are consumed."""
-    if not len(trajectory):
-        return
-    quats = yaw_to_quat(trajectory.poses[:, 2])
-    for i, stamp in enumerate(trajectory.stamps_ns):
-        x, y, _ = trajectory.poses[i]
-        cov = trajectory.covariances[i] if trajectory.covariances is not None else None
-        yield encode_pose_with_covariance(int(stamp), frame_id, (x, y, trajectory.z_m),
-                                          tuple(quats[i]), tuple(covariance_6x6(cov)))
+    """CDR ``PoseWithCovarianceStamped``, one per pose, encoded ``PAYLOAD_BLOCK`` poses at a
+    time as they are consumed."""
+    for start in range(0, len(trajectory), PAYLOAD_BLOCK):
+        part = slice(start, start + PAYLOAD_BLOCK)
+        poses = trajectory.poses[part]
+        covs = trajectory.covariances
+        yield from encode_poses_with_covariance(
+            trajectory.stamps_ns[part], frame_id,
+            np.c_[poses[:, :2], np.full(len(poses), trajectory.z_m)], yaw_to_quat(poses[:, 2]),
+            covariances_6x6(None if covs is None else covs[part], len(poses)))
 
 
 def path_payload(trajectory: Trajectory, frame_id: str = "world",
