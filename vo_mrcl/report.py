@@ -459,10 +459,14 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
                     zorder=5 if static else 2)
             if traj.covariances is not None:
                 any_cov = True
-                for i in _ellipse_indices(traj.stamps_ns, ellipse_interval_s):
-                    pts = _ellipse_points(traj.covariances[i, :2, :2], ellipse_sigma_scale)
-                    ax.plot(traj.poses[i, 0] + pts[:, 0], traj.poses[i, 1] + pts[:, 1],
-                            color=colour, linewidth=0.9, zorder=3)
+                # One line for all of a robot's ellipses (NaN between them): one artist each
+                # made the figure several times slower to draw.
+                rings = [np.vstack([traj.poses[i, :2] + _ellipse_points(
+                    traj.covariances[i, :2, :2], ellipse_sigma_scale), [np.nan, np.nan]])
+                    for i in _ellipse_indices(traj.stamps_ns, ellipse_interval_s)]
+                if rings:
+                    pts = np.concatenate(rings)
+                    ax.plot(pts[:, 0], pts[:, 1], color=colour, linewidth=0.9, zorder=3)
         ax.set_xlim(limits[0], limits[2])
         ax.set_ylim(limits[1], limits[3])
         ax.set_aspect("equal", adjustable="box")
@@ -524,10 +528,12 @@ def plot_error_over_time(report: Report, path: str | Path) -> Path:
             result = m.estimates.robots.get(name) if m.estimates is not None else None
             if result is None or shaded or not len(result.no_led_intervals_ns):
                 continue
-            for a, b in result.no_led_intervals_ns:
-                ax.axvspan((a - t0) / 1e9, (b - t0) / 1e9, color="0.85", linewidth=0,
-                           label="no LED seen" if not shaded else None)
-                shaded = True
+            spans = (result.no_led_intervals_ns - t0) / 1e9
+            # One collection for all the spans, from the bottom to the top of the panel.
+            ax.broken_barh(np.c_[spans[:, 0], spans[:, 1] - spans[:, 0]], (0, 1),
+                           transform=ax.get_xaxis_transform(), color="0.85", linewidth=0,
+                           label="no LED seen")
+            shaded = True
         for k, m in enumerate(report.methods):
             err = m.errors.get(name)
             if err is None or not len(err.stamps_ns):
