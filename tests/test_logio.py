@@ -303,6 +303,29 @@ def test_fast_encoders_write_the_bytes_the_generic_encoder_writes() -> None:
         assert fast == generic(message), short
 
 
+def test_overlapping_chunks_merge_in_log_time_order(tmp_path: Path) -> None:
+    """Small chunks whose log times overlap (each written out of order): messages come in
+    log-time order."""
+    rng = np.random.default_rng(4)
+    times = [int(t) for t in np.arange(400) * 10_000_000 + rng.integers(0, 800_000_000, 400)]
+    assert len(set(times)) == len(times)
+    path = tmp_path / "overlap.mcap"
+    with open(path, "wb") as f:
+        writer = Ros2Writer(f, chunk_size=1500)
+        odom = writer.register_msgdef("nav_msgs/msg/Odometry", schema_text("nav_msgs/Odometry"))
+        for k, t in enumerate(times):
+            writer.write_message(f"/r{k % 2}/odom", odom, _odometry_dict(t, 0.01 * k, 0.0),
+                                 log_time=t, publish_time=k)
+        writer.finish()
+    with LogReader(path) as log:
+        assert log.has_index
+        order = [m.publish_time for _, _, m in log.raw_messages()]
+        only = [m.publish_time for _, _, m in log.raw_messages(["/r1/odom"])]
+    expected = np.argsort(times, kind="stable")
+    assert order == expected.tolist()
+    assert only == [k for k in expected.tolist() if k % 2 == 1]
+
+
 @pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
 def test_every_chunk_compression_reads_the_same(tmp_path: Path, compression: str) -> None:
     """Chunks compressed as another recorder may choose, small enough that many are merged."""

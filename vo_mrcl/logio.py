@@ -272,7 +272,9 @@ class LogReader:
         self, wanted: set[str] | None
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Merge chunks by log time via the chunk index: a chunk is loaded only once no message
-        before its start time is pending, so memory holds just the chunks that overlap."""
+        before its start time is pending, so memory holds just the chunks that overlap. Each
+        loaded chunk is one run sorted by log time (ties in chunk order), and the runs are
+        merged a stretch at a time: chunks written in time order need no per-message heap."""
         assert self._summary is not None
         summary = self._summary
         wanted_ids = None if wanted is None else {
@@ -282,20 +284,35 @@ class LogReader:
              if wanted_ids is None or not c.message_index_offsets
              or wanted_ids & set(c.message_index_offsets)),
             key=lambda c: (c.message_start_time, c.chunk_start_offset))
-        heap: list[tuple[int, int, int, Message]] = []
-        seq = 0
+        sources = {cid: (summary.schemas.get(ch.schema_id), ch)
+                   for cid, ch in summary.channels.items()}
+        runs: list[tuple[int, int, int, list[Message]]] = []  # (next time, chunk, position, run)
         i = 0
-        while i < len(chunks) or heap:
-            while i < len(chunks) and (not heap or chunks[i].message_start_time <= heap[0][0]):
-                for message in self._chunk_messages(chunks[i]):
-                    if wanted_ids is None or message.channel_id in wanted_ids:
-                        heapq.heappush(heap, (message.log_time, i, seq, message))
-                        seq += 1
+        while i < len(chunks) or runs:
+            while i < len(chunks) and (not runs or chunks[i].message_start_time <= runs[0][0]):
+                run = [m for m in self._chunk_messages(chunks[i])
+                       if wanted_ids is None or m.channel_id in wanted_ids]
+                run.sort(key=lambda m: m.log_time)
+                if run:
+                    heapq.heappush(runs, (run[0].log_time, i, 0, run))
                 i += 1
-            if heap:
-                message = heapq.heappop(heap)[3]
-                channel = summary.channels[message.channel_id]
-                yield summary.schemas.get(channel.schema_id), channel, message
+            if not runs:
+                continue
+            _, k, pos, run = heapq.heappop(runs)
+            # This run goes first up to the next run's head (ties to the earlier chunk) and
+            # to the start of the next chunk, which must be loaded before anything after it.
+            other = (runs[0][0], runs[0][1]) if runs else None
+            start = chunks[i].message_start_time if i < len(chunks) else None
+            while pos < len(run):
+                message = run[pos]
+                t = message.log_time
+                if (other is not None and (t, k) > other) or (start is not None and t >= start):
+                    break
+                pos += 1
+                schema, channel = sources[message.channel_id]
+                yield schema, channel, message
+            if pos < len(run):
+                heapq.heappush(runs, (run[pos].log_time, k, pos, run))
 
     def _chunk_messages(self, index: Any) -> list[Message]:
         """Messages of one chunk; a chunk that fails its CRC or cannot be read is skipped with a
