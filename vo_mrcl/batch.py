@@ -150,12 +150,13 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info)
     values = sub.values({r.name: problem.seeds[r.name] for r in tree})
     rounds = max(0, problem.solver.calibration_rounds)
+    max_iterations = problem.solver.lm_max_iterations
     iterations = 0
+    # Solves that feed a calibration step or a noise round need only a loose tolerance; the
+    # last solution is then polished to the final one.
     for k in range(rounds + 1):
         graph = sub.graph()
-        # Intermediate solves only feed a calibration step: a looser tolerance is enough.
-        tol = FINAL_TOL if k == rounds else INTERMEDIATE_TOL
-        values, it = _lm(graph, values, problem.solver.lm_max_iterations, tol)
+        values, it = _lm(graph, values, max_iterations, INTERMEDIATE_TOL)
         iterations += it
         if k == rounds:
             break
@@ -170,8 +171,10 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         if rounds:
             _calibrate(sub, tree, values)
         graph = sub.graph()
-        values, it = _lm(graph, values, problem.solver.lm_max_iterations, FINAL_TOL)
+        values, it = _lm(graph, values, max_iterations, INTERMEDIATE_TOL)
         iterations += it
+    values, it = _lm(graph, values, max_iterations, FINAL_TOL)
+    iterations += it
     problem.info.setdefault("lm_iterations", 0)
     problem.info["lm_iterations"] += iterations
     poses = {r.name: sub.poses_from(values, r) for r in tree}
