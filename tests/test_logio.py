@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -280,6 +281,44 @@ def test_fast_decoders_agree_with_the_generic_decoder(tmp_path: Path) -> None:
                 assert fast == generic
             checked.add(ros_type)
     assert checked == set(FAST_DECODERS)
+
+
+def _odometry_cdr(order: str, frame: str, child: str, stamp_ns: int, pose: tuple) -> bytes:
+    """nav_msgs/Odometry in CDR of byte order ``order`` ('<' or '>'), written field by field
+    (alignment counted after the 4-byte encapsulation header)."""
+    body = b""
+
+    def put(fmt: str, *values: object, align: int) -> None:
+        nonlocal body
+        body += b"\x00" * (-len(body) % align) + struct.pack(order + fmt, *values)
+
+    for k, text in enumerate((frame, child)):
+        if k == 0:
+            put("iI", stamp_ns // 10**9, stamp_ns % 10**9, align=4)
+        data = text.encode() + b"\x00"
+        put("I", len(data), align=4)
+        body += data
+    x, y, yaw = pose
+    put("7d", x, y, 0.0, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2), align=8)
+    put("36d", *[0.0] * 36, align=8)
+    put("6d", 0.2, 0.0, 0.0, 0.0, 0.0, -0.1, align=8)
+    put("36d", *[0.0] * 36, align=8)
+    return (b"\x00\x01" if order == "<" else b"\x00\x00") + b"\x00\x00" + body
+
+
+@pytest.mark.parametrize("frame", ["r/odom", "robot12/odom", "ab"])
+def test_fast_odometry_decoder_reads_either_byte_order(frame: str) -> None:
+    from vo_mrcl.cdr import decode_odometry
+
+    pose = (1.5, -2.25, 0.7)
+    for order in "<>":
+        rec = decode_odometry("r", _odometry_cdr(order, frame, frame + "_child", 3 * 10**9 + 7,
+                                                 pose))
+        assert (rec.stamp_ns, rec.x_m, rec.y_m, rec.v_mps, rec.w_radps) == (
+            3 * 10**9 + 7, 1.5, -2.25, 0.2, -0.1)
+        assert rec.yaw_rad == pytest.approx(0.7, abs=1e-12)
+    with pytest.raises((struct.error, ValueError)):  # the reader's cue for the generic decoder
+        decode_odometry("r", _odometry_cdr("<", frame, "c", 0, pose)[:-300])
 
 
 def test_fast_encoders_write_the_bytes_the_generic_encoder_writes() -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,10 +41,22 @@ def same_fields(schema_text: str, short: str) -> bool:
     return _fields(schema_text) == _fields(DEFINITIONS[short])
 
 
-def _reader(data: bytes) -> tuple[str, int]:
-    if len(data) < 4:
-        raise ValueError("message shorter than the CDR header")
-    return ("<" if data[1] & 1 else ">"), 4
+@dataclass(frozen=True)
+class _Layouts:
+    """The fixed parts of the fast types in one byte order, compiled once."""
+
+    head: struct.Struct  # std_msgs/Header: stamp (sec, nanosec) and the frame id's length
+    u32: struct.Struct
+    pose: struct.Struct  # position (3) and orientation (4)
+    twist: struct.Struct
+    led: struct.Struct  # the 22 doubles of an LedObservation after led_id
+
+    @classmethod
+    def of(cls, e: str) -> _Layouts:
+        return cls(*(struct.Struct(e + f) for f in ("iII", "I", "7d", "6d", "22d")))
+
+
+_LITTLE, _BIG = _Layouts.of("<"), _Layouts.of(">")
 
 
 def _align(pos: int, n: int) -> int:
@@ -51,51 +64,51 @@ def _align(pos: int, n: int) -> int:
     return pos + (-rel % n)
 
 
-def _string(data: bytes, pos: int, e: str) -> tuple[str, int]:
-    pos = _align(pos, 4)
-    (length,) = struct.unpack_from(e + "I", data, pos)
-    pos += 4
+def _string_end(data: bytes, length: int, pos: int) -> int:
+    """End of the string of ``length`` bytes (with its NUL) at ``pos``; checks it is UTF-8."""
     end = pos + length
     if length == 0 or end > len(data):
         raise ValueError("bad string length")
-    return data[pos : end - 1].decode("utf-8"), end
+    data[pos:end - 1].decode("utf-8")
+    return end
 
 
-def _header(data: bytes, e: str, pos: int) -> tuple[int, str, int]:
-    sec, nanosec = struct.unpack_from(e + "iI", data, pos)
-    frame_id, pos = _string(data, pos + 8, e)
-    return sec * 1_000_000_000 + nanosec, frame_id, pos
+def _header(data: bytes) -> tuple[_Layouts, int, int]:
+    """Byte order, stamp (ns) and the end of the frame id of the std_msgs/Header that every
+    fast type starts with."""
+    if len(data) < 4:
+        raise ValueError("message shorter than the CDR header")
+    lay = _LITTLE if data[1] & 1 else _BIG
+    sec, nanosec, length = lay.head.unpack_from(data, 4)
+    return lay, sec * 1_000_000_000 + nanosec, _string_end(data, length, 16)
 
 
 def decode_odometry(robot: str, data: bytes) -> Odometry:
-    e, pos = _reader(data)
-    stamp, _, pos = _header(data, e, pos)
-    _, pos = _string(data, pos, e)  # child_frame_id
-    pos = _align(pos, 8)
-    x, y, _z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, pos)
+    lay, stamp, pos = _header(data)
+    pos = _align(pos, 4)
+    (length,) = lay.u32.unpack_from(data, pos)
+    pos = _align(_string_end(data, length, pos + 4), 8)  # after child_frame_id
+    x, y, _z, qx, qy, qz, qw = lay.pose.unpack_from(data, pos)
     pos += 8 * (7 + 36)
-    v, _, _, _, _, w = struct.unpack_from(e + "6d", data, pos)
+    v, _, _, _, _, w = lay.twist.unpack_from(data, pos)
     if pos + 8 * (6 + 36) > len(data):
         raise ValueError("truncated Odometry")
     return Odometry(robot, stamp, x, y, yaw_of_quat(qx, qy, qz, qw), v, w)
 
 
 def decode_led(robot: str, data: bytes) -> LedObservation:
-    e, pos = _reader(data)
-    stamp, frame_id, pos = _header(data, e, pos)
+    lay, stamp, pos = _header(data)
+    frame_id = data[16:pos - 1].decode("utf-8")
     pos = _align(pos, 4)
-    (led_id,) = struct.unpack_from(e + "I", data, pos)
-    pos = _align(pos + 4, 8)
-    v = struct.unpack_from(e + "22d", data, pos)
+    (led_id,) = lay.u32.unpack_from(data, pos)
+    v = lay.led.unpack_from(data, _align(pos + 4, 8))
     return LedObservation(robot, stamp, led_id, v[0:3], v[3:6], v[6], v[7], v[8], v[9:13],
                           v[13:22], frame_id)
 
 
 def decode_pose_stamped(robot: str, data: bytes) -> GroundTruth:
-    e, pos = _reader(data)
-    stamp, _, pos = _header(data, e, pos)
-    pos = _align(pos, 8)
-    x, y, z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, pos)
+    lay, stamp, pos = _header(data)
+    x, y, z, qx, qy, qz, qw = lay.pose.unpack_from(data, _align(pos, 8))
     return GroundTruth(robot, stamp, (x, y, z), (qx, qy, qz, qw))
 
 
