@@ -10,8 +10,10 @@ import pytest
 from vo_mrcl import factors
 from vo_mrcl import observation_sim as gs
 from vo_mrcl.ekf import (
+    CALIB_WALK_PER_SQRT_M,
     measurement,
     propagate_jacobians,
+    propagate_run,
     propagate_state,
     run_ekf,
     solve_ekf,
@@ -123,6 +125,33 @@ def test_calibrated_propagation_jacobian_matches_numerical():
         hi, lo = propagate_state(state + dv, inc)[0], propagate_state(state - dv, inc)[0]
         J[:, k] = (hi - lo) / (2 * eps)
     np.testing.assert_allclose(F, J, atol=1e-7)
+
+
+def test_a_run_is_its_steps():
+    # propagate_run against propagate_state one step at a time: the states, Phi = F_K ... F_1
+    # and P_j = F_j P F_j' + Q_j, Q_j the body noise R(heading) diag(q^2) R' and the
+    # calibration's random walk over the step's distance.
+    rng = np.random.default_rng(3)
+    inc = rng.normal(size=(7, 3)) * [0.03, 0.005, 0.1]
+    q = np.abs(rng.normal(size=(7, 3))) * 1e-3
+    state = np.array([1.0, -2.0, 3.0, 0.02, -0.01, 0.05])
+    A = rng.normal(size=(6, 6))
+    P = A @ A.T * 1e-3
+    states, covs, Phi = propagate_run(state, inc, q, P)
+    x, want_Phi = state, np.eye(6)
+    for j in range(len(inc)):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        x, F = propagate_state(x, inc[j])
+        R = np.array([[c, -s], [s, c]])
+        Q = np.zeros((6, 6))
+        Q[:2, :2] = R @ np.diag(q[j, :2] ** 2) @ R.T
+        Q[2, 2] = q[j, 2] ** 2
+        Q[3:, 3:] = np.diag(np.square(CALIB_WALK_PER_SQRT_M) * np.hypot(*inc[j, :2]))
+        P = F @ P @ F.T + Q
+        want_Phi = F @ want_Phi
+        np.testing.assert_allclose(states[j], x, atol=1e-12)
+        np.testing.assert_allclose(covs[j], P, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(Phi, want_Phi, atol=1e-12)
 
 
 def test_propagation_jacobians_match_numerical():

@@ -41,6 +41,7 @@ count as ``unsolved_times``. Nothing here looks at future data.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -142,41 +143,42 @@ def propagate_run(state: FloatArray, inc: FloatArray, q_sigma: FloatArray, P: Fl
     """One robot moved along K odometry increments ``inc`` (K, 3) with body sigmas ``q_sigma``
     (K, 3) from ``state`` (6,) of covariance ``P`` (6, 6): the states (K, 6) and covariances
     (K, 6, 6) at the K nodes reached, and the transition Phi = F_K ... F_1 (6, 6) that carries
-    the robot's correlations. The steps of :func:`propagate_state`, vectorized over the run."""
+    the robot's correlations. The steps of :func:`propagate_state`, in scalars: most runs are a
+    few nodes long (from one LED update to the next), where numpy's cost per call outweighs
+    what vectorizing the run saves."""
     K = len(inc)
     s, a, c = float(state[3]), float(state[4]), float(state[5])
-    d = np.hypot(inc[:, 0], inc[:, 1])
-    ux, uy, uw = (1.0 + s) * inc[:, 0], (1.0 + s) * inc[:, 1], (1.0 + a) * inc[:, 2] + c * d
-    yaw = state[2] + np.cumsum(uw)
-    before = yaw - uw  # heading before each step
-    cos, sin = np.cos(before), np.sin(before)
-    dx, dy = cos * ux - sin * uy, sin * ux + cos * uy
-    states = np.empty((K, NS))
-    states[:] = state
-    states[:, 0] += np.cumsum(dx)
-    states[:, 1] += np.cumsum(dy)
-    states[:, 2] = wrap_angle(yaw)
-    F = np.empty((K, NS, NS))
-    F[:] = _EYE
-    F[:, 0, 2], F[:, 1, 2] = -dy, dx
-    F[:, 0, 3] = cos * inc[:, 0] - sin * inc[:, 1]
-    F[:, 1, 3] = sin * inc[:, 0] + cos * inc[:, 1]
-    F[:, 2, 4], F[:, 2, 5] = inc[:, 2], d
-    # Body-frame increment noise R(heading) diag(q^2) R^T; the calibration walks with distance.
-    q2 = np.square(q_sigma)
-    Q = np.zeros((K, NS, NS))
-    Q[:, 0, 0] = cos * cos * q2[:, 0] + sin * sin * q2[:, 1]
-    Q[:, 1, 1] = sin * sin * q2[:, 0] + cos * cos * q2[:, 1]
-    Q[:, 0, 1] = Q[:, 1, 0] = cos * sin * (q2[:, 0] - q2[:, 1])
-    Q[:, 2, 2] = q2[:, 2]
-    for m, w in enumerate(_CALIB_WALK_VAR):
-        Q[:, 3 + m, 3 + m] = w * d
+    x, y, yaw = float(state[0]), float(state[1]), float(state[2])
+    poses = []
     covs = np.empty((K, NS, NS))
+    F, Q = _EYE.copy(), np.zeros((NS, NS))
+    w0, w1, w2 = _CALIB_WALK_VAR
     Phi = _EYE
-    for j in range(K):
-        P = F[j] @ P @ F[j].T + Q[j]
-        Phi = F[j] @ Phi
+    steps = zip(inc.tolist(), np.square(q_sigma).tolist(), strict=True)
+    for j, ((ix, iy, iw), (q0, q1, q2)) in enumerate(steps):
+        d = math.hypot(ix, iy)
+        ux, uy, uw = (1.0 + s) * ix, (1.0 + s) * iy, (1.0 + a) * iw + c * d
+        cos, sin = math.cos(yaw), math.sin(yaw)  # heading before the step
+        dx, dy = cos * ux - sin * uy, sin * ux + cos * uy
+        x, y, yaw = x + dx, y + dy, yaw + uw
+        poses.append((x, y, yaw))
+        F[0, 2], F[1, 2] = -dy, dx
+        F[0, 3], F[1, 3] = cos * ix - sin * iy, sin * ix + cos * iy
+        F[2, 4], F[2, 5] = iw, d
+        # Body-frame increment noise R(heading) diag(q^2) R^T; the calibration walks with
+        # distance.
+        Q[0, 0] = cos * cos * q0 + sin * sin * q1
+        Q[1, 1] = sin * sin * q0 + cos * cos * q1
+        Q[0, 1] = Q[1, 0] = cos * sin * (q0 - q1)
+        Q[2, 2] = q2
+        Q[3, 3], Q[4, 4], Q[5, 5] = w0 * d, w1 * d, w2 * d
+        P = F @ P @ F.T + Q
+        Phi = F @ Phi
         covs[j] = P
+    states = np.empty((K, NS))
+    states[:, :3] = np.reshape(poses, (K, 3))
+    states[:, 2] = wrap_angle(states[:, 2])
+    states[:, 3:] = state[3:]
     return states, covs, Phi
 
 
