@@ -249,10 +249,10 @@ def _pose(x: float, y: float, z: float, q: np.ndarray) -> dict:
             "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
 
 
-@pytest.mark.parametrize("frame_id", ["world", "map1"])
+@pytest.mark.parametrize("frame_id", ["world", "map1", "ab"])
 def test_cdr_encoders_match_the_generic_encoder(run: dict, tmp_path: Path, frame_id: str) -> None:
     # estimates.mcap is written by struct-based encoders; mcap_ros2's schema-walking encoder
-    # must produce the same bytes from the message dicts (frame ids of two alignments).
+    # must produce the same bytes from the message dicts (frame ids of three alignments).
     from vo_mrcl.geometry import yaw_to_quat
 
     traj = run["batch"].robots["robot1"].trajectory

@@ -179,26 +179,33 @@ def encode_pose_stamped(record: GroundTruth, frame_id: str = "world") -> bytes:
     return b"".join(parts)
 
 
+def _stamped(stamps_ns: np.ndarray, frame_id: str, values: np.ndarray, at: int) -> np.ndarray:
+    """N stamped elements in one record array: a std_msgs/Header (stamp, ``frame_id``), the
+    padding to 8 and the doubles ``values`` (N, m), each element starting at a body offset of
+    ``at`` modulo 8. With one frame id every element has the same layout, so N are encoded at
+    once instead of in N rounds of packing."""
+    name = frame_id.encode("utf-8") + b"\x00"
+    pad = -(at + 12 + len(name)) % 8
+    layout = [("sec", "<i4"), ("nanosec", "<u4"), ("length", "<u4"), ("name", f"V{len(name)}"),
+              *([("pad", f"V{pad}")] if pad else []), ("values", "<f8", (values.shape[1],))]
+    rows = np.zeros(len(stamps_ns), np.dtype(layout))
+    rows["sec"], rows["nanosec"] = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+    rows["length"] = len(name)
+    rows["name"] = np.void(name)
+    rows["values"] = values
+    return rows
+
+
 def encode_poses_with_covariance(stamps_ns: np.ndarray, frame_id: str, positions_m: np.ndarray,
                                   quats_xyzw: np.ndarray, covariances: np.ndarray
                                   ) -> list[bytes]:
     """``geometry_msgs/PoseWithCovarianceStamped`` of N poses (``positions_m`` (N, 3),
     ``quats_xyzw`` (N, 4), row-major ``covariances`` (N, 36)): the estimate messages of an
-    output log. With one frame id every message has the same layout, so all N are the rows of
-    one numpy record array instead of N rounds of packing."""
-    name = frame_id.encode("utf-8") + b"\x00"
-    pad = -(12 + len(name)) % 8
-    layout = [("encapsulation", "V4"), ("sec", "<i4"), ("nanosec", "<u4"), ("length", "<u4"),
-              ("name", f"V{len(name)}"), *([("pad", f"V{pad}")] if pad else []),
-              ("values", "<f8", (43,))]
-    rows = np.zeros(len(stamps_ns), np.dtype(layout))
-    rows["encapsulation"] = np.void(_ENCAPSULATION_LE)
-    rows["sec"], rows["nanosec"] = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
-    rows["length"] = len(name)
-    rows["name"] = np.void(name)
-    rows["values"] = np.concatenate([positions_m, quats_xyzw, covariances], axis=1)
+    output log."""
+    rows = _stamped(stamps_ns, frame_id,
+                    np.concatenate([positions_m, quats_xyzw, covariances], axis=1), 0)
     data, size = rows.tobytes(), rows.dtype.itemsize
-    return [data[k:k + size] for k in range(0, len(data), size)]
+    return [_ENCAPSULATION_LE + data[k:k + size] for k in range(0, len(data), size)]
 
 
 def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[float, ...],
@@ -213,19 +220,14 @@ def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[
 def encode_path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions_m: np.ndarray,
                 quats_xyzw: np.ndarray) -> bytes:
     """``nav_msgs/Path`` of N poses (``positions_m`` (N, 3), ``quats_xyzw`` (N, 4)), every
-    PoseStamped in ``frame_id``."""
+    PoseStamped in ``frame_id``. Each pose ends 8-aligned, so only the first can have other
+    padding than the rest."""
     parts = [_ENCAPSULATION_LE]
     n = _put_header(parts, 0, stamp_ns, frame_id)
     n = _pad_to(parts, n, 4)
     parts.append(struct.pack("<I", len(stamps_ns)))
-    n += 4
-    name = frame_id.encode("utf-8") + b"\x00"
-    sec, nanosec = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
-    values = np.concatenate([positions_m, quats_xyzw], axis=1).astype("<f8")
-    for k in range(len(stamps_ns)):
-        parts.append(struct.pack("<iII", int(sec[k]), int(nanosec[k]), len(name)))
-        parts.append(name)
-        n = _pad_to(parts, n + 12 + len(name), 8)
-        parts.append(values[k].tobytes())
-        n += 56
+    values = np.concatenate([positions_m, quats_xyzw], axis=1)
+    at = (n + 4) % 8
+    parts.append(_stamped(stamps_ns[:1], frame_id, values[:1], at).tobytes())
+    parts.append(_stamped(stamps_ns[1:], frame_id, values[1:], 0).tobytes())
     return b"".join(parts)
