@@ -375,7 +375,25 @@ class LogReader:
         if not selected:
             return
         for schema, channel, message in self.raw_messages(selected):
-            yield from self.decode(schema, channel, message)
+            # The channel's fast decoder, once decode() has set it up: the high-rate topics
+            # skip the per-message lookups.
+            record = self._fast_record(channel, message)
+            if record is not None:
+                yield record
+            else:
+                yield from self.decode(schema, channel, message)
+
+    def _fast_record(self, channel: Channel, message: Message) -> Record | None:
+        """The record of ``message`` by its channel's fast decoder (:mod:`vo_mrcl.cdr`); None
+        when the channel has none or the bytes do not fit it (the generic decoder then says
+        what is wrong)."""
+        fast = self._fast.get(channel.id)
+        if fast is None:
+            return None
+        try:
+            return fast(self._topics_by_channel[channel.id][0], message.data)
+        except (struct.error, ValueError, UnicodeDecodeError):
+            return None
 
     def decode(self, schema: Schema | None, channel: Channel, message: Message) -> list[Record]:
         """The typed record(s) of one raw message (a TFMessage gives one per transform)."""
@@ -388,12 +406,9 @@ class LogReader:
         decoder = self._decoders.get(channel.id)
         if decoder is None:
             decoder = self._decoder_for(schema, channel, ros_type)
-        fast = self._fast.get(channel.id)
-        if fast is not None:
-            try:
-                return [fast(robot, message.data)]
-            except (struct.error, ValueError, UnicodeDecodeError):
-                pass  # let the generic decoder say what is wrong
+        record = self._fast_record(channel, message)
+        if record is not None:
+            return [record]
         try:
             msg = decoder(message.data)
             return to_records(kind, robot, channel.topic, msg)
