@@ -40,10 +40,10 @@ from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 Progress = Callable[[float], None]
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
 CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than this: not a seed
-# LM relative error tolerances: the last solve, and the ones before a calibration step (which
-# only feed that step). Tighter final tolerances move no pose by more than ~0.01 mm on the
-# benchmark logs and cost a third more iterations.
-FINAL_TOL = 1e-5
+# LM relative error tolerances: the last solve (a polish of the solution before it), and the
+# ones before (which feed a calibration step or a noise round). On the 2-robot robustness log
+# a polish to 1e-5 instead moves no pose by more than 0.05 mm and costs two more iterations.
+FINAL_TOL = 1e-4
 INTERMEDIATE_TOL = 1e-3
 CALIBRATION_SIGNIFICANCE = 2.0  # standard errors by which a calibration term must differ from none
 NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) ends the noise rounds
