@@ -8,6 +8,7 @@ Every function here takes paths and settings and returns a result object; none p
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from vo_mrcl.records import Image, LedObservation
 from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 
 if TYPE_CHECKING:
+    from vo_mrcl.frontend import RowTimedDetector
     from vo_mrcl.outputs import OutputSummary
     from vo_mrcl.report import Report
 
@@ -87,14 +89,18 @@ def image_detector(scenario: Scenario, source: str | Path = "") -> Detector:
 
     Errors name ``source`` (the log), the image topic and its stamp. Each robot's row time is
     measured from the stripes as the images come and used once significantly off (as in
-    ``detect``)."""
-    from vo_mrcl.frontend import RowTimedDetector
+    ``detect``). The front end is imported with the first image: logs of LED observations
+    never need it."""
 
-    detector = RowTimedDetector(scenario)
+    @functools.cache
+    def detector() -> RowTimedDetector:
+        from vo_mrcl.frontend import RowTimedDetector
+
+        return RowTimedDetector(scenario)
 
     def detect(robot: str, image: Image) -> list[LedObservation]:
         try:
-            found = detector.detect(robot, image.grey())
+            found = detector().detect(robot, image.grey())
         except FrontEndError as err:
             topic = f"/{robot}/camera/image_raw" + ("/compressed" if image.compressed else "")
             raise FrontEndError(f"{source}: {topic} at {image.stamp_ns} ns: {err}") from err
