@@ -13,8 +13,8 @@ Per method and robot: mean / max horizontal error, status, rejected LED observat
 also the per-update latency. ``--speed RUNS``: the whole process (``vo-mrcl smooth LOG --out``:
 start-up, reading, estimate, report, figures and outputs) against one Levenberg-Marquardt solve
 of the same problem in GTSAM's built-in factors, interleaved, RUNS times each; medians and
-their ratio. Writes OUT/bench_robust.json and .md (atomically) and prints the
-Markdown.
+their ratio; then the seconds per stage of one more run (:func:`stage_times`). Writes
+OUT/bench_robust.json and .md (atomically) and prints the Markdown.
 """
 
 from __future__ import annotations
@@ -103,6 +103,43 @@ def whole_process_speed(path: Path, obs: Observations, runs: int) -> dict:
             "cpp_median_s": c, "ratio": w / c}
 
 
+def stage_times(path: Path) -> dict[str, float]:
+    """Seconds per stage of one ``vo-mrcl smooth`` of ``path`` (the stages run in this process,
+    one after the other): start-up and imports (a fresh interpreter importing the CLI and the
+    batch; matplotlib is counted with the figures), reading, the graph's seed (clock offsets,
+    EKF forward pass, closed form), its LM solves, noise rounds, covariances and the rest of
+    the solve (gating, calibration, graphs), the report, the other outputs and the figures."""
+    from vo_mrcl.outputs import write_output_dir
+    from vo_mrcl.report import build_report, write_figures
+
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import vo_mrcl.cli, vo_mrcl.batch, vo_mrcl.outputs"],
+                   check=True)
+    out = {"imports_s": time.perf_counter() - t}
+    t = time.perf_counter()
+    scenario = resolve_scenario(path, None)
+    obs, _ = read_observations(path, scenario)
+    out["read_s"] = time.perf_counter() - t
+    est = estimate(obs, "graph")
+    info = est.info
+    parts = {"lm_s": info["lm_s"], "noise_s": info.get("noise_s", 0.0),
+             "covariances_s": info.get("marginals_s", 0.0)}
+    out.update(seed_s=info["build_s"], **parts, solve_other_s=info["solve_s"] - sum(parts.values()))
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        report = build_report(est, obs.ground_truth, scenario)
+        out["report_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        write_output_dir(Path(tmp) / "out", est, truth=obs.ground_truth, scenario=scenario,
+                         report=report, figures=False)
+        out["outputs_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        write_figures(report, tmp)
+        out["figures_s"] = time.perf_counter() - t
+    out["total_s"] = sum(out.values())
+    return out
+
+
 def markdown(R: dict) -> str:
     lines = ["| scenario | method | robot | status | mean cm | max cm | rejected | NEES/dof |",
              "|---|---|---|---|---|---|---|---|"]
@@ -124,6 +161,8 @@ def markdown(R: dict) -> str:
     for scen, sp in R.get("speed", {}).items():
         lines.append(f"| {scen} | whole process | {sp['whole_median_s']:.2f} s | C++ LM "
                      f"{sp['cpp_median_s']:.2f} s | ratio {sp['ratio']:.2f} | | | |")
+        stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in sp["stages_s"].items())
+        lines.append(f"| {scen} | stages (s) | {stages} | | | | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -148,6 +187,7 @@ def main() -> None:
         R["scenarios"][name] = run_methods(obs, [m for m in args.methods.split(",") if m])
         if args.speed:
             R.setdefault("speed", {})[name] = whole_process_speed(path, obs, args.speed)
+            R["speed"][name]["stages_s"] = stage_times(path)
         print(f"{name}: done", file=sys.stderr)
     text = markdown(R)
     write_results(args.out, "bench_robust", R, text)

@@ -94,13 +94,19 @@ def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
 
 
 def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
-        relative_tol: float = FINAL_TOL) -> tuple[gtsam.Values, int]:
+        relative_tol: float = FINAL_TOL, info: dict | None = None) -> tuple[gtsam.Values, int]:
+    """LM solution and its iterations; ``info`` gets them added to ``lm_iterations`` and the
+    wall time to ``lm_s``."""
+    t = time.perf_counter()
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_tol)
     params.setAbsoluteErrorTol(1e-9)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
+    if info is not None:
+        info["lm_iterations"] = info.get("lm_iterations", 0) + opt.iterations()
+        info["lm_s"] = info.get("lm_s", 0.0) + time.perf_counter() - t
     return result, opt.iterations()
 
 
@@ -151,13 +157,11 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     values = sub.values({r.name: problem.seeds[r.name] for r in tree})
     rounds = max(0, problem.solver.calibration_rounds)
     max_iterations = problem.solver.lm_max_iterations
-    iterations = 0
     # Solves that feed a calibration step or a noise round need only a loose tolerance; the
     # last solution is then polished to the final one.
     for k in range(rounds + 1):
         graph = sub.graph()
-        values, it = _lm(graph, values, max_iterations, INTERMEDIATE_TOL)
-        iterations += it
+        values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
         if k == rounds:
             break
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
@@ -171,12 +175,8 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         if rounds:
             _calibrate(sub, tree, values)
         graph = sub.graph()
-        values, it = _lm(graph, values, max_iterations, INTERMEDIATE_TOL)
-        iterations += it
-    values, it = _lm(graph, values, max_iterations, FINAL_TOL)
-    iterations += it
-    problem.info.setdefault("lm_iterations", 0)
-    problem.info["lm_iterations"] += iterations
+        values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
+    values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
     poses = {r.name: sub.poses_from(values, r) for r in tree}
     covs: dict[str, FloatArray] = {}
     if covariances:
