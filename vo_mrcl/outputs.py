@@ -340,10 +340,10 @@ def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
 def pose_payloads(trajectory: Trajectory, frame_id: str = "world") -> Iterator[bytes]:
     """CDR ``PoseWithCovarianceStamped``, one per pose, encoded ``PAYLOAD_BLOCK`` poses at a
     time as they are consumed."""
+    covs = trajectory.covariances
     for start in range(0, len(trajectory), PAYLOAD_BLOCK):
         part = slice(start, start + PAYLOAD_BLOCK)
         poses = trajectory.poses[part]
-        covs = trajectory.covariances
         yield from encode_poses_with_covariance(
             trajectory.stamps_ns[part], frame_id,
             np.c_[poses[:, :2], np.full(len(poses), trajectory.z_m)], yaw_to_quat(poses[:, 2]),
