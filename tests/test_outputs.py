@@ -15,7 +15,7 @@ from vo_mrcl.estimates import read_tum
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.outputs import (
     UNESTIMATED_VARIANCE,
-    covariance_6x6,
+    covariances_6x6,
     load_output_dir,
     report_from_output_dirs,
     write_output_dir,
@@ -155,14 +155,15 @@ def test_failing_writer_leaves_nothing(run: dict, tmp_path: Path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
-def test_covariance_6x6() -> None:
+def test_covariances_6x6() -> None:
     c = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 5.0], [3.0, 5.0, 6.0]])
-    full = np.array(covariance_6x6(c)).reshape(6, 6)
+    both = covariances_6x6(np.stack([c, 2 * c]), 2).reshape(2, 6, 6)
     idx = [0, 1, 5]
-    np.testing.assert_array_equal(full[np.ix_(idx, idx)], c)
-    assert full[2, 2] == full[3, 3] == full[4, 4] == UNESTIMATED_VARIANCE
-    assert full[0, 2] == 0.0 and full[5, 3] == 0.0
-    assert covariance_6x6(None) == [0.0] * 36
+    for k, full in enumerate(both):
+        np.testing.assert_array_equal(full[np.ix_(idx, idx)], (k + 1) * c)
+        assert full[2, 2] == full[3, 3] == full[4, 4] == UNESTIMATED_VARIANCE
+        assert full[0, 2] == 0.0 and full[5, 3] == 0.0
+    assert covariances_6x6(None, 3).tolist() == [[0.0] * 36] * 3
 
 
 # --- interop ---------------------------------------------------------------------------------
@@ -267,10 +268,11 @@ def test_cdr_encoders_match_the_generic_encoder(run: dict, tmp_path: Path, frame
         log.write_message("/path", "nav_msgs/Path", {
             "header": {"stamp": _stamp(end), "frame_id": frame_id}, "poses": poses}, 1)
         for k in range(3):
-            cov = traj.covariances[k] if traj.covariances is not None else None
+            cov = traj.covariances[k:k + 1] if traj.covariances is not None else None
+            full = covariances_6x6(cov, 1)[0].tolist()
             log.write_message(f"/pose{k}", "geometry_msgs/PoseWithCovarianceStamped", {
                 "header": poses[k]["header"], "pose": {"pose": poses[k]["pose"],
-                                                       "covariance": covariance_6x6(cov)}}, 1)
+                                                       "covariance": full}}, 1)
     with LogReader(path) as log:
         data = {channel.topic: message.data for _, channel, message in log.raw_messages()}
     assert data["/path"] == outputs.path_payload(traj, frame_id)

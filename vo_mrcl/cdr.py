@@ -208,15 +208,6 @@ def encode_poses_with_covariance(stamps_ns: np.ndarray, frame_id: str, positions
     return [_ENCAPSULATION_LE + data[k:k + size] for k in range(0, len(data), size)]
 
 
-def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[float, ...],
-                                quat_xyzw: tuple[float, ...], covariance: tuple[float, ...]
-                                ) -> bytes:
-    """One ``geometry_msgs/PoseWithCovarianceStamped`` (see
-    :func:`encode_poses_with_covariance`)."""
-    return encode_poses_with_covariance(np.array([stamp_ns]), frame_id, np.array([position_m]),
-                                        np.array([quat_xyzw]), np.array([covariance]))[0]
-
-
 def encode_path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions_m: np.ndarray,
                 quats_xyzw: np.ndarray) -> bytes:
     """``nav_msgs/Path`` of N poses (``positions_m`` (N, 3), ``quats_xyzw`` (N, 4)), every

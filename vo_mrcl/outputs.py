@@ -332,11 +332,6 @@ def covariances_6x6(cov_xyyaw: np.ndarray | None, n: int) -> np.ndarray:
     return full.reshape(n, 36)
 
 
-def covariance_6x6(cov_xyyaw: np.ndarray | None) -> list[float]:
-    """:func:`covariances_6x6` of one pose."""
-    return covariances_6x6(None if cov_xyyaw is None else cov_xyyaw[None], 1)[0].tolist()
-
-
 def pose_payloads(trajectory: Trajectory, frame_id: str = "world") -> Iterator[bytes]:
     """CDR ``PoseWithCovarianceStamped``, one per pose, encoded ``PAYLOAD_BLOCK`` poses at a
     time as they are consumed."""
