@@ -40,10 +40,10 @@ from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 Progress = Callable[[float], None]
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
 CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than this: not a seed
-# LM relative error tolerances: the last solve, and the ones before a calibration step (which
-# only feed that step). Tighter final tolerances move no pose by more than ~0.01 mm on the
-# benchmark logs and cost a third more iterations.
-FINAL_TOL = 1e-5
+# LM relative error tolerances: the last solve (a polish of the solution before it), and the
+# ones before (which feed a calibration step or a noise round). On the 2-robot robustness log
+# a polish to 1e-5 instead moves no pose by more than 0.05 mm and costs two more iterations.
+FINAL_TOL = 1e-4
 INTERMEDIATE_TOL = 1e-3
 CALIBRATION_SIGNIFICANCE = 2.0  # standard errors by which a calibration term must differ from none
 NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) ends the noise rounds
@@ -84,11 +84,9 @@ def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
 
 
 def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         robots: list[RobotNodes], marginals: gtsam.Marginals | None = None
-                         ) -> dict[str, FloatArray]:
+                         robots: list[RobotNodes]) -> dict[str, FloatArray]:
     """Body-frame marginal covariances (N, 3, 3) of every pose, from one Bayes tree."""
-    if marginals is None:
-        marginals = gtsam.Marginals(graph, values)
+    marginals = gtsam.Marginals(graph, values)
     out = {}
     for r in robots:
         out[r.name] = np.stack([marginals.marginalCovariance(k) for k in r.keys])
@@ -96,13 +94,19 @@ def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
 
 
 def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
-        relative_tol: float = FINAL_TOL) -> tuple[gtsam.Values, int]:
+        relative_tol: float = FINAL_TOL, info: dict | None = None) -> tuple[gtsam.Values, int]:
+    """LM solution and its iterations; ``info`` gets them added to ``lm_iterations`` and the
+    wall time to ``lm_s``."""
+    t = time.perf_counter()
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_tol)
     params.setAbsoluteErrorTol(1e-9)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
+    if info is not None:
+        info["lm_iterations"] = info.get("lm_iterations", 0) + opt.iterations()
+        info["lm_s"] = info.get("lm_s", 0.0) + time.perf_counter() - t
     return result, opt.iterations()
 
 
@@ -123,18 +127,18 @@ def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> No
         r.calibration = r.calibration + d
 
 
-def _noise_round(sub: Problem, tree: list[RobotNodes], values: gtsam.Values,
-                 marginals: gtsam.Marginals) -> bool:
+def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFactorGraph,
+                 values: gtsam.Values) -> bool:
     """Re-estimate every robot's odometry variance scales at the solution; True if any
     changed by more than ``NOISE_CHANGE`` (then the solution must be redone). A robot whose
     estimate disagrees with its LEDs somewhere keeps its noise: the outliers it partly followed
     strain its whole solution, a looser odometry would let them pull harder and a stiffer one
     would carry them to the other robots."""
+    robots = [r for r in tree if not health.disagreeing(r).any()]
     changed = False
-    for r in tree:
-        if health.disagreeing(r).any():
-            continue
-        new = odometry_variance_scales(sub, r, values, marginals)
+    scales = odometry_variance_scales(sub, robots, graph, values)
+    for r in robots:
+        new = scales[r.name]
         if new is None:
             continue
         ratio = new / r.odometry_variance_scale
@@ -152,38 +156,32 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info)
     values = sub.values({r.name: problem.seeds[r.name] for r in tree})
     rounds = max(0, problem.solver.calibration_rounds)
-    iterations = 0
+    max_iterations = problem.solver.lm_max_iterations
+    # Solves that feed a calibration step or a noise round need only a loose tolerance; the
+    # last solution is then polished to the final one.
     for k in range(rounds + 1):
         graph = sub.graph()
-        # Intermediate solves only feed a calibration step: a looser tolerance is enough.
-        tol = FINAL_TOL if k == rounds else INTERMEDIATE_TOL
-        values, it = _lm(graph, values, problem.solver.lm_max_iterations, tol)
-        iterations += it
+        values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
         if k == rounds:
             break
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
         _calibrate(sub, tree, values)
-    marginals = None  # of the current solution, once computed
     for _ in range(max(0, problem.solver.odometry_noise_rounds)):
         t = time.perf_counter()
-        marginals = gtsam.Marginals(graph, values)
-        changed = _noise_round(sub, tree, values, marginals)
+        changed = _noise_round(sub, tree, graph, values)
         problem.info["noise_s"] = problem.info.get("noise_s", 0.0) + time.perf_counter() - t
         if not changed:
             break
-        marginals = None
         if rounds:
             _calibrate(sub, tree, values)
         graph = sub.graph()
-        values, it = _lm(graph, values, problem.solver.lm_max_iterations, FINAL_TOL)
-        iterations += it
-    problem.info.setdefault("lm_iterations", 0)
-    problem.info["lm_iterations"] += iterations
+        values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
+    values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
     poses = {r.name: sub.poses_from(values, r) for r in tree}
     covs: dict[str, FloatArray] = {}
     if covariances:
         t = time.perf_counter()
-        body = marginal_covariances(graph, values, tree, marginals)
+        body = marginal_covariances(graph, values, tree)
         if rounds:
             extra = sub.calibration_covariances(graph, values, tree)
             body = {name: c + extra[name] for name, c in body.items()}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,10 +41,22 @@ def same_fields(schema_text: str, short: str) -> bool:
     return _fields(schema_text) == _fields(DEFINITIONS[short])
 
 
-def _reader(data: bytes) -> tuple[str, int]:
-    if len(data) < 4:
-        raise ValueError("message shorter than the CDR header")
-    return ("<" if data[1] & 1 else ">"), 4
+@dataclass(frozen=True)
+class _Layouts:
+    """The fixed parts of the fast types in one byte order, compiled once."""
+
+    head: struct.Struct  # std_msgs/Header: stamp (sec, nanosec) and the frame id's length
+    u32: struct.Struct
+    pose: struct.Struct  # position (3) and orientation (4)
+    twist: struct.Struct
+    led: struct.Struct  # the 22 doubles of an LedObservation after led_id
+
+    @classmethod
+    def of(cls, e: str) -> _Layouts:
+        return cls(*(struct.Struct(e + f) for f in ("iII", "I", "7d", "6d", "22d")))
+
+
+_LITTLE, _BIG = _Layouts.of("<"), _Layouts.of(">")
 
 
 def _align(pos: int, n: int) -> int:
@@ -51,51 +64,51 @@ def _align(pos: int, n: int) -> int:
     return pos + (-rel % n)
 
 
-def _string(data: bytes, pos: int, e: str) -> tuple[str, int]:
-    pos = _align(pos, 4)
-    (length,) = struct.unpack_from(e + "I", data, pos)
-    pos += 4
+def _string_end(data: bytes, length: int, pos: int) -> int:
+    """End of the string of ``length`` bytes (with its NUL) at ``pos``; checks it is UTF-8."""
     end = pos + length
     if length == 0 or end > len(data):
         raise ValueError("bad string length")
-    return data[pos : end - 1].decode("utf-8"), end
+    data[pos:end - 1].decode("utf-8")
+    return end
 
 
-def _header(data: bytes, e: str, pos: int) -> tuple[int, str, int]:
-    sec, nanosec = struct.unpack_from(e + "iI", data, pos)
-    frame_id, pos = _string(data, pos + 8, e)
-    return sec * 1_000_000_000 + nanosec, frame_id, pos
+def _header(data: bytes) -> tuple[_Layouts, int, int]:
+    """Byte order, stamp (ns) and the end of the frame id of the std_msgs/Header that every
+    fast type starts with."""
+    if len(data) < 4:
+        raise ValueError("message shorter than the CDR header")
+    lay = _LITTLE if data[1] & 1 else _BIG
+    sec, nanosec, length = lay.head.unpack_from(data, 4)
+    return lay, sec * 1_000_000_000 + nanosec, _string_end(data, length, 16)
 
 
 def decode_odometry(robot: str, data: bytes) -> Odometry:
-    e, pos = _reader(data)
-    stamp, _, pos = _header(data, e, pos)
-    _, pos = _string(data, pos, e)  # child_frame_id
-    pos = _align(pos, 8)
-    x, y, _z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, pos)
+    lay, stamp, pos = _header(data)
+    pos = _align(pos, 4)
+    (length,) = lay.u32.unpack_from(data, pos)
+    pos = _align(_string_end(data, length, pos + 4), 8)  # after child_frame_id
+    x, y, _z, qx, qy, qz, qw = lay.pose.unpack_from(data, pos)
     pos += 8 * (7 + 36)
-    v, _, _, _, _, w = struct.unpack_from(e + "6d", data, pos)
+    v, _, _, _, _, w = lay.twist.unpack_from(data, pos)
     if pos + 8 * (6 + 36) > len(data):
         raise ValueError("truncated Odometry")
     return Odometry(robot, stamp, x, y, yaw_of_quat(qx, qy, qz, qw), v, w)
 
 
 def decode_led(robot: str, data: bytes) -> LedObservation:
-    e, pos = _reader(data)
-    stamp, frame_id, pos = _header(data, e, pos)
+    lay, stamp, pos = _header(data)
+    frame_id = data[16:pos - 1].decode("utf-8")
     pos = _align(pos, 4)
-    (led_id,) = struct.unpack_from(e + "I", data, pos)
-    pos = _align(pos + 4, 8)
-    v = struct.unpack_from(e + "22d", data, pos)
+    (led_id,) = lay.u32.unpack_from(data, pos)
+    v = lay.led.unpack_from(data, _align(pos + 4, 8))
     return LedObservation(robot, stamp, led_id, v[0:3], v[3:6], v[6], v[7], v[8], v[9:13],
                           v[13:22], frame_id)
 
 
 def decode_pose_stamped(robot: str, data: bytes) -> GroundTruth:
-    e, pos = _reader(data)
-    stamp, _, pos = _header(data, e, pos)
-    pos = _align(pos, 8)
-    x, y, z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, pos)
+    lay, stamp, pos = _header(data)
+    x, y, z, qx, qy, qz, qw = lay.pose.unpack_from(data, _align(pos, 8))
     return GroundTruth(robot, stamp, (x, y, z), (qx, qy, qz, qw))
 
 
@@ -166,33 +179,46 @@ def encode_pose_stamped(record: GroundTruth, frame_id: str = "world") -> bytes:
     return b"".join(parts)
 
 
-def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[float, ...],
-                                quat_xyzw: tuple[float, ...], covariance: tuple[float, ...]
-                                ) -> bytes:
-    """``geometry_msgs/PoseWithCovarianceStamped``: the estimate messages of an output log."""
-    parts = [_ENCAPSULATION_LE]
-    n = _put_header(parts, 0, stamp_ns, frame_id)
-    _pad_to(parts, n, 8)
-    parts.append(struct.pack("<7d36d", *position_m, *quat_xyzw, *covariance))
-    return b"".join(parts)
+def _stamped(stamps_ns: np.ndarray, frame_id: str, values: np.ndarray, at: int) -> np.ndarray:
+    """N stamped elements in one record array: a std_msgs/Header (stamp, ``frame_id``), the
+    padding to 8 and the doubles ``values`` (N, m), each element starting at a body offset of
+    ``at`` modulo 8. With one frame id every element has the same layout, so N are encoded at
+    once instead of in N rounds of packing."""
+    name = frame_id.encode("utf-8") + b"\x00"
+    pad = -(at + 12 + len(name)) % 8
+    layout = [("sec", "<i4"), ("nanosec", "<u4"), ("length", "<u4"), ("name", f"V{len(name)}"),
+              *([("pad", f"V{pad}")] if pad else []), ("values", "<f8", (values.shape[1],))]
+    rows = np.zeros(len(stamps_ns), np.dtype(layout))
+    rows["sec"], rows["nanosec"] = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+    rows["length"] = len(name)
+    rows["name"] = np.void(name)
+    rows["values"] = values
+    return rows
+
+
+def encode_poses_with_covariance(stamps_ns: np.ndarray, frame_id: str, positions_m: np.ndarray,
+                                  quats_xyzw: np.ndarray, covariances: np.ndarray
+                                  ) -> list[bytes]:
+    """``geometry_msgs/PoseWithCovarianceStamped`` of N poses (``positions_m`` (N, 3),
+    ``quats_xyzw`` (N, 4), row-major ``covariances`` (N, 36)): the estimate messages of an
+    output log."""
+    rows = _stamped(stamps_ns, frame_id,
+                    np.concatenate([positions_m, quats_xyzw, covariances], axis=1), 0)
+    data, size = rows.tobytes(), rows.dtype.itemsize
+    return [_ENCAPSULATION_LE + data[k:k + size] for k in range(0, len(data), size)]
 
 
 def encode_path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions_m: np.ndarray,
                 quats_xyzw: np.ndarray) -> bytes:
     """``nav_msgs/Path`` of N poses (``positions_m`` (N, 3), ``quats_xyzw`` (N, 4)), every
-    PoseStamped in ``frame_id``."""
+    PoseStamped in ``frame_id``. Each pose ends 8-aligned, so only the first can have other
+    padding than the rest."""
     parts = [_ENCAPSULATION_LE]
     n = _put_header(parts, 0, stamp_ns, frame_id)
     n = _pad_to(parts, n, 4)
     parts.append(struct.pack("<I", len(stamps_ns)))
-    n += 4
-    name = frame_id.encode("utf-8") + b"\x00"
-    sec, nanosec = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
-    values = np.concatenate([positions_m, quats_xyzw], axis=1).astype("<f8")
-    for k in range(len(stamps_ns)):
-        parts.append(struct.pack("<iII", int(sec[k]), int(nanosec[k]), len(name)))
-        parts.append(name)
-        n = _pad_to(parts, n + 12 + len(name), 8)
-        parts.append(values[k].tobytes())
-        n += 56
+    values = np.concatenate([positions_m, quats_xyzw], axis=1)
+    at = (n + 4) % 8
+    parts.append(_stamped(stamps_ns[:1], frame_id, values[:1], at).tobytes())
+    parts.append(_stamped(stamps_ns[1:], frame_id, values[1:], 0).tobytes())
     return b"".join(parts)
