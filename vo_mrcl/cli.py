@@ -137,20 +137,34 @@ def simulate(
     dropout: Annotated[float | None, typer.Option(
         help="Fraction of time with no LED visible (0-1).")] = None,
     raw: Annotated[bool, typer.Option("--raw", help="Raw mono8 images, not PNG.")] = False,
+    tilt_deg: Annotated[float, typer.Option(
+        "--tilt-deg", help="Camera tilt from its mounting, degrees (random direction per "
+        "robot).")] = 0.0,
+    offset_error_m: Annotated[float, typer.Option(
+        "--offset-error-m", help="Camera horizontal offset error, m (random direction per "
+        "robot).")] = 0.0,
+    map_error_m: Annotated[float, typer.Option(
+        "--map-error-m", help="LED map error, m (1-sigma of each LED's x and y).")] = 0.0,
     force: ForceOpt = False,
 ) -> None:
     """Simulate the paper's experiment into a log.
 
+    With --tilt-deg, --offset-error-m or --map-error-m the installation differs from the
+    scenario: the log embeds the scenario with matching priors and keeps the true geometry in
+    its true_scenario.toml attachment.
+
     Example: vo-mrcl simulate graphs/paper_two_robot.toml --out run.mcap --protocol moving
     """
     from vo_mrcl import pipeline
+    from vo_mrcl.simulate import InstallationFaults
 
     def job() -> None:
+        faults = InstallationFaults(tilt_deg, offset_error_m, map_error_m)
         with progress_bar("simulate") as update:
             summary = pipeline.simulate(scenario, out_path, protocol=protocol, seed=seed,
                                         detections_only=detections_only, duration_s=duration,
                                         dropout_fraction=dropout, raw_images=raw,
-                                        overwrite=force, progress=update)
+                                        overwrite=force, progress=update, faults=faults)
         _warn(summary.warnings)
         out.print(summary.line)
 

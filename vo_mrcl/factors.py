@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from numpy.typing import NDArray
 
 from vo_mrcl.geometry import FloatArray
 from vo_mrcl.scenario import Camera, NoiseSettings
@@ -63,32 +64,36 @@ def led_in_camera(pose: FloatArray, T_base_camera: FloatArray, led_world_m: Floa
 
 
 def normalized_from_camera(p_cam: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Normalized coordinates (x/z, y/z) of a camera-frame point and their (2, 3) Jacobian."""
-    X, Y, Z = (float(v) for v in p_cam)
-    if Z < MIN_DEPTH_M:
-        raise ValueError(f"point behind the camera (z = {Z:.3g} m)")
-    J = np.array([[1.0 / Z, 0.0, -X / Z**2], [0.0, 1.0 / Z, -Y / Z**2]])
-    return np.array([X / Z, Y / Z]), J
+    """Normalized coordinates (..., 2) of camera-frame points (..., 3) and their (..., 2, 3)
+    Jacobians."""
+    p = np.asarray(p_cam, dtype=float)
+    X, Y, Z = p[..., 0], p[..., 1], p[..., 2]
+    if np.any(Z < MIN_DEPTH_M):
+        raise ValueError(f"point behind the camera (z = {float(np.min(Z)):.3g} m)")
+    zero = np.zeros_like(Z)
+    J = np.stack([np.stack([1.0 / Z, zero, -X / Z**2], -1),
+                  np.stack([zero, 1.0 / Z, -Y / Z**2], -1)], -2)
+    return np.stack([X / Z, Y / Z], -1), J
 
 
 def distort_with_jacobian(xy: FloatArray, distortion: tuple[float, float, float, float]
                           ) -> tuple[FloatArray, FloatArray]:
-    """OpenCV radial-tangential distortion of normalized (2,) coordinates, with its (2, 2)
-    Jacobian."""
+    """OpenCV radial-tangential distortion of normalized (..., 2) coordinates, with the
+    (..., 2, 2) Jacobians."""
     k1, k2, p1, p2 = distortion
-    x, y = float(xy[0]), float(xy[1])
+    xy = np.asarray(xy, dtype=float)
+    x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
     radial = 1.0 + k1 * r2 + k2 * r2 * r2
     dradial = k1 + 2.0 * k2 * r2  # d radial / d r2
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    J = np.array([
-        [radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x,
-         2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y],
-        [2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y,
-         radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x],
-    ])
-    return np.array([xd, yd]), J
+    cross = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+    J = np.stack([
+        np.stack([radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x, cross], -1),
+        np.stack([cross, radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x], -1),
+    ], -2)
+    return np.stack([xd, yd], -1), J
 
 
 def project_led(pose: FloatArray, camera: Camera, led_world_m: FloatArray) -> Prediction:
@@ -115,6 +120,64 @@ def normalized_error(pose: FloatArray, T_base_camera: FloatArray, led_world_m: F
     pc = led_in_camera(pose, T_base_camera, led_world_m)
     xy, J_n = normalized_from_camera(pc.value)
     return Prediction(xy - np.asarray(xy_measured, dtype=float), J_n @ pc.H)
+
+
+# --- the installation: LED map and camera mounting (vo_mrcl.installation) ----------------------
+
+
+def _rx(a: float) -> tuple[FloatArray, FloatArray]:
+    c, s = np.cos(a), np.sin(a)
+    return (np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]),
+            np.array([[0.0, 0.0, 0.0], [0.0, -s, -c], [0.0, c, -s]]))
+
+
+def _ry(a: float) -> tuple[FloatArray, FloatArray]:
+    c, s = np.cos(a), np.sin(a)
+    return (np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]),
+            np.array([[-s, 0.0, c], [0.0, 0.0, 0.0], [-c, 0.0, -s]]))
+
+
+def tilt_rotation(roll_rad: float, pitch_rad: float) -> FloatArray:
+    """R_tilt = Rx(roll) @ Ry(pitch) (3, 3): how a camera's mounting is tilted in the base
+    frame (applied before the nominal rotation: R_base_camera = R_tilt @ R_nominal)."""
+    return _rx(roll_rad)[0] @ _ry(pitch_rad)[0]
+
+
+def installation_jacobians(poses: FloatArray, camera: Camera, mount: FloatArray,
+                           led_world_m: FloatArray, kind: NDArray[np.int64]
+                           ) -> tuple[FloatArray, FloatArray]:
+    """Jacobians of M LED measurements (pixels where ``kind`` is 0, normalized coordinates
+    where 1) in the LED's horizontal position, (M, 2, 2), and in the mounting correction
+    ``mount`` = (dx, dy, roll, pitch) of the nominal ``camera``, (M, 2, 4).
+
+    The model is :func:`led_in_camera` with T_base_camera = (R_tilt R0, t0 + (dx, dy, 0)):
+    p_cam = R0' R_tilt' (p_base - t), p_base = R_wb' (led - (x, y, 0)). ``poses`` (M, 3),
+    ``led_world_m`` (M, 3).
+    """
+    dx, dy, roll, pitch = (float(v) for v in mount)
+    Rx, dRx = _rx(roll)
+    Ry, dRy = _ry(pitch)
+    R0 = camera.T_base_camera[:3, :3]
+    R = Rx @ Ry @ R0
+    t = camera.T_base_camera[:3, 3] + np.array([dx, dy, 0.0])
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    d = np.asarray(led_world_m, float) - np.c_[poses[:, :2], np.zeros(len(poses))]
+    p_base = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+    p_cam = (p_base - t) @ R
+    # d p_base / d led_xy: the columns of R_wb' for x and y.
+    dpb_dled = np.stack([np.stack([c, -s, np.zeros_like(c)], -1),
+                         np.stack([s, c, np.zeros_like(c)], -1)], -1)  # (M, 3, 2)
+    J_led = np.einsum("ji,mjk->mik", R, dpb_dled)
+    J_mount = np.empty((len(poses), 3, 4))
+    J_mount[:, :, 0] = -R[0]  # d p_cam / d dx = -R' e_x
+    J_mount[:, :, 1] = -R[1]
+    J_mount[:, :, 2] = (p_base - t) @ (dRx @ Ry @ R0)
+    J_mount[:, :, 3] = (p_base - t) @ (Rx @ dRy @ R0)
+    xy, J_n = normalized_from_camera(p_cam)
+    _, J_d = distort_with_jacobian(xy, camera.distortion)
+    J_pix = np.diag([camera.fx, camera.fy]) @ J_d @ J_n
+    J_meas = np.where((np.asarray(kind) == 0)[:, None, None], J_pix, J_n)  # (M, 2, 3)
+    return J_meas @ J_led, J_meas @ J_mount
 
 
 # --- C++ factor construction --------------------------------------------------------------------

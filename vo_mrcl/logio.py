@@ -14,7 +14,7 @@ import io
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -238,8 +238,12 @@ class LogReader:
 
     def scenario_text(self) -> str | None:
         """The embedded ``scenario.toml`` attachment, or None."""
+        return self.attachment_text(SCENARIO_ATTACHMENT)
+
+    def attachment_text(self, name: str) -> str | None:
+        """The UTF-8 text of the attachment called ``name``, or None."""
         if self._summary is not None:
-            if not any(i.name == SCENARIO_ATTACHMENT for i in self._summary.attachment_indexes):
+            if not any(i.name == name for i in self._summary.attachment_indexes):
                 return None
             reader: Any = self._reader
         else:
@@ -247,11 +251,11 @@ class LogReader:
             reader = NonSeekingReader(_Bounded(self._file, self.size_bytes))
         try:
             for attachment in reader.iter_attachments():
-                if attachment.name == SCENARIO_ATTACHMENT:
+                if attachment.name == name:
                     return attachment.data.decode("utf-8")
         except UnicodeDecodeError as err:
-            raise LogError(f"{self.path}: attachment {SCENARIO_ATTACHMENT} is not UTF-8 text; "
-                           "re-embed the scenario") from err
+            raise LogError(f"{self.path}: attachment {name} is not UTF-8 text; "
+                           "re-embed it") from err
         except (*_DAMAGE, OSError):
             return None  # damaged before the attachment: treated as absent
         return None
@@ -613,7 +617,8 @@ class LogWriter:
     """
 
     def __init__(self, path: str | Path, scenario_text: str | None = None,
-                 overwrite: bool = False, chunk_size: int = 1 << 20) -> None:
+                 overwrite: bool = False, chunk_size: int = 1 << 20,
+                 attachments: Mapping[str, str] | None = None) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             raise LogWriteError(f"{self.path}: already exists; remove it or pass --force")
@@ -636,6 +641,8 @@ class LogWriter:
             if scenario_text is not None:
                 self._writer.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml",
                                             scenario_text.encode("utf-8"))
+            for name, text in (attachments or {}).items():  # further TOML texts, by name
+                self._writer.add_attachment(0, 0, name, "application/toml", text.encode("utf-8"))
         except OSError as err:
             self.abort()
             raise LogWriteError(f"{self.path}: write failed ({err.strerror}); "

@@ -24,6 +24,7 @@ from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 if TYPE_CHECKING:
     from vo_mrcl.outputs import OutputSummary
     from vo_mrcl.report import Report
+    from vo_mrcl.simulate import InstallationFaults
 
 ProgressFn = Callable[..., None]
 
@@ -51,14 +52,15 @@ def resolve_scenario(log_path: Path, scenario_path: Path | None) -> Scenario:
 
 def simulate(scenario_path: Path, out_path: Path, *, protocol: str | None, seed: int,
              detections_only: bool, duration_s: float | None, dropout_fraction: float | None,
-             raw_images: bool, overwrite: bool, progress: ProgressFn | None) -> JobSummary:
+             raw_images: bool, overwrite: bool, progress: ProgressFn | None,
+             faults: InstallationFaults | None = None) -> JobSummary:
     from vo_mrcl.simulate import simulate as run
 
     scenario = load_scenario(scenario_path)
     summary = run(scenario, out_path, protocol=protocol, seed=seed,
                   detections_only=detections_only, duration_s=duration_s,
                   compress="" if raw_images else "png", dropout_fraction=dropout_fraction,
-                  progress=progress, overwrite=overwrite)
+                  progress=progress, overwrite=overwrite, faults=faults)
     counts = ", ".join(f"{n} {topic}" for topic, n in sorted(summary.counts.items()))
     return JobSummary(f"wrote {out_path}: {summary.duration_s:.1f} s, {counts}",
                       list(scenario.warnings))

@@ -56,6 +56,9 @@ class Camera:
     exposure_s: float
     translation_base_camera_m: tuple[float, float, float]  # camera_optical in base_footprint
     quat_base_camera_xyzw: tuple[float, float, float, float]
+    # 1-sigma of the mounting as measured by hand: horizontal offset x, y (m, base frame) and
+    # tilt roll, pitch (rad, about the base x and y axes); 0 = exact (not estimated).
+    extrinsic_sigma: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     @property
     def K(self) -> FloatArray:
@@ -96,6 +99,7 @@ class Led:
     position_world_m: tuple[float, float, float]
     radius_m: float
     frequency_hz: float
+    position_sigma_m: float = 0.0  # 1-sigma of the surveyed x and y (each); 0 = exact, fixed
 
 
 @dataclass(frozen=True)
@@ -466,19 +470,34 @@ class _Parser:
         exposure = self.positive(self.get(data, "exposure", where, float), _join(where, "exposure"))
         ext_where = _join(where, "extrinsic")
         extrinsic = self.table(data, "extrinsic", where)
-        self.unknown(extrinsic, {"translation", "quaternion"}, ext_where)
+        self.unknown(extrinsic, {"translation", "quaternion", "sigma"}, ext_where)
+        sigma = (0.0, 0.0, 0.0, 0.0)
+        if "sigma" in extrinsic:
+            sigma = self.vector(extrinsic, "sigma", ext_where, 4)
+            for i, value in enumerate(sigma):
+                if value < 0:
+                    raise self.fail(f"{_join(ext_where, 'sigma')}[{i}]", f"must be >= 0, got "
+                                    f"{value}", "give 1-sigma of x, y (m), roll, pitch (rad); "
+                                    "0 = exact")
         return Camera(
             width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
             distortion=distortion,  # type: ignore[arg-type]
             row_time_s=row_time, exposure_s=exposure,
             translation_base_camera_m=self.vector(extrinsic, "translation", ext_where, 3),  # type: ignore[arg-type]
             quat_base_camera_xyzw=self.quaternion(extrinsic, "quaternion", ext_where),  # type: ignore[arg-type]
+            extrinsic_sigma=sigma,  # type: ignore[arg-type]
         )
 
     def led(self, data: Any, where: str) -> Led:
         if not isinstance(data, dict):
             raise self.fail(where, "must be a table", "write each LED as a [[leds]] table")
-        self.unknown(data, {"id", "position", "radius", "frequency"}, where)
+        self.unknown(data, {"id", "position", "radius", "frequency", "position_sigma"}, where)
+        sigma = 0.0
+        if "position_sigma" in data:
+            sigma = self.get(data, "position_sigma", where, float)
+            if sigma < 0:
+                raise self.fail(_join(where, "position_sigma"), f"must be >= 0, got {sigma}",
+                                "give the 1-sigma of the surveyed x and y in metres; 0 = exact")
         led_id = self.get(data, "id", where, int)
         if led_id <= 0:
             raise self.fail(_join(where, "id"), f"must be a positive integer, got {led_id}",
@@ -490,6 +509,7 @@ class _Parser:
             frequency_hz=self.positive(
                 self.get(data, "frequency", where, float), _join(where, "frequency")
             ),
+            position_sigma_m=sigma,
         )
 
     def relative_pose(self, data: Any, where: str) -> RelativePose:
@@ -679,3 +699,66 @@ def camera_rotation_is_upward(camera: Camera) -> bool:
     """True if the optical axis points up (within 30 degrees), as the paper's method assumes."""
     R = quat_to_rotation(camera.quat_base_camera_xyzw)
     return bool(R[2, 2] > math.cos(math.radians(30)))
+
+
+# --- writing -------------------------------------------------------------------------------------
+
+
+def scenario_toml(scenario: Scenario, header: str = "") -> str:
+    """TOML text of ``scenario`` that :func:`parse_scenario` reads back to the same objects.
+
+    Every robot's camera is written out whole (``[robots.camera]``, contract rule 1) when it
+    differs from the first robot's, which is the default ``[camera]``; settings sections hold
+    only the values that differ from their defaults. ``header`` becomes leading ``#`` lines.
+    """
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    default = scenario.robots[0].camera
+    lines += ["[camera]", *_camera_lines(default, "camera"), ""]
+    for led in sorted(scenario.leds.values(), key=lambda item: item.id):
+        lines += ["[[leds]]", f"id = {led.id}", f"position = {_toml_value(led.position_world_m)}",
+                  f"radius = {led.radius_m!r}", f"frequency = {led.frequency_hz!r}"]
+        if led.position_sigma_m > 0:
+            lines.append(f"position_sigma = {led.position_sigma_m!r}")
+        lines.append("")
+    for robot in scenario.robots:
+        lines += ["[[robots]]", f"name = {_toml_value(robot.name)}"]
+        if robot.camera != default:
+            lines += ["[robots.camera]", *_camera_lines(robot.camera, "robots.camera")]
+        rel = robot.initial_relative_pose
+        if rel is not None:
+            lines += ["[robots.initial_relative_pose]",
+                      f"reference = {_toml_value(rel.reference)}",
+                      f"translation = {_toml_value(rel.translation_m)}",
+                      f"quaternion = {_toml_value(rel.quat_xyzw)}",
+                      f"sigma = {_toml_value(rel.sigma)}"]
+        lines.append("")
+    for key, settings in (("noise", scenario.noise), ("solver", scenario.solver),
+                          ("simulation", scenario.simulation)):
+        changed = [(f.name, getattr(settings, f.name)) for f in dataclasses.fields(settings)
+                   if getattr(settings, f.name) != getattr(type(settings)(), f.name)]
+        if changed:
+            lines += [f"[{key}]", *(f"{name} = {_toml_value(v)}" for name, v in changed), ""]
+    return "\n".join(lines)
+
+
+def _camera_lines(camera: Camera, where: str) -> list[str]:
+    out = [f"width = {camera.width}", f"height = {camera.height}", f"fx = {camera.fx!r}",
+           f"fy = {camera.fy!r}", f"cx = {camera.cx!r}", f"cy = {camera.cy!r}",
+           f"distortion = {_toml_value(camera.distortion)}",
+           f"row_time = {camera.row_time_s!r}", f"exposure = {camera.exposure_s!r}",
+           f"[{where}.extrinsic]",
+           f"translation = {_toml_value(camera.translation_base_camera_m)}",
+           f"quaternion = {_toml_value(camera.quat_base_camera_xyzw)}"]
+    if any(s > 0 for s in camera.extrinsic_sigma):
+        out.append(f"sigma = {_toml_value(camera.extrinsic_sigma)}")
+    return out
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, tuple | list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(float(value)) if isinstance(value, float) else repr(value)

@@ -46,7 +46,7 @@ import numpy as np
 
 from vo_mrcl.errors import LogWriteError, ScenarioError
 from vo_mrcl.geometry import FloatArray, se2_compose, wrap_angle, yaw_to_quat
-from vo_mrcl.logio import LogWriter
+from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.records import (
     CameraInfo,
     GroundTruth,
@@ -56,7 +56,16 @@ from vo_mrcl.records import (
     StaticTransform,
 )
 from vo_mrcl.render import ImageFormation, camera_pose_world, project_led, render_image
-from vo_mrcl.scenario import CHOICES, Camera, Led, Robot, Scenario, SimulationSettings
+from vo_mrcl.scenario import (
+    CHOICES,
+    Camera,
+    Led,
+    Robot,
+    Scenario,
+    SimulationSettings,
+    parse_scenario,
+    scenario_toml,
+)
 
 # TurtleBot3 Burger (ROBOTIS e-Manual): wheel radius, wheel separation, speed limits.
 WHEEL_RADIUS_M = 0.033
@@ -68,8 +77,9 @@ MAX_ANGULAR_ACCEL_RADPS2 = 3.0
 TURN_RATE_RADPS = 1.2  # cruise turn rate of the point-to-point driver
 PROTOCOLS = CHOICES["simulation.protocol"]
 
-_STREAM_PLACEMENT, _STREAM_PLAN, _STREAM_ODOM, _STREAM_PIXELS, _STREAM_IMAGE, _STREAM_AWAY = \
-    range(6)
+(_STREAM_PLACEMENT, _STREAM_PLAN, _STREAM_ODOM, _STREAM_PIXELS, _STREAM_IMAGE, _STREAM_AWAY,
+ _STREAM_FAULTS) = range(7)
+TRUE_SCENARIO_ATTACHMENT = "true_scenario.toml"  # the geometry simulated, when it has faults
 
 
 @dataclass(frozen=True)
@@ -460,6 +470,78 @@ def _moving_plan(scenario: Scenario, starts: dict[str, tuple[float, float, float
     return _Plan(trajectories, {r.name: list(frames) for r in scenario.robots})
 
 
+# --- installation faults -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InstallationFaults:
+    """What a real installation gets wrong (``vo-mrcl simulate --tilt-deg ...``): every camera
+    tilted ``tilt_deg`` from its nominal mounting and offset ``offset_error_m`` horizontally,
+    each in a random direction per robot; every LED's x and y off by N(0, ``map_error_m``)."""
+
+    tilt_deg: float = 0.0
+    offset_error_m: float = 0.0
+    map_error_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("tilt_deg", "offset_error_m", "map_error_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ScenarioError(f"{name}={value}: must be >= 0; give a fault magnitude")
+
+    @property
+    def any(self) -> bool:
+        return self.tilt_deg > 0 or self.offset_error_m > 0 or self.map_error_m > 0
+
+
+def faulty_installation(nominal: Scenario, faults: InstallationFaults,
+                        rng: np.random.Generator) -> tuple[Scenario, Scenario]:
+    """(true, believed) scenarios: the true one has the faults drawn from ``rng`` (the
+    simulator images it); the believed one is ``nominal`` with priors matching the faults
+    (``[[leds]] position_sigma`` = the map error, ``[camera.extrinsic] sigma`` = the offset
+    error and the tilt per axis), which is what the log embeds."""
+    from vo_mrcl.installation import mounted_camera  # installation needs factors: import late
+
+    tilt = math.radians(faults.tilt_deg)
+    true_leds, believed_leds = {}, {}
+    for led_id in sorted(nominal.leds):
+        led = nominal.leds[led_id]
+        err = rng.normal(0.0, 1.0, 2) * faults.map_error_m
+        x, y, z = led.position_world_m
+        true_leds[led_id] = replace(led, position_world_m=(x + float(err[0]),
+                                                           y + float(err[1]), z))
+        believed_leds[led_id] = replace(led, position_sigma_m=faults.map_error_m)
+    sigma = (faults.offset_error_m, faults.offset_error_m, tilt, tilt)
+    true_robots, believed_robots = [], []
+    for robot in nominal.robots:
+        a_tilt, a_offset = rng.uniform(-math.pi, math.pi, 2)
+        mount = (faults.offset_error_m * math.cos(a_offset),
+                 faults.offset_error_m * math.sin(a_offset),
+                 tilt * math.cos(a_tilt), tilt * math.sin(a_tilt))
+        true_robots.append(replace(robot, camera=mounted_camera(robot.camera,
+                                                                np.array(mount))))
+        believed_robots.append(replace(robot, camera=replace(robot.camera,
+                                                             extrinsic_sigma=sigma)))
+    true = replace(nominal, leds=true_leds, robots=tuple(true_robots))
+    believed = replace(nominal, leds=believed_leds, robots=tuple(believed_robots))
+    return true, replace(believed, text=scenario_toml(believed, FAULT_HEADER))
+
+
+FAULT_HEADER = ("Simulated with installation faults: the LED map and camera extrinsics below are\n"
+                "the nominal ones, with priors; the true ones are in the true_scenario.toml "
+                "attachment.")
+
+
+def read_true_scenario(log_path: str | Path) -> Scenario | None:
+    """The geometry a simulated log was made with (its ``true_scenario.toml``), None if the
+    simulation had no installation faults."""
+    with LogReader(log_path) as log:
+        text = log.attachment_text(TRUE_SCENARIO_ATTACHMENT)
+    if text is None:
+        return None
+    return parse_scenario(text, f"{log_path}:{TRUE_SCENARIO_ATTACHMENT}")
+
+
 # --- the simulation ------------------------------------------------------------------------------
 
 
@@ -532,10 +614,12 @@ def _in_dropout(sim: SimulationSettings, t_s: float) -> bool:
 
 
 def _detections(scenario: Scenario, robot: Robot, traj: Trajectory, t_img_s: float,
-                stamp_ns: int, sigma_px: float, rng: np.random.Generator
-                ) -> list[LedObservation]:
-    """Noisy observations of every fully visible LED, each projected from the pose at its own
-    pixel time (stamp + v*row_time + exposure/2, contract rule 5)."""
+                stamp_ns: int, sigma_px: float, rng: np.random.Generator,
+                map_world_m: dict[int, tuple[float, float, float]]) -> list[LedObservation]:
+    """Noisy observations of every fully visible LED of ``scenario`` (the true geometry) seen
+    by ``robot`` (its true camera), each projected from the pose at its own pixel time (stamp +
+    v*row_time + exposure/2, contract rule 5); ``position_world`` is the map's
+    (``map_world_m``), as a front end reports it."""
     cam = robot.camera
     out: list[LedObservation] = []
     for led in sorted(scenario.leds.values(), key=lambda item: item.id):
@@ -562,7 +646,7 @@ def _detections(scenario: Scenario, robot: Robot, traj: Trajectory, t_img_s: flo
         var_y = (sigma_px * depth / cam.fy) ** 2
         out.append(LedObservation(
             robot=robot.name, stamp_ns=stamp_ns, led_id=led.id,
-            position_world_m=tuple(float(c) for c in led.position_world_m),  # type: ignore[arg-type]
+            position_world_m=tuple(float(c) for c in map_world_m[led.id]),  # type: ignore[arg-type]
             position_camera_m=(float(xn * depth), float(yn * depth), float(depth)),
             u=float(u), v=float(v), radius_px=float(proj.radius_px),
             pixel_covariance=(var_px, 0.0, 0.0, var_px),
@@ -597,6 +681,7 @@ def simulate(
     dropout_fraction: float | None = None,
     progress: Callable[[float], None] | None = None,
     overwrite: bool = False,
+    faults: InstallationFaults | None = None,
 ) -> SimulationSummary:
     """Simulate ``scenario`` and write the log to ``out_path`` (atomically).
 
@@ -605,7 +690,10 @@ def simulate(
     PNG (``compress="png"``), JPEG (``"jpeg"``) or raw mono8 (``""``); with ``detections_only``
     the log has ``/<robot>/led`` messages instead of images. The same seed gives the same
     messages; the trajectories do not depend on ``detections_only`` or ``compress``.
-    ``progress`` is called with the fraction done.
+    ``progress`` is called with the fraction done. With ``faults``, the cameras and LEDs imaged
+    are the faulty ones (:func:`faulty_installation`) while the trajectories, the embedded
+    scenario, ``/tf_static``, ``camera_info`` and ``position_world`` keep the nominal
+    geometry; the true one goes into the ``true_scenario.toml`` attachment.
     """
     sim = scenario.simulation
     if dropout_fraction is not None:
@@ -657,9 +745,15 @@ def simulate(
                                               _rng(seed, _STREAM_ODOM, index))
     pixel_rngs = [_rng(seed, _STREAM_PIXELS, i) for i in range(len(scenario.robots))]
     image_rngs = [_rng(seed, _STREAM_IMAGE, i) for i in range(len(scenario.robots))]
-    leds = [scenario.leds[k] for k in sorted(scenario.leds)]
+    truth, attachments = scenario, {}
+    if faults is not None and faults.any:
+        truth, scenario = faulty_installation(scenario, faults, _rng(seed, _STREAM_FAULTS))
+        attachments[TRUE_SCENARIO_ATTACHMENT] = scenario_toml(truth)
+    leds = [truth.leds[k] for k in sorted(truth.leds)]
+    map_world = {k: led.position_world_m for k, led in scenario.leds.items()}
 
-    with LogWriter(out_path, scenario_text=scenario.text, overwrite=overwrite) as log:
+    with LogWriter(out_path, scenario_text=scenario.text, overwrite=overwrite,
+                   attachments=attachments) as log:
         transforms = []
         for robot in scenario.robots:
             cam = robot.camera
@@ -698,15 +792,16 @@ def simulate(
                 occluded = _in_dropout(sim, t_s) or _in_windows(away[name], t_s)
                 if detections_only:
                     if not occluded:
-                        for obs in _detections(scenario, robot, traj, t_s, stamp,
-                                               sim.pixel_noise_px, pixel_rngs[index]):
+                        for obs in _detections(truth, truth.robots[index], traj, t_s, stamp,
+                                               sim.pixel_noise_px, pixel_rngs[index],
+                                               map_world):
                             log.write(obs)
                             count(f"/{name}/led")
                 else:
                     rng = image_rngs[index]
                     phases = {led.id: float(rng.uniform(0.0, 1.0 / led.frequency_hz))
                               for led in leds}
-                    grey = render_image(robot.camera, [] if occluded else leds,
+                    grey = render_image(truth.robots[index].camera, [] if occluded else leds,
                                         lambda t, traj=traj, t0=t_s: traj.pose_at(t0 + t),
                                         phases, formation, rng)
                     image = _encode(name, stamp, grey, compress, sim.png_compression)
