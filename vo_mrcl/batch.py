@@ -30,6 +30,7 @@ from vo_mrcl.graph import (
     Problem,
     RobotNodes,
     build_problem,
+    calibrate_installation,
     footprint_gate,
     led_places,
 )
@@ -149,8 +150,12 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     from the solution and re-solve, a few rounds; poses and world covariances."""
     names = {r.name for r in tree}
     sub = Problem({r.name: r for r in tree}, problem.noise, problem.solver, problem.cameras,
-                  problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info)
+                  problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info,
+                  installation=problem.installation)
     values = sub.values({r.name: problem.seeds[r.name] for r in tree})
+    if sub.installation.enabled:
+        values = calibrate_installation(sub, tree, values, lambda g, v: _lm(
+            g, v, problem.solver.lm_max_iterations, INTERMEDIATE_TOL)[0])
     rounds = max(0, problem.solver.calibration_rounds)
     iterations = 0
     for k in range(rounds + 1):

@@ -46,6 +46,7 @@ from vo_mrcl.geometry import (
     se2_compose,
     se2_inverse,
 )
+from vo_mrcl.installation import Installation, installation_report, observable_step
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
 from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
 
@@ -53,7 +54,13 @@ Progress = Callable[[float], None]
 
 ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
 SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
+# Installation rounds before the first gate (see calibrate_installation), and the step, in prior
+# sigmas, below which they stop.
+INSTALLATION_ROUNDS = 5
+INSTALLATION_STEP_TOL = 0.01
+INSTALLATION_GATE_M = 0.25  # footprint this far from its LED: not the LED (installation rounds)
 CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0, 0.05)  # weak ridge prior on the 4 calibration terms
+MOUNTED_M_PER_RAD_SIGMA = 1e-3  # m per rad, where the camera mounting is estimated
 NC = 4  # calibration terms per robot
 NO_CALIBRATION = (1.0, 1.0, 0.0, 0.0)  # distance scale, turn scale, rad per m, m per rad
 
@@ -400,6 +407,8 @@ class Problem:
     links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)
     info: dict = field(default_factory=dict)
     map_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (L, 2) every map LED
+    # LED positions and camera mountings estimated with the poses (off: nothing has a prior).
+    installation: Installation = field(default_factory=Installation)
     _led_cache: dict = field(default_factory=dict)
     _odo_models: dict = field(default_factory=dict)
 
@@ -624,6 +633,10 @@ class Problem:
         H = A'A: Y = H^-1 A'B is how the poses move with the calibration, the Schur complement
         B'B - B'A Y (plus the ridge prior) the calibration's information with the poses free.
         Cost: one sparse factorization, linear in the number of poses for chains.
+
+        With installation parameters (:class:`~vo_mrcl.installation.Installation`), their
+        columns follow the odometry calibration's (the free ones, in the installation's order)
+        with their priors, so both are estimated jointly with the poses.
         """
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
@@ -641,16 +654,34 @@ class Problem:
         A = sp.csc_matrix((vals[~is_b], (rows[~is_b], cols[~is_b])), shape=(m, n))
         del rows, cols, vals, is_b
         B = self._calibration_columns(tree, m)
+        R = len(tree)
+        prior = np.concatenate([self.calibration_prior_sigma(r) ** -2.0 for r in tree])
+        theta = np.concatenate([r.calibration for r in tree])
+        theta0 = np.tile(NO_CALIBRATION, R)
+        inst = self.installation
+        if inst.enabled:
+            free = inst.free
+            B = sp.hstack([B, self._installation_columns(tree, values, m)]).tocsc()
+            prior = np.concatenate([prior, inst.prior_sigma[free] ** -2.0])
+            theta = np.concatenate([theta, inst.vector[free]])
+            theta0 = np.concatenate([theta0, np.zeros(int(free.sum()))])
         lu = spla.splu((A.T @ A).tocsc(), permc_spec="COLAMD")
         AtB = (A.T @ B).toarray()
         Y = lu.solve(np.column_stack([AtB, A.T @ b]))
-        R = len(tree)
-        prior = np.tile(np.asarray(CALIB_PRIOR_SIGMA) ** -2.0, R)
-        theta = np.concatenate([r.calibration for r in tree])
-        theta0 = np.tile(NO_CALIBRATION, R)
         schur = (B.T @ B).toarray() - AtB.T @ Y[:, :-1] + np.diag(prior)
         rhs = B.T @ b - AtB.T @ Y[:, -1] - prior * (theta - theta0)
         return Y[:, :-1], schur, rhs
+
+    def calibration_prior_sigma(self, r: RobotNodes) -> FloatArray:
+        """Ridge prior sigmas (4,) of ``r``'s odometry calibration. A camera mounted off the
+        axis sideways moves forward and back as the robot turns, exactly as the metres-per-
+        radian term does, so where the mounting is estimated that term is held near none: a
+        differential drive's comes from unequal wheel radii and is under a millimetre per
+        radian, a hand-placed camera is off by centimetres."""
+        sigma = np.array(CALIB_PRIOR_SIGMA, float)
+        if self.installation.mount_column(r.name) is not None:
+            sigma[3] = MOUNTED_M_PER_RAD_SIGMA
+        return sigma
 
     def _calibration_columns(self, tree: list[RobotNodes], m: int) -> Any:  # scipy csc_matrix
         """Whitened Jacobian (m, 4R) of the linearized graph's rows in the calibration terms:
@@ -673,20 +704,119 @@ class Problem:
         return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(m, NC * len(tree)))
 
+    def led_row_weights(self, r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]
+                        ) -> FloatArray:
+        """Whitening matrices (M, 2, 2) of LED ``rows`` as the C++ factors linearize them at
+        ``poses`` (N, 3): sqrt(kernel weight) * R with R'R = cov^-1 (upper Cholesky factor,
+        as GTSAM's Gaussian model), the kernel weight at the whitened error's norm."""
+        m = r.leds
+        R = np.swapaxes(np.linalg.cholesky(np.linalg.inv(m.cov[rows])), 1, 2)
+        e = self.led_predictions(r, poses[m.node[rows]], rows) - m.value[rows]
+        d = np.linalg.norm(np.einsum("mij,mj->mi", R, e), axis=1)
+        k = self.solver.robust_k
+        kernel = self.solver.robust_kernel.lower()
+        if kernel == "huber":
+            w = np.where(d <= k, 1.0, k / np.maximum(d, 1e-300))
+        elif kernel == "cauchy":
+            w = 1.0 / (1.0 + (d / k) ** 2)
+        else:
+            w = np.ones(len(rows))
+        return np.sqrt(w)[:, None, None] * R
+
+    def _installation_columns(self, tree: list[RobotNodes], values: gtsam.Values, m: int
+                              ) -> Any:  # scipy csc_matrix
+        """Whitened Jacobian (m, P) of the linearized graph's LED rows in the installation's
+        free parameters (:func:`vo_mrcl.factors.installation_jacobians`); the LED rows of a
+        robot follow its odometry rows."""
+        import scipy.sparse as sp
+
+        inst = self.installation
+        index = np.cumsum(inst.free) - 1  # parameter -> column among the free ones
+        rows, cols, vals = [], [], []
+        row = 0
+        for r in tree:
+            act = np.flatnonzero(r.leds.active)
+            first = row + 3 * (len(r.stamps_ns) - 1)
+            row = first + 2 * len(act)
+            if not len(act):
+                continue
+            lm = r.leds
+            poses = self.poses_from(values, r)
+            J_led, J_mount = factors.installation_jacobians(
+                poses[lm.node[act]], inst.map_cameras[r.name], inst.robot_mount(r.name),
+                lm.led_world[act], lm.kind[act])
+            W = self.led_row_weights(r, poses, act)
+            rr = first + 2 * np.arange(len(act))[:, None] + np.arange(2)[None, :]  # (M, 2)
+            led_col = np.array([-1 if inst.led_column(int(i)) is None else inst.led_column(int(i))
+                                for i in lm.led_id[act]])
+            blocks = [(W @ J_led, led_col[:, None] + np.arange(2)[None, :], led_col >= 0)]
+            mc = inst.mount_column(r.name)
+            if mc is not None:
+                blocks.append((W @ J_mount, np.broadcast_to(mc + np.arange(4), (len(act), 4)),
+                               np.ones(len(act), bool)))
+            for Jw, cc, use in blocks:
+                keep = np.broadcast_to(use[:, None, None] &
+                                       inst.free[np.clip(cc, 0, None)][:, None, :], Jw.shape)
+                full_r = np.broadcast_to(rr[:, :, None], Jw.shape)
+                full_c = np.broadcast_to(index[np.clip(cc, 0, None)][:, None, :], Jw.shape)
+                rows.append(full_r[keep])
+                cols.append(full_c[keep])
+                vals.append(Jw[keep])
+        n = int(inst.free.sum())
+        if not rows:
+            return sp.csc_matrix((m, n))
+        return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(m, n))
+
+    def apply_installation(self) -> None:
+        """Write the installation's current corrections into the LED measurements and the
+        cameras every factor and prediction uses (the LED factors are rebuilt)."""
+        inst = self.installation
+        for r in self.robots.values():
+            if len(r.leds):
+                r.leds.led_world = inst.led_rows_world_m(r.leds.led_id)
+            if r.name in inst.map_cameras:
+                self.cameras[r.name] = inst.camera(r.name)
+        self._led_cache.clear()
+
     def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                          tree: list[RobotNodes], significance: float = 0.0) -> FloatArray:
         """Gauss-Newton step (R, 4) of every robot's odometry calibration, jointly with the
         poses (see :meth:`calibration_system`). With ``significance`` > 0, a term the data do
         not show to differ from none by that many standard errors is set to none (the batch:
         four terms fitted to the noise of exact odometry made it worse, e.g. 1.17 against
-        0.47 mm on ten robots)."""
+        0.47 mm on ten robots). The installation's parameters, which have priors, take their
+        part of the same step (:meth:`step_installation`)."""
         _, schur, rhs = self.calibration_system(graph, values, tree)
         theta = np.concatenate([r.calibration for r in tree])
         none = np.tile(NO_CALIBRATION, len(tree))
-        new = theta + np.linalg.solve(schur, rhs)
-        sigma = np.sqrt(np.diag(np.linalg.inv(schur)))
+        n = NC * len(tree)
+        full = self.solve_calibration(schur, rhs, n)
+        new = theta + full[:n]
+        sigma = np.sqrt(np.diag(np.linalg.inv(schur)))[:n]
         new = np.where(np.abs(new - none) > significance * sigma, new, none)
+        self.step_installation(full[n:])
         return (new - theta).reshape(len(tree), NC)
+
+    def solve_calibration(self, schur: FloatArray, rhs: FloatArray, n_odometry: int
+                          ) -> FloatArray:
+        """The step of :meth:`calibration_system`: plain Gauss-Newton for the odometry
+        calibration, restricted to what the data observe for the installation's parameters
+        (:func:`vo_mrcl.installation.observable_step`)."""
+        if len(rhs) == n_odometry:
+            return np.linalg.solve(schur, rhs)
+        sigma = self.installation.prior_sigma[self.installation.free]
+        step, _ = observable_step(schur, rhs, n_odometry, sigma)
+        return step
+
+    def step_installation(self, step_free: FloatArray) -> None:
+        """Move the installation's free parameters by ``step_free`` and apply them."""
+        if not len(step_free):
+            return
+        step = np.zeros(self.installation.size)
+        step[self.installation.free] = step_free
+        self.installation.add(step)
+        self.apply_installation()
 
     def calibration_covariances(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                                 tree: list[RobotNodes]) -> dict[str, FloatArray]:
@@ -695,6 +825,9 @@ class Problem:
         information), which marginals that hold the calibration fixed leave out."""
         Y, schur, _ = self.calibration_system(graph, values, tree)
         cov = np.linalg.inv(schur)
+        if self.installation.enabled:
+            n = NC * len(tree)
+            self.info["installation"] = installation_report(self.installation, cov[n:, n:])
         # The sparse Jacobian's columns: every pose of the tree, in key order.
         keys = sorted(k for r in tree for k in r.keys)
         col = {k: 3 * i for i, k in enumerate(keys)}
@@ -704,6 +837,37 @@ class Problem:
             Yr = Y[idx]  # (N, 3, 4R)
             out[r.name] = np.einsum("nia,ab,njb->nij", Yr, cov, Yr)
         return out
+
+
+def calibrate_installation(problem: Problem, tree: list[RobotNodes], values: gtsam.Values,
+                           solve: Callable[[gtsam.NonlinearFactorGraph, gtsam.Values],
+                                           gtsam.Values]) -> gtsam.Values:
+    """Solve and step the installation's parameters (jointly with the poses and the odometry
+    calibration, :meth:`Problem.calibration_system`) a few rounds, before any gating: a tilted
+    camera or a misplaced LED leaves residuals that the gate at the first solution would
+    reject, taking the very observations that show the fault with them. Returns the values of
+    the last solve."""
+    inst = problem.installation
+    sigma = inst.prior_sigma[inst.free]
+    for k in range(INSTALLATION_ROUNDS):
+        graph = problem.graph()
+        values = solve(graph, values)
+        if k == 0:
+            # The seed's gate saw the faults as outliers; judge again by the footprint at the
+            # solution, as far off as a faulty installation can put it (wrong ids land metres
+            # away).
+            for r in tree:
+                if len(r.leds):
+                    r.leds.active = footprint_residuals(r, problem.poses_from(values, r)) <= \
+                        INSTALLATION_GATE_M
+            graph = problem.graph()
+            values = solve(graph, values)
+        _, schur, rhs = problem.calibration_system(graph, values, tree)
+        step = problem.solve_calibration(schur, rhs, NC * len(tree))[NC * len(tree):]
+        problem.step_installation(step)
+        if np.max(np.abs(step) / sigma, initial=0.0) < INSTALLATION_STEP_TOL:
+            break
+    return values
 
 
 def build_problem(observations: Observations,
@@ -757,7 +921,10 @@ def build_problem(observations: Observations,
                 r.observable = False
                 r.reason = "LED footprints do not fix the odometry frame"
     map_xy = np.array([led.position_world_m[:2] for led in sc.leds.values()], float)
-    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links, map_xy=map_xy)
+    installation = Installation.from_scenario(sc)
+    installation.map_cameras = dict(cameras)
+    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links, map_xy=map_xy,
+                      installation=installation)
     counts = gating.GateCounts()
     for name, C in covs.items():
         if robots[name].observable:

@@ -20,6 +20,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vo_mrcl.factors import tilt_rotation
 from vo_mrcl.geometry import FloatArray, rotation_to_quat
@@ -56,6 +57,12 @@ class Installation:
     robots: list[str] = field(default_factory=list)
     mount_sigma: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
     mount: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
+    # The scenario's geometry the corrections apply to: the LED map by id and each robot's
+    # camera as the observations have it.
+    map_world_m: dict[int, FloatArray] = field(default_factory=dict)
+    map_cameras: dict[str, Camera] = field(default_factory=dict)
+    # Per parameter (P,): whether the last report found the log determines it.
+    observable: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> Installation:
@@ -70,7 +77,10 @@ class Installation:
                    robots=[r.name for r in robots],
                    mount_sigma=np.array([r.camera.extrinsic_sigma for r in robots],
                                         float).reshape(-1, 4),
-                   mount=np.zeros((len(robots), 4)))
+                   mount=np.zeros((len(robots), 4)),
+                   map_world_m={i: np.array(led.position_world_m, float)
+                                for i, led in scenario.leds.items()},
+                   map_cameras={r.name: r.camera for r in scenario.robots})
 
     @property
     def enabled(self) -> bool:
@@ -91,6 +101,11 @@ class Installation:
         return 2 * len(self.led_ids) + 4 * self.robots.index(robot)
 
     @property
+    def free(self) -> NDArray[np.bool_]:
+        """Which parameters (P,) are estimated: those with a prior sigma > 0."""
+        return self.prior_sigma > 0
+
+    @property
     def prior_sigma(self) -> FloatArray:
         """1-sigma (P,) of every parameter's prior; 0 for a term the scenario fixes."""
         return np.concatenate([np.repeat(self.led_sigma_m, 2), self.mount_sigma.ravel()])
@@ -107,20 +122,30 @@ class Installation:
         self.led_shift_m = self.led_shift_m + step[:n].reshape(-1, 2)
         self.mount = self.mount + step[n:].reshape(-1, 4)
 
-    def led_world_m(self, led_id: int, nominal_m: FloatArray) -> FloatArray:
-        """The corrected world position (3,) of an LED whose map position is ``nominal_m``."""
-        out = np.array(nominal_m, float)
+    def led_world_m(self, led_id: int, nominal_m: FloatArray | None = None) -> FloatArray:
+        """The corrected world position (3,) of LED ``led_id`` (from ``nominal_m``, default
+        its map position)."""
+        out = np.array(self.map_world_m[led_id] if nominal_m is None else nominal_m, float)
         col = self.led_column(led_id)
         if col is not None:
             out[:2] += self.led_shift_m[col // 2]
         return out
 
-    def camera(self, robot: str, nominal: Camera) -> Camera:
-        """Robot ``robot``'s corrected camera (``nominal`` if its mounting is fixed)."""
-        col = self.mount_column(robot)
-        if col is None:
-            return nominal
-        return mounted_camera(nominal, self.mount[self.robots.index(robot)])
+    def led_rows_world_m(self, led_ids: NDArray[np.int64]) -> FloatArray:
+        """Corrected world positions (M, 3) of measurements of LEDs ``led_ids`` (M,)."""
+        table = {int(i): self.led_world_m(int(i)) for i in np.unique(led_ids)}
+        return np.array([table[int(i)] for i in led_ids], float).reshape(-1, 3)
+
+    def robot_mount(self, robot: str) -> FloatArray:
+        """Robot ``robot``'s current mounting correction (4,), zeros if it is fixed."""
+        return self.mount[self.robots.index(robot)] if robot in self.robots else np.zeros(4)
+
+    def camera(self, robot: str, nominal: Camera | None = None) -> Camera:
+        """Robot ``robot``'s corrected camera (from ``nominal``, default its map camera)."""
+        base = self.map_cameras[robot] if nominal is None else nominal
+        if robot not in self.robots:
+            return base
+        return mounted_camera(base, self.robot_mount(robot))
 
     def corrected_scenario(self, scenario: Scenario) -> Scenario:
         """``scenario`` with the estimated LED positions and camera mountings written in (the
@@ -131,3 +156,137 @@ class Installation:
         robots = tuple(dataclasses.replace(r, camera=self.camera(r.name, r.camera))
                        for r in scenario.robots)
         return dataclasses.replace(scenario, leds=leds, robots=robots)
+
+
+def mount_of(nominal: Camera, actual: Camera) -> FloatArray:
+    """The mounting correction (dx, dy, roll, pitch) that turns ``nominal`` into ``actual``
+    (the inverse of :func:`mounted_camera`, for scoring against a simulation's truth)."""
+    R = actual.T_base_camera[:3, :3] @ nominal.T_base_camera[:3, :3].T  # = Rx(roll) Ry(pitch)
+    pitch = float(np.arcsin(np.clip(R[0, 2], -1.0, 1.0)))
+    roll = float(np.arctan2(-R[1, 2], R[2, 2]))
+    d = np.subtract(actual.translation_base_camera_m, nominal.translation_base_camera_m)
+    return np.array([d[0], d[1], roll, pitch])
+
+
+def without_priors(scenario: Scenario) -> Scenario:
+    """``scenario`` with every installation prior set to 0 (the map and mountings exact)."""
+    leds = {i: dataclasses.replace(led, position_sigma_m=0.0) for i, led in scenario.leds.items()}
+    robots = tuple(dataclasses.replace(r, camera=dataclasses.replace(
+        r.camera, extrinsic_sigma=(0.0, 0.0, 0.0, 0.0))) for r in scenario.robots)
+    return dataclasses.replace(scenario, leds=leds, robots=robots)
+
+
+# --- observability and the report ----------------------------------------------------------------
+
+# A parameter (or a direction in the parameters) is observable from a log when the data shrink
+# its prior's 1-sigma to at most this fraction (the data carry at least 99 times the prior's
+# information about it). Weaker directions are not estimated: they keep the prior's value.
+OBSERVABLE_SIGMA_RATIO = 0.1
+NOT_OBSERVABLE = "not observable from this log"
+
+
+def observable_step(schur: FloatArray, rhs: FloatArray, n_other: int, sigma: FloatArray
+                    ) -> tuple[FloatArray, int]:
+    """Gauss-Newton step (n_other + P,) of the calibration system ``schur`` (with priors) and
+    ``rhs``, whose last P unknowns are installation parameters with prior sigmas ``sigma``
+    (P,), restricted to the directions the data observe; and how many there are.
+
+    The installation's data information (its block without the prior, the first ``n_other``
+    unknowns eliminated) is scaled by the prior sigmas, S~ = D S D, so each eigenvalue is the
+    data-to-prior information ratio of its direction. Only directions with a ratio of at least
+    1 / OBSERVABLE_SIGMA_RATIO^2 - 1 are stepped; along the others (a tilt and an offset the
+    LEDs at one height cannot tell apart, the map's datum) the parameters keep their values
+    instead of following the noise.
+    """
+    n = n_other
+    D = np.asarray(sigma, float)
+    S = schur[n:, n:] - np.diag(D ** -2.0)
+    if n:
+        S = S - schur[n:, :n] @ np.linalg.solve(schur[:n, :n], schur[:n, n:])
+    lam, V = np.linalg.eigh(D[:, None] * S * D[None, :])
+    V_obs = V[:, lam >= OBSERVABLE_SIGMA_RATIO ** -2.0 - 1.0]
+    T = np.zeros((len(rhs), n + V_obs.shape[1]))
+    T[:n, :n] = np.eye(n)
+    T[n:, n:] = D[:, None] * V_obs
+    reduced = np.linalg.solve(T.T @ schur @ T, T.T @ rhs)
+    return T @ reduced, V_obs.shape[1]
+
+
+def map_gauge(inst: Installation) -> FloatArray:
+    """Directions (P, 3) in the parameters that move every estimated LED rigidly (x, y, and a
+    turn about their centroid): the map's datum, which no log observes when every LED of the
+    map is estimated (moving all LEDs and all robots together changes no measurement)."""
+    G = np.zeros((inst.size, 3))
+    if not inst.led_ids or len(inst.led_ids) < len(inst.map_world_m):
+        return G[:, :0]
+    xy = np.array([inst.map_world_m[i][:2] for i in inst.led_ids])
+    c = xy - xy.mean(0)
+    G[0:2 * len(xy):2, 0] = 1.0
+    G[1:2 * len(xy):2, 1] = 1.0
+    G[0:2 * len(xy):2, 2] = -c[:, 1]
+    G[1:2 * len(xy):2, 2] = c[:, 0]
+    return G
+
+
+def relative_to_datum(cov: FloatArray, prior_var: FloatArray, G: FloatArray) -> FloatArray:
+    """``cov`` (P, P) of the parameters after removing the rigid map motion that best fits them
+    (weighted by the prior information ``1 / prior_var``): M cov M' with
+    M = I - G (G' W G)^-1 G' W. Unchanged when there is no datum (``G`` has no columns)."""
+    if G.shape[1] == 0:
+        return cov
+    W = np.diag(np.where(prior_var > 0, 1.0 / np.where(prior_var > 0, prior_var, 1.0), 0.0))
+    M = np.eye(len(cov)) - G @ np.linalg.solve(G.T @ W @ G, G.T @ W)
+    return M @ cov @ M.T
+
+
+def observability(inst: Installation, cov_free: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Posterior-to-prior sigma ratio (P,) of every parameter (NaN for fixed ones) from the
+    posterior covariance of the free parameters ``cov_free`` (the inverse of the Schur
+    complement of the calibration block), and whether each is observable (P,) (ratio at most
+    :data:`OBSERVABLE_SIGMA_RATIO`). LED positions are judged relative to the map's datum
+    (:func:`map_gauge`): what a log can fix is the map's shape, not where it lies."""
+    free = inst.free
+    P = np.zeros((inst.size, inst.size))
+    P[np.ix_(free, free)] = cov_free
+    prior_var = inst.prior_sigma ** 2
+    G = map_gauge(inst)
+    post = np.diag(relative_to_datum(P, prior_var, G))
+    prior = np.diag(relative_to_datum(np.diag(prior_var), prior_var, G))
+    ratio = np.full(inst.size, np.nan)
+    ok = free & (prior > 1e-6 * np.maximum(prior_var, 1e-300))
+    ratio[ok] = np.sqrt(np.maximum(post[ok], 0.0) / prior[ok])
+    return ratio, np.nan_to_num(ratio, nan=np.inf) <= OBSERVABLE_SIGMA_RATIO
+
+
+def installation_report(inst: Installation, cov_free: FloatArray) -> dict:
+    """Every estimated LED and camera mounting: estimate, covariance, shift from the scenario,
+    prior sigma, posterior-to-prior sigma ratio and the verdict (``observable``, with
+    :data:`NOT_OBSERVABLE` as the reason where the log does not determine it)."""
+    ratio, observable = observability(inst, cov_free)
+    inst.observable = observable
+    free = inst.free
+    P = np.zeros((inst.size, inst.size))
+    P[np.ix_(free, free)] = cov_free
+    leds = []
+    for k, led_id in enumerate(inst.led_ids):
+        s = slice(2 * k, 2 * k + 2)
+        leds.append({
+            "id": led_id, "map_m": inst.map_world_m[led_id].tolist(),
+            "estimate_m": inst.led_world_m(led_id).tolist(),
+            "shift_m": inst.led_shift_m[k].tolist(), "covariance_m2": P[s, s].tolist(),
+            "prior_sigma_m": float(inst.led_sigma_m[k]),
+            "sigma_ratio": ratio[s].tolist(), "observable": bool(np.all(observable[s])),
+            "reason": "" if np.all(observable[s]) else NOT_OBSERVABLE})
+    cameras = []
+    for k, robot in enumerate(inst.robots):
+        c = 2 * len(inst.led_ids) + 4 * k
+        s = slice(c, c + 4)
+        cameras.append({
+            "robot": robot, "terms": list(MOUNT_TERMS),
+            "offset_m": inst.mount[k, :2].tolist(), "tilt_rad": inst.mount[k, 2:].tolist(),
+            "tilt_deg": np.degrees(inst.mount[k, 2:]).tolist(), "covariance": P[s, s].tolist(),
+            "prior_sigma": inst.mount_sigma[k].tolist(), "sigma_ratio": ratio[s].tolist(),
+            "observable": [bool(v) for v in observable[s]],
+            "reason": [("" if o else NOT_OBSERVABLE) if f else "fixed by the scenario"
+                       for o, f in zip(observable[s], free[s], strict=True)]})
+    return {"leds": leds, "cameras": cameras}
