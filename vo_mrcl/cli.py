@@ -6,6 +6,7 @@ Exit codes: 0 success, 2 user error (one line on stderr, no traceback unless ``-
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -27,12 +28,14 @@ from rich.progress import (
 )
 from rich.text import Text
 
-from vo_mrcl.errors import VoMrclError
+from vo_mrcl.errors import ScenarioError, VoMrclError
 from vo_mrcl.report import TableModel
 
 if TYPE_CHECKING:
+    from vo_mrcl.estimates import Estimates
     from vo_mrcl.pipeline import RunResult
     from vo_mrcl.report import Report
+    from vo_mrcl.scenario import Scenario
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Multi-robot cooperative localization from visible light and odometry.")
@@ -253,16 +256,51 @@ def smooth(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     no_figures: NoFigOpt = False,
+    write_map: Annotated[Path | None, typer.Option(
+        "--write-map", help="Write the scenario corrected by the estimated LED positions and "
+        "camera mountings (those the log observes) to this TOML file.")] = None,
 ) -> None:
     """Estimate every robot's trajectory over the whole log (batch) and report its accuracy.
+
+    LED positions with [[leds]] position_sigma and camera mountings with [camera.extrinsic]
+    sigma are estimated too (method graph) and reported, each marked observable or not.
 
     Example: vo-mrcl smooth run.mcap --out run_out --method graph --method closed-form
     """
     from vo_mrcl import pipeline
 
-    _run_estimation(lambda update: pipeline.smooth(
-        log, out_dir, methods=tuple(method or ["graph"]), scenario_path=scenario,
-        overwrite=force, figures=not no_figures, progress=update), as_json)
+    def call(update: Callable[..., None]) -> RunResult:
+        if write_map is not None and write_map.exists() and not force:
+            raise ScenarioError(f"{write_map}: already exists; remove it or pass --force")
+        result = pipeline.smooth(log, out_dir, methods=tuple(method or ["graph"]),
+                                 scenario_path=scenario, overwrite=force,
+                                 figures=not no_figures, progress=update)
+        if write_map is None:
+            return result
+        line = _write_map(write_map, pipeline.resolve_scenario(log, scenario),
+                          result.estimates)
+        return dataclasses.replace(result, line=f"{result.line}; {line}")
+
+    _run_estimation(call, as_json)
+
+
+def _write_map(path: Path, scenario: Scenario, estimates: list[Estimates]) -> str:
+    """Write the corrected scenario of the graph's installation report; the line to show."""
+    from vo_mrcl.estimates import write_text_atomic
+    from vo_mrcl.installation import scenario_from_report
+    from vo_mrcl.scenario import scenario_toml
+
+    report = next((e.info["installation"] for e in estimates if "installation" in e.info), None)
+    if report is None:
+        raise ScenarioError(f"{path}: nothing to write: no LED position_sigma or camera "
+                            "extrinsic sigma in the scenario, or no graph method run; add "
+                            "priors to the scenario or run --method graph")
+    observed = sum(row["observable"] for row in report["leds"]) + sum(
+        sum(row["observable"]) for row in report["cameras"])
+    corrected = scenario_from_report(scenario, report)
+    write_text_atomic(path, scenario_toml(corrected, f"{scenario.source} corrected by "
+                                          "vo-mrcl smooth --write-map (observed terms only)"))
+    return f"wrote {path}: {observed} observed installation terms corrected"
 
 
 @app.command()

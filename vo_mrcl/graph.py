@@ -56,7 +56,7 @@ ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
 SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
 # Installation rounds before the first gate (see calibrate_installation), and the step, in prior
 # sigmas, below which they stop.
-INSTALLATION_ROUNDS = 5
+INSTALLATION_ROUNDS = 2
 INSTALLATION_STEP_TOL = 0.01
 INSTALLATION_GATE_M = 0.25  # footprint this far from its LED: not the LED (installation rounds)
 CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0, 0.05)  # weak ridge prior on the 4 calibration terms
@@ -806,8 +806,7 @@ class Problem:
         if len(rhs) == n_odometry:
             return np.linalg.solve(schur, rhs)
         sigma = self.installation.prior_sigma[self.installation.free]
-        step, _ = observable_step(schur, rhs, n_odometry, sigma)
-        return step
+        return observable_step(schur, rhs, n_odometry, sigma)
 
     def step_installation(self, step_free: FloatArray) -> None:
         """Move the installation's free parameters by ``step_free`` and apply them."""
@@ -827,7 +826,7 @@ class Problem:
         cov = np.linalg.inv(schur)
         if self.installation.enabled:
             n = NC * len(tree)
-            self.info["installation"] = installation_report(self.installation, cov[n:, n:])
+            self.info["installation"] = installation_report(self.installation, schur, n)
         # The sparse Jacobian's columns: every pose of the tree, in key order.
         keys = sorted(k for r in tree for k in r.keys)
         col = {k: 3 * i for i, k in enumerate(keys)}

@@ -147,16 +147,6 @@ class Installation:
             return base
         return mounted_camera(base, self.robot_mount(robot))
 
-    def corrected_scenario(self, scenario: Scenario) -> Scenario:
-        """``scenario`` with the estimated LED positions and camera mountings written in (the
-        priors kept, so the corrected scenario can be refined by another log)."""
-        leds = {i: dataclasses.replace(led, position_world_m=tuple(
-            float(v) for v in self.led_world_m(i, led.position_world_m)))
-            for i, led in scenario.leds.items()}
-        robots = tuple(dataclasses.replace(r, camera=self.camera(r.name, r.camera))
-                       for r in scenario.robots)
-        return dataclasses.replace(scenario, leds=leds, robots=robots)
-
 
 def mount_of(nominal: Camera, actual: Camera) -> FloatArray:
     """The mounting correction (dx, dy, roll, pitch) that turns ``nominal`` into ``actual``
@@ -178,38 +168,63 @@ def without_priors(scenario: Scenario) -> Scenario:
 
 # --- observability and the report ----------------------------------------------------------------
 
-# A parameter (or a direction in the parameters) is observable from a log when the data shrink
-# its prior's 1-sigma to at most this fraction (the data carry at least 99 times the prior's
-# information about it). Weaker directions are not estimated: they keep the prior's value.
+# A parameter is observable from a log when the data shrink its prior's 1-sigma to at most this
+# fraction (the data carry at least 99 times the prior's information about it).
 OBSERVABLE_SIGMA_RATIO = 0.1
+# Directions in the parameters about which the data carry less information than the prior are
+# not estimated: they keep their values instead of following the noise.
+STEP_MIN_INFORMATION_RATIO = 9.0
 NOT_OBSERVABLE = "not observable from this log"
 
 
+@dataclass(frozen=True)
+class Directions:
+    """The installation's data information in prior units: S~ = D S D = V diag(ratio) V', with
+    D the prior sigmas (P,) and S the data information of the parameters (P, P) with every
+    other unknown (poses, odometry calibration) eliminated; ``ratio`` (P,) is each direction's
+    data-to-prior information ratio, ``V`` (P, P) the directions (columns)."""
+
+    sigma: FloatArray
+    ratio: FloatArray
+    V: FloatArray
+
+    @classmethod
+    def of(cls, schur: FloatArray, n_other: int, sigma: FloatArray) -> Directions:
+        """From the calibration system ``schur`` (with priors) whose last P unknowns are the
+        installation's free parameters with prior sigmas ``sigma``."""
+        n = n_other
+        D = np.asarray(sigma, float)
+        S = schur[n:, n:] - np.diag(D ** -2.0)
+        if n:
+            S = S - schur[n:, :n] @ np.linalg.solve(schur[:n, :n], schur[:n, n:])
+        ratio, V = np.linalg.eigh(D[:, None] * S * D[None, :])
+        return cls(D, np.maximum(ratio, 0.0), V)
+
+    def estimated(self) -> NDArray[np.bool_]:
+        """Which directions are estimated (data information at least the prior's)."""
+        return self.ratio >= STEP_MIN_INFORMATION_RATIO
+
+    def covariance(self) -> FloatArray:
+        """Covariance (P, P) of the parameters as estimated: the posterior along the estimated
+        directions, the prior along the others (which are held)."""
+        shrink = np.where(self.estimated(), 1.0 / (1.0 + self.ratio), 1.0)
+        return (self.sigma[:, None] * self.V) @ np.diag(shrink) @ (self.V.T * self.sigma)
+
+
 def observable_step(schur: FloatArray, rhs: FloatArray, n_other: int, sigma: FloatArray
-                    ) -> tuple[FloatArray, int]:
+                    ) -> FloatArray:
     """Gauss-Newton step (n_other + P,) of the calibration system ``schur`` (with priors) and
     ``rhs``, whose last P unknowns are installation parameters with prior sigmas ``sigma``
-    (P,), restricted to the directions the data observe; and how many there are.
-
-    The installation's data information (its block without the prior, the first ``n_other``
-    unknowns eliminated) is scaled by the prior sigmas, S~ = D S D, so each eigenvalue is the
-    data-to-prior information ratio of its direction. Only directions with a ratio of at least
-    1 / OBSERVABLE_SIGMA_RATIO^2 - 1 are stepped; along the others (a tilt and an offset the
-    LEDs at one height cannot tell apart, the map's datum) the parameters keep their values
-    instead of following the noise.
-    """
+    (P,), restricted to the directions the data inform (:class:`Directions`): along the
+    others (the map's datum, a tilt and an offset that LEDs at one height cannot tell apart)
+    the parameters keep their values."""
     n = n_other
-    D = np.asarray(sigma, float)
-    S = schur[n:, n:] - np.diag(D ** -2.0)
-    if n:
-        S = S - schur[n:, :n] @ np.linalg.solve(schur[:n, :n], schur[:n, n:])
-    lam, V = np.linalg.eigh(D[:, None] * S * D[None, :])
-    V_obs = V[:, lam >= OBSERVABLE_SIGMA_RATIO ** -2.0 - 1.0]
-    T = np.zeros((len(rhs), n + V_obs.shape[1]))
+    d = Directions.of(schur, n, sigma)
+    V = d.V[:, d.estimated()]
+    T = np.zeros((len(rhs), n + V.shape[1]))
     T[:n, :n] = np.eye(n)
-    T[n:, n:] = D[:, None] * V_obs
-    reduced = np.linalg.solve(T.T @ schur @ T, T.T @ rhs)
-    return T @ reduced, V_obs.shape[1]
+    T[n:, n:] = d.sigma[:, None] * V
+    return T @ np.linalg.solve(T.T @ schur @ T, T.T @ rhs)
 
 
 def map_gauge(inst: Installation) -> FloatArray:
@@ -239,15 +254,16 @@ def relative_to_datum(cov: FloatArray, prior_var: FloatArray, G: FloatArray) -> 
     return M @ cov @ M.T
 
 
-def observability(inst: Installation, cov_free: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Posterior-to-prior sigma ratio (P,) of every parameter (NaN for fixed ones) from the
-    posterior covariance of the free parameters ``cov_free`` (the inverse of the Schur
-    complement of the calibration block), and whether each is observable (P,) (ratio at most
-    :data:`OBSERVABLE_SIGMA_RATIO`). LED positions are judged relative to the map's datum
-    (:func:`map_gauge`): what a log can fix is the map's shape, not where it lies."""
+def observability(inst: Installation, directions: Directions) -> tuple[FloatArray, FloatArray]:
+    """Sigma ratio (P,) of every parameter as estimated to its prior (NaN for fixed ones), and
+    whether each is observable (P,): ratio at most :data:`OBSERVABLE_SIGMA_RATIO`. A parameter
+    with a part along a held direction keeps that part's prior uncertainty, so it is
+    observable only when the data determine it alone, not just a combination with others.
+    LED positions are judged relative to the map's datum (:func:`map_gauge`): what a log can
+    fix is the map's shape, not where it lies."""
     free = inst.free
     P = np.zeros((inst.size, inst.size))
-    P[np.ix_(free, free)] = cov_free
+    P[np.ix_(free, free)] = directions.covariance()
     prior_var = inst.prior_sigma ** 2
     G = map_gauge(inst)
     post = np.diag(relative_to_datum(P, prior_var, G))
@@ -258,15 +274,18 @@ def observability(inst: Installation, cov_free: FloatArray) -> tuple[FloatArray,
     return ratio, np.nan_to_num(ratio, nan=np.inf) <= OBSERVABLE_SIGMA_RATIO
 
 
-def installation_report(inst: Installation, cov_free: FloatArray) -> dict:
-    """Every estimated LED and camera mounting: estimate, covariance, shift from the scenario,
-    prior sigma, posterior-to-prior sigma ratio and the verdict (``observable``, with
-    :data:`NOT_OBSERVABLE` as the reason where the log does not determine it)."""
-    ratio, observable = observability(inst, cov_free)
+def installation_report(inst: Installation, schur: FloatArray, n_other: int) -> dict:
+    """Every estimated LED and camera mounting from the calibration system ``schur`` (its
+    last unknowns the installation's free parameters): estimate, covariance as estimated,
+    shift from the scenario, prior sigma, sigma ratio to the prior and the verdict
+    (``observable``, with :data:`NOT_OBSERVABLE` as the reason where the log does not
+    determine it)."""
+    directions = Directions.of(schur, n_other, inst.prior_sigma[inst.free])
+    ratio, observable = observability(inst, directions)
     inst.observable = observable
     free = inst.free
     P = np.zeros((inst.size, inst.size))
-    P[np.ix_(free, free)] = cov_free
+    P[np.ix_(free, free)] = directions.covariance()
     leds = []
     for k, led_id in enumerate(inst.led_ids):
         s = slice(2 * k, 2 * k + 2)
@@ -290,3 +309,21 @@ def installation_report(inst: Installation, cov_free: FloatArray) -> dict:
             "reason": [("" if o else NOT_OBSERVABLE) if f else "fixed by the scenario"
                        for o, f in zip(observable[s], free[s], strict=True)]})
     return {"leds": leds, "cameras": cameras}
+
+
+def scenario_from_report(scenario: Scenario, report: dict) -> Scenario:
+    """``scenario`` corrected by an installation report (:func:`installation_report`): each LED
+    and mounting term the log observed takes its estimate; the others keep the scenario's
+    value. Priors are kept, so the result can be refined with another log."""
+    leds = dict(scenario.leds)
+    for row in report.get("leds", []):
+        led = leds.get(int(row["id"]))
+        if led is not None and row["observable"]:
+            x, y = row["estimate_m"][:2]
+            leds[led.id] = dataclasses.replace(
+                led, position_world_m=(float(x), float(y), led.position_world_m[2]))
+    mounts = {row["robot"]: np.where(row["observable"], np.r_[row["offset_m"], row["tilt_rad"]],
+                                     0.0) for row in report.get("cameras", [])}
+    robots = tuple(dataclasses.replace(r, camera=mounted_camera(r.camera, mounts[r.name]))
+                   if r.name in mounts else r for r in scenario.robots)
+    return dataclasses.replace(scenario, leds=leds, robots=robots)

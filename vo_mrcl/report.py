@@ -230,7 +230,7 @@ def report_to_json(report: Report) -> dict[str, Any]:
             "rejected_observations": m.rejected_observations, "robots": robots,
         }
         # Estimated from the data, where made: [noise] values a user can put in the scenario.
-        for key in ("noise_scales", "odometry_noise", "time_offsets"):
+        for key in ("noise_scales", "odometry_noise", "time_offsets", "installation"):
             if key in m.info:
                 entry[key] = m.info[key]
         if m.rest_points:
