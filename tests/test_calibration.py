@@ -62,7 +62,8 @@ def test_calibration_columns_are_the_derivative_of_the_linearized_graph() -> Non
         p.step_installation(step)
         moved = whitened_error()
         p.step_installation(-step)
-        assert np.allclose(-(moved - b0) / eps, B[:, k], atol=1e-3 * max(1.0, np.abs(B[:, k]).max()))
+        scale = max(1.0, float(np.abs(B[:, k]).max()))
+        assert np.allclose(-(moved - b0) / eps, B[:, k], atol=1e-3 * scale)
 
 
 def test_step_follows_observed_directions_only() -> None:
