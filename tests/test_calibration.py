@@ -73,12 +73,13 @@ def test_step_follows_observed_directions_only() -> None:
     info = 1000.0 * np.outer(h, h)
     schur = info + np.eye(2)
     rhs = info @ np.array([0.3, 0.3])  # the data say x = (0.3, 0.3)
-    step = observable_step(schur, rhs, 0, np.ones(2))
+    step = observable_step(schur, rhs, 0, np.ones(2), 9.0)
     assert step == pytest.approx([0.3 * 1000 / 1001] * 2, rel=1e-9)
     d = Directions.of(schur, 0, np.ones(2))
     assert sorted(d.ratio) == pytest.approx([0.0, 1000.0], abs=1e-9)
     # Held direction: the prior's variance (0.5 along each axis); observed: 0.5 / 1001.
-    assert np.diag(d.covariance()) == pytest.approx([0.5 + 0.5 / 1001] * 2)
+    assert np.diag(d.covariance(9.0)) == pytest.approx([0.5 + 0.5 / 1001] * 2)
+    assert np.diag(d.covariance(2000.0)) == pytest.approx([1.0, 1.0])
 
 
 # --- recovered faults --------------------------------------------------------------------------

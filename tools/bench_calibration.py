@@ -2,6 +2,7 @@
 
     python tools/bench_calibration.py --out DIR [--cache DIR] [--seconds 180] [--seed 1]
         [--scenarios two,three] [--tilt-deg 1.0] [--offset-error-m 0.02] [--map-error-m 0.03]
+        [--speed RUNS]
 
 Logs: `vo-mrcl simulate --detections-only --protocol moving` of graphs/paper_two_robot.toml
 (2 robots, 3 LEDs; each robot near its own LED) and graphs/calibration_three_robot.toml
@@ -12,9 +13,12 @@ its true geometry is the log's true_scenario.toml.
 
 Runs of method `graph`, per scenario:
 - faulty log: `uncalibrated` (the nominal scenario without priors: today's graph),
-  `calibrated` (with the priors: LED positions and camera mountings estimated), `exact` (the
-  true geometry given);
-- exact log: `exact` and `calibration_on` (the same priors, nothing wrong).
+  `calibrated` (with the priors: LED positions and camera mountings estimated),
+  `calibrated_observable_only` (the same with `[solver] installation_min_information = 99`:
+  only what the report calls observable is estimated), `exact` (the true geometry given);
+- exact log: `exact`, `calibration_on` and `calibration_on_observable_only` (the same priors,
+  nothing wrong). ``--speed RUNS``: calibration on against off on the exact log, interleaved,
+  medians and their ratio.
 
 Per run: mean horizontal error raw and `aligned` (after the SE(2) that best aligns the
 estimated LED map, over the LEDs the robots saw, to the true one: no estimator can place the
@@ -147,30 +151,56 @@ def run(obs: Observations, given: Scenario, true: Scenario) -> tuple[Estimates, 
     return est, score(est, obs, given, true, time.perf_counter() - t)
 
 
-def bench_scenario(faulty: Path, exact: Path) -> dict:
+def observable_only(sc: Scenario) -> Scenario:
+    """``sc`` estimating only what the report calls observable (min information 99)."""
+    return dataclasses.replace(sc, solver=dataclasses.replace(
+        sc.solver, installation_min_information=99.0))
+
+
+def speed(obs_on: Observations, obs_off: Observations, runs: int) -> dict:
+    """Medians of ``runs`` interleaved graph solves with and without the installation's
+    parameters (the machine is shared: side by side, not one after the other)."""
+    on, off = [], []
+    for _ in range(runs):
+        for obs, times in ((obs_off, off), (obs_on, on)):
+            t = time.perf_counter()
+            estimate(obs, "graph")
+            times.append(time.perf_counter() - t)
+    return {"on_s": on, "off_s": off, "on_median_s": float(np.median(on)),
+            "off_median_s": float(np.median(off)),
+            "ratio": float(np.median(on) / np.median(off))}
+
+
+def bench_scenario(faulty: Path, exact: Path, speed_runs: int) -> dict:
     believed = resolve_scenario(faulty, None)
     true = read_true_scenario(faulty)
     assert true is not None
     out: dict = {"faulty": {}, "exact_log": {}}
-    cases = {"uncalibrated": without_priors(believed), "calibrated": believed, "exact": true}
+    cases = {"uncalibrated": without_priors(believed), "calibrated": believed,
+             "calibrated_observable_only": observable_only(believed), "exact": true}
     read, _ = read_observations(faulty, believed)
     for label, sc in cases.items():
         obs = with_geometry(read, sc)
         est, row = run(obs, sc, true)
-        if label == "calibrated":
+        if label.startswith("calibrated"):
             row["calibration"] = calibration_errors(est, sc, true, row["alignment"])
             row["installation"] = est.info.get("installation")
         out["faulty"][label] = row
         print(f"  faulty/{label}: {100 * row['mean_aligned_m']:.2f} cm", file=sys.stderr)
     nominal = resolve_scenario(exact, None)
     priors = dataclasses.replace(believed, text="")  # nominal geometry = truth of this log
-    for label, sc in (("exact", nominal), ("calibration_on", priors)):
-        obs, _ = read_observations(exact, sc)
+    read, _ = read_observations(exact, priors)
+    for label, sc in (("exact", nominal), ("calibration_on", priors),
+                      ("calibration_on_observable_only", observable_only(priors))):
+        obs = with_geometry(read, sc)
         est, row = run(obs, sc, nominal)
-        if label == "calibration_on":
+        if label.startswith("calibration_on"):
             row["calibration"] = calibration_errors(est, sc, nominal, row["alignment"])
         out["exact_log"][label] = row
         print(f"  exact/{label}: {100 * row['mean_aligned_m']:.2f} cm", file=sys.stderr)
+    if speed_runs:
+        out["speed"] = speed(with_geometry(read, priors), with_geometry(read, nominal),
+                             speed_runs)
     f, e = out["faulty"], out["exact_log"]
     out["ratios"] = {
         "calibrated_vs_exact_aligned": f["calibrated"]["mean_aligned_m"] /
@@ -179,11 +209,17 @@ def bench_scenario(faulty: Path, exact: Path) -> dict:
         f["exact"]["mean_aligned_m"],
         "calibration_on_vs_off_exact_log": e["calibration_on"]["mean_aligned_m"] /
         e["exact"]["mean_aligned_m"],
+        "observable_only_calibrated_vs_exact_aligned":
+        f["calibrated_observable_only"]["mean_aligned_m"] / f["exact"]["mean_aligned_m"],
+        "observable_only_calibration_on_vs_off_exact_log":
+        e["calibration_on_observable_only"]["mean_aligned_m"] / e["exact"]["mean_aligned_m"],
         "time_calibrated_vs_uncalibrated": f["calibrated"]["seconds"] /
         f["uncalibrated"]["seconds"],
         "time_calibration_on_vs_off_exact_log": e["calibration_on"]["seconds"] /
         e["exact"]["seconds"],
     }
+    if speed_runs:
+        out["ratios"]["time_interleaved_on_vs_off_exact_log"] = out["speed"]["ratio"]
     return out
 
 
@@ -224,6 +260,9 @@ def main() -> None:
     ap.add_argument("--tilt-deg", type=float, default=1.0)
     ap.add_argument("--offset-error-m", type=float, default=0.02)
     ap.add_argument("--map-error-m", type=float, default=0.03)
+    ap.add_argument("--speed", type=int, default=0, metavar="RUNS",
+                    help="also time calibration on against off on the exact log, RUNS times "
+                    "each, interleaved")
     args = ap.parse_args()
     faults = InstallationFaults(args.tilt_deg, args.offset_error_m, args.map_error_m)
     cache = args.cache or args.out / "logs"
@@ -233,7 +272,7 @@ def main() -> None:
     for name in args.scenarios.split(","):
         print(f"{name}:", file=sys.stderr)
         faulty, exact = make_logs(cache, name, args.seconds, args.seed, faults)
-        R["scenarios"][name] = bench_scenario(faulty, exact)
+        R["scenarios"][name] = bench_scenario(faulty, exact, args.speed)
     text = markdown(R)
     write_results(args.out, "bench_calibration", R, text)
     print(text)

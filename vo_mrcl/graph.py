@@ -666,8 +666,8 @@ class Problem:
             theta = np.concatenate([theta, inst.vector[free]])
             theta0 = np.concatenate([theta0, np.zeros(int(free.sum()))])
         lu = spla.splu((A.T @ A).tocsc(), permc_spec="COLAMD")
-        AtB = (A.T @ B).toarray()
-        Y = lu.solve(np.column_stack([AtB, A.T @ b]))
+        AtB = _flush_tiny((A.T @ B).toarray())
+        Y = _flush_tiny(lu.solve(np.column_stack([AtB, A.T @ b])))
         schur = (B.T @ B).toarray() - AtB.T @ Y[:, :-1] + np.diag(prior)
         rhs = B.T @ b - AtB.T @ Y[:, -1] - prior * (theta - theta0)
         return Y[:, :-1], schur, rhs
@@ -806,7 +806,8 @@ class Problem:
         if len(rhs) == n_odometry:
             return np.linalg.solve(schur, rhs)
         sigma = self.installation.prior_sigma[self.installation.free]
-        return observable_step(schur, rhs, n_odometry, sigma)
+        return observable_step(schur, rhs, n_odometry, sigma,
+                               self.installation.min_information)
 
     def step_installation(self, step_free: FloatArray) -> None:
         """Move the installation's free parameters by ``step_free`` and apply them."""
@@ -838,32 +839,39 @@ class Problem:
         return out
 
 
+TINY = 1e-150  # below this an entry of the calibration system's dense blocks is zero
+
+
+def _flush_tiny(X: FloatArray) -> FloatArray:
+    """``X`` with entries below :data:`TINY` in magnitude set to zero: the poses far from a
+    robot's calibration terms hold such values, and their products underflow to subnormal
+    numbers, which the CPU multiplies tens of times slower (0.5 s against 0.01 s for the
+    Schur complement of three robots over 180 s)."""
+    return np.where(np.abs(X) < TINY, 0.0, X)
+
+
 def calibrate_installation(problem: Problem, tree: list[RobotNodes], values: gtsam.Values,
                            solve: Callable[[gtsam.NonlinearFactorGraph, gtsam.Values],
                                            gtsam.Values]) -> gtsam.Values:
-    """Solve and step the installation's parameters (jointly with the poses and the odometry
-    calibration, :meth:`Problem.calibration_system`) a few rounds, before any gating: a tilted
+    """Step the installation's parameters (jointly with the poses and the odometry
+    calibration, :meth:`Problem.calibration_system`) a few rounds before any gating: a tilted
     camera or a misplaced LED leaves residuals that the gate at the first solution would
-    reject, taking the very observations that show the fault with them. Returns the values of
-    the last solve."""
+    reject, taking the very observations that show the fault with them. The seed's gate saw
+    the faults as outliers too, so the LED observations are judged again first, by their
+    footprint at the solution, as far off as a faulty installation can put it (wrong ids land
+    metres away). Returns the values of the last solve."""
     inst = problem.installation
     sigma = inst.prior_sigma[inst.free]
-    for k in range(INSTALLATION_ROUNDS):
-        graph = problem.graph()
-        values = solve(graph, values)
-        if k == 0:
-            # The seed's gate saw the faults as outliers; judge again by the footprint at the
-            # solution, as far off as a faulty installation can put it (wrong ids land metres
-            # away).
-            for r in tree:
-                if len(r.leds):
-                    r.leds.active = footprint_residuals(r, problem.poses_from(values, r)) <= \
-                        INSTALLATION_GATE_M
-            graph = problem.graph()
-            values = solve(graph, values)
-        _, schur, rhs = problem.calibration_system(graph, values, tree)
+    values = solve(problem.graph(), values)
+    for r in tree:
+        if len(r.leds):
+            r.leds.active = footprint_residuals(r, problem.poses_from(values, r)) <= \
+                INSTALLATION_GATE_M
+    for _ in range(INSTALLATION_ROUNDS):
+        _, schur, rhs = problem.calibration_system(problem.graph(), values, tree)
         step = problem.solve_calibration(schur, rhs, NC * len(tree))[NC * len(tree):]
         problem.step_installation(step)
+        values = solve(problem.graph(), values)
         if np.max(np.abs(step) / sigma, initial=0.0) < INSTALLATION_STEP_TOL:
             break
     return values

@@ -61,6 +61,9 @@ class Installation:
     # camera as the observations have it.
     map_world_m: dict[int, FloatArray] = field(default_factory=dict)
     map_cameras: dict[str, Camera] = field(default_factory=dict)
+    # Directions with less data information than this many times the prior's are not
+    # estimated ([solver] installation_min_information).
+    min_information: float = 9.0
     # Per parameter (P,): whether the last report found the log determines it.
     observable: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
 
@@ -80,7 +83,8 @@ class Installation:
                    mount=np.zeros((len(robots), 4)),
                    map_world_m={i: np.array(led.position_world_m, float)
                                 for i, led in scenario.leds.items()},
-                   map_cameras={r.name: r.camera for r in scenario.robots})
+                   map_cameras={r.name: r.camera for r in scenario.robots},
+                   min_information=scenario.solver.installation_min_information)
 
     @property
     def enabled(self) -> bool:
@@ -171,9 +175,6 @@ def without_priors(scenario: Scenario) -> Scenario:
 # A parameter is observable from a log when the data shrink its prior's 1-sigma to at most this
 # fraction (the data carry at least 99 times the prior's information about it).
 OBSERVABLE_SIGMA_RATIO = 0.1
-# Directions in the parameters about which the data carry less information than the prior are
-# not estimated: they keep their values instead of following the noise.
-STEP_MIN_INFORMATION_RATIO = 9.0
 NOT_OBSERVABLE = "not observable from this log"
 
 
@@ -200,27 +201,30 @@ class Directions:
         ratio, V = np.linalg.eigh(D[:, None] * S * D[None, :])
         return cls(D, np.maximum(ratio, 0.0), V)
 
-    def estimated(self) -> NDArray[np.bool_]:
-        """Which directions are estimated (data information at least the prior's)."""
-        return self.ratio >= STEP_MIN_INFORMATION_RATIO
+    def estimated(self, min_information: float) -> NDArray[np.bool_]:
+        """Which directions are estimated: those with a data-to-prior information ratio of
+        at least ``min_information``; the others keep their values instead of following the
+        noise."""
+        return self.ratio >= min_information
 
-    def covariance(self) -> FloatArray:
+    def covariance(self, min_information: float) -> FloatArray:
         """Covariance (P, P) of the parameters as estimated: the posterior along the estimated
         directions, the prior along the others (which are held)."""
-        shrink = np.where(self.estimated(), 1.0 / (1.0 + self.ratio), 1.0)
+        shrink = np.where(self.estimated(min_information), 1.0 / (1.0 + self.ratio), 1.0)
         return (self.sigma[:, None] * self.V) @ np.diag(shrink) @ (self.V.T * self.sigma)
 
 
-def observable_step(schur: FloatArray, rhs: FloatArray, n_other: int, sigma: FloatArray
-                    ) -> FloatArray:
+def observable_step(schur: FloatArray, rhs: FloatArray, n_other: int, sigma: FloatArray,
+                    min_information: float) -> FloatArray:
     """Gauss-Newton step (n_other + P,) of the calibration system ``schur`` (with priors) and
     ``rhs``, whose last P unknowns are installation parameters with prior sigmas ``sigma``
-    (P,), restricted to the directions the data inform (:class:`Directions`): along the
-    others (the map's datum, a tilt and an offset that LEDs at one height cannot tell apart)
-    the parameters keep their values."""
+    (P,), restricted to the directions the data inform at least ``min_information`` times
+    as much as the prior (:class:`Directions`): along the others (the map's datum, a tilt
+    and an offset that LEDs at one height cannot tell apart) the parameters keep their
+    values."""
     n = n_other
     d = Directions.of(schur, n, sigma)
-    V = d.V[:, d.estimated()]
+    V = d.V[:, d.estimated(min_information)]
     T = np.zeros((len(rhs), n + V.shape[1]))
     T[:n, :n] = np.eye(n)
     T[n:, n:] = d.sigma[:, None] * V
@@ -263,7 +267,7 @@ def observability(inst: Installation, directions: Directions) -> tuple[FloatArra
     fix is the map's shape, not where it lies."""
     free = inst.free
     P = np.zeros((inst.size, inst.size))
-    P[np.ix_(free, free)] = directions.covariance()
+    P[np.ix_(free, free)] = directions.covariance(inst.min_information)
     prior_var = inst.prior_sigma ** 2
     G = map_gauge(inst)
     post = np.diag(relative_to_datum(P, prior_var, G))
@@ -285,7 +289,7 @@ def installation_report(inst: Installation, schur: FloatArray, n_other: int) -> 
     inst.observable = observable
     free = inst.free
     P = np.zeros((inst.size, inst.size))
-    P[np.ix_(free, free)] = directions.covariance()
+    P[np.ix_(free, free)] = directions.covariance(inst.min_information)
     leds = []
     for k, led_id in enumerate(inst.led_ids):
         s = slice(2 * k, 2 * k + 2)

@@ -161,6 +161,10 @@ class SolverSettings:
     estimate_time_offset: bool = True  # graph: estimate and remove camera clock offsets
     # graph: rounds re-estimating each robot's odometry noise from the data (0: [noise] as given)
     odometry_noise_rounds: int = 2
+    # graph: LED positions and camera mountings with priors are estimated along the directions
+    # where the log carries at least this many times the prior's information (99: only what
+    # the report calls observable)
+    installation_min_information: float = 9.0
 
 
 @dataclass(frozen=True)
@@ -309,6 +313,7 @@ BOUNDS: dict[str, Bound] = {
     "solver.calibration_rounds": NON_NEGATIVE,
     "solver.odometry_noise_rounds": NON_NEGATIVE,
     "solver.lm_max_iterations": AT_LEAST_ONE,
+    "solver.installation_min_information": NON_NEGATIVE,
     "solver.online_calibration_period_s": NON_NEGATIVE,
     "simulation.duration_s": POSITIVE,
     "simulation.camera_rate_hz": POSITIVE,
