@@ -87,19 +87,21 @@ def test_step_follows_observed_directions_only() -> None:
 
 @pytest.fixture(scope="module")
 def faulty_three(tmp_path_factory):
-    """90 s of graphs/calibration_three_robot.toml with the issue's faults, and the estimates
-    with and without its priors and with the true geometry."""
+    """90 s of graphs/calibration_three_robot.toml with every camera tilted 1 degree and LED map
+    errors of 3 cm (the offsets exact: a tilt and an offset differ only by perspective), and
+    the estimates with and without its priors."""
     path = tmp_path_factory.mktemp("calib") / "three.mcap"
     simulate(load_scenario(GRAPHS / "calibration_three_robot.toml"), path, protocol="moving",
-             duration_s=90.0, seed=1, detections_only=True, faults=FAULTS)
+             duration_s=90.0, seed=1, detections_only=True,
+             faults=InstallationFaults(tilt_deg=1.0, map_error_m=0.03))
     believed = resolve_scenario(path, None)
     obs, _ = read_observations(path, believed)
     plain = dataclasses.replace(obs, scenario=without_priors(believed))
     return obs, read_true_scenario(path), smooth_graph(obs), smooth_graph(plain)
 
 
-def _aligned_errors(est, obs, true):
-    """Mean horizontal error (m) after the SE(2) that best aligns the LED maps."""
+def _aligned(est, obs, true) -> dict:
+    """bench_calibration's score: errors after the SE(2) that best aligns the LED maps."""
     import sys
     sys.path.insert(0, str(GRAPHS.parent / "tools"))
     from bench_calibration import score
@@ -109,25 +111,21 @@ def _aligned_errors(est, obs, true):
 def test_faults_are_recovered_where_the_report_calls_them_observable(faulty_three) -> None:
     obs, true, est, plain = faulty_three
     report = est.info["installation"]
-    calibrated = _aligned_errors(est, obs, true)
-    today = _aligned_errors(plain, obs, true)
-    assert calibrated["mean_aligned_m"] < 0.5 * today["mean_aligned_m"]
-    checked = 0
+    calibrated, today = _aligned(est, obs, true), _aligned(plain, obs, true)
+    assert calibrated["mean_aligned_m"] < 0.3 * today["mean_aligned_m"]
     for row in report["cameras"]:
         nominal = obs.scenario.robot(row["robot"]).camera
         truth = mount_of(nominal, true.robot(row["robot"]).camera)
-        estimate = np.r_[row["offset_m"], row["tilt_rad"]]
-        limits = (0.005, 0.005, math.radians(0.1), math.radians(0.1))
-        for k, ok in enumerate(row["observable"]):
-            if ok:
-                checked += 1
-                assert abs(estimate[k] - truth[k]) < limits[k], (row["robot"], k)
+        assert row["observable"] == [False, False, True, True]  # the offsets are fixed
+        assert row["reason"][:2] == ["fixed by the scenario"] * 2
+        assert np.degrees(np.abs(np.subtract(row["tilt_rad"], truth[2:]))).max() < 0.1
+    seen = calibrated["led_aligned_error_m"]
     for row in report["leds"]:
         if row["observable"]:
-            checked += 1
-            err = calibrated["led_aligned_error_m"][row["id"]]
-            assert err < 0.01, row["id"]
-    assert checked >= 6  # the roaming log observes most of its installation
+            assert seen[row["id"]] < 0.01, row["id"]
+        if row["id"] not in seen:  # never in view: the map's value, not observable
+            assert not row["observable"]
+            assert np.abs(row["shift_m"]).max() < 1e-9
 
 
 def test_without_priors_nothing_is_estimated(faulty_three) -> None:

@@ -18,7 +18,10 @@ Systematic odometry error (wheel radius errors: distance scale, turn scale, turn
 metres per turn) is estimated per robot by a Gauss-Newton step of the calibration jointly with
 the poses (:meth:`Problem.calibration_system`: the poses eliminated by a sparse factorization),
 between solves of the C++ graph; the same system gives the calibration's share of the pose
-covariances.
+covariances. Where the scenario gives priors, the installation (LED positions, camera offsets
+and tilts, :mod:`vo_mrcl.installation`) joins that system as further columns, stepped along the
+directions the data inform and written back into the LED factors; its rounds come before the
+first gate (:func:`calibrate_installation`).
 
 Seeding: a given seed trajectory with its covariance (the batch passes the EKF's forward pass),
 which also gates the LED observations (:meth:`Problem.seed_gate`); without one, odometry mapped
@@ -56,7 +59,7 @@ ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
 SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
 # Installation rounds before the first gate (see calibrate_installation), and the step, in prior
 # sigmas, below which they stop.
-INSTALLATION_ROUNDS = 2
+INSTALLATION_ROUNDS = 1
 INSTALLATION_STEP_TOL = 0.01
 INSTALLATION_GATE_M = 0.25  # footprint this far from its LED: not the LED (installation rounds)
 CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0, 0.05)  # weak ridge prior on the 4 calibration terms

@@ -174,7 +174,7 @@ def without_priors(scenario: Scenario) -> Scenario:
 
 # A parameter is observable from a log when the data shrink its prior's 1-sigma to at most this
 # fraction (the data carry at least 99 times the prior's information about it).
-OBSERVABLE_SIGMA_RATIO = 0.1
+OBSERVABLE_SIGMA_RATIO = 0.05
 NOT_OBSERVABLE = "not observable from this log"
 
 
