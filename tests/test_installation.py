@@ -13,7 +13,7 @@ from shared import GRAPHS
 from vo_mrcl.errors import ScenarioError
 from vo_mrcl.factors import installation_jacobians, led_in_camera, tilt_rotation
 from vo_mrcl.geometry import interpolate_se2
-from vo_mrcl.installation import Installation, mounted_camera
+from vo_mrcl.installation import Installation, mount_of, mounted_camera
 from vo_mrcl.logio import LogReader
 from vo_mrcl.records import GroundTruth, LedObservation
 from vo_mrcl.scenario import load_scenario, parse_scenario, scenario_toml
@@ -158,3 +158,9 @@ def test_faulty_log_images_the_true_geometry_and_embeds_the_nominal_one(tmp_path
 def test_negative_fault_is_an_error() -> None:
     with pytest.raises(ScenarioError, match="tilt_deg"):
         InstallationFaults(tilt_deg=-1.0)
+
+
+def test_mount_of_inverts_mounted_camera(paper) -> None:
+    cam = paper.robots[0].camera
+    mount = np.array([0.012, -0.007, math.radians(0.8), math.radians(-0.5)])
+    assert mount_of(cam, mounted_camera(cam, mount)) == pytest.approx(mount, abs=1e-12)

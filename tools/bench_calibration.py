@@ -24,7 +24,8 @@ Per run: mean horizontal error raw and `aligned` (after the SE(2) that best alig
 estimated LED map, over the LEDs the robots saw, to the true one: no estimator can place the
 world better than the map's datum), batch seconds, and for `calibrated` each parameter's error
 against the truth with the observability verdict. Writes OUT/bench_calibration.json and .md
-(atomically) and prints the Markdown.
+(atomically) and prints the Markdown. On a shared machine run it with OPENBLAS_NUM_THREADS=1:
+the calibration system's small dense products thrash with BLAS threads under load.
 """
 
 from __future__ import annotations

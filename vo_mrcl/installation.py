@@ -64,8 +64,6 @@ class Installation:
     # Directions with less data information than this many times the prior's are not
     # estimated ([solver] installation_min_information).
     min_information: float = 9.0
-    # Per parameter (P,): whether the last report found the log determines it.
-    observable: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> Installation:
@@ -126,10 +124,9 @@ class Installation:
         self.led_shift_m = self.led_shift_m + step[:n].reshape(-1, 2)
         self.mount = self.mount + step[n:].reshape(-1, 4)
 
-    def led_world_m(self, led_id: int, nominal_m: FloatArray | None = None) -> FloatArray:
-        """The corrected world position (3,) of LED ``led_id`` (from ``nominal_m``, default
-        its map position)."""
-        out = np.array(self.map_world_m[led_id] if nominal_m is None else nominal_m, float)
+    def led_world_m(self, led_id: int) -> FloatArray:
+        """The corrected world position (3,) of LED ``led_id``."""
+        out = np.array(self.map_world_m[led_id], float)
         col = self.led_column(led_id)
         if col is not None:
             out[:2] += self.led_shift_m[col // 2]
@@ -144,9 +141,9 @@ class Installation:
         """Robot ``robot``'s current mounting correction (4,), zeros if it is fixed."""
         return self.mount[self.robots.index(robot)] if robot in self.robots else np.zeros(4)
 
-    def camera(self, robot: str, nominal: Camera | None = None) -> Camera:
-        """Robot ``robot``'s corrected camera (from ``nominal``, default its map camera)."""
-        base = self.map_cameras[robot] if nominal is None else nominal
+    def camera(self, robot: str) -> Camera:
+        """Robot ``robot``'s corrected camera."""
+        base = self.map_cameras[robot]
         if robot not in self.robots:
             return base
         return mounted_camera(base, self.robot_mount(robot))
@@ -286,7 +283,6 @@ def installation_report(inst: Installation, schur: FloatArray, n_other: int) -> 
     determine it)."""
     directions = Directions.of(schur, n_other, inst.prior_sigma[inst.free])
     ratio, observable = observability(inst, directions)
-    inst.observable = observable
     free = inst.free
     P = np.zeros((inst.size, inst.size))
     P[np.ix_(free, free)] = directions.covariance(inst.min_information)
