@@ -5,6 +5,7 @@ logs built to make them so, and the corrected scenario written by `smooth --writ
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -163,11 +164,23 @@ def test_write_map_writes_the_observed_corrections(tmp_path) -> None:
     result = CliRunner().invoke(app, ["--quiet", "smooth", str(path), "--out", str(out),
                                       "--no-figures", "--write-map", str(corrected)])
     assert result.exit_code == 0, result.output
-    assert "observed installation terms corrected" in result.output
+    assert "3 LEDs and 2 cameras corrected" in result.output
     sc = load_scenario(corrected)
     believed = resolve_scenario(path, None)
-    assert sc.leds[1].position_sigma_m == 0.03  # the priors are kept
-    assert sc.leds[1].position_world_m == believed.leds[1].position_world_m  # never seen
+    report = json.loads((out / "estimates.json").read_text())
+    report = next(m["info"]["installation"] for m in report["methods"]
+                  if "installation" in m["info"])
+    # LED 1 is never seen: the map's position and prior; LED 2 moves by its estimated shift
+    # and its prior shrinks to its sigma as estimated.
+    assert sc.leds[1].position_sigma_m == pytest.approx(0.03)
+    assert sc.leds[1].position_world_m == pytest.approx(believed.leds[1].position_world_m)
+    led2 = next(row for row in report["leds"] if row["id"] == 2)
+    assert sc.leds[2].position_world_m[:2] == pytest.approx(led2["estimate_m"][:2])
+    assert sc.leds[2].position_sigma_m < 0.03
+    for row in report["cameras"]:
+        cam = sc.robot(row["robot"]).camera
+        assert mount_of(believed.robot(row["robot"]).camera, cam) == pytest.approx(
+            np.r_[row["offset_m"], row["tilt_rad"]], abs=1e-9)
     again = CliRunner().invoke(app, ["--quiet", "smooth", str(path), "--out", str(out),
                                      "--force", "--no-figures", "--write-map",
                                      str(tmp_path / "x.toml"), "--scenario",

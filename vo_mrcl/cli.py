@@ -258,7 +258,7 @@ def smooth(
     no_figures: NoFigOpt = False,
     write_map: Annotated[Path | None, typer.Option(
         "--write-map", help="Write the scenario corrected by the estimated LED positions and "
-        "camera mountings (those the log observes) to this TOML file.")] = None,
+        "camera mountings, with their sigmas as the new priors, to this TOML file.")] = None,
 ) -> None:
     """Estimate every robot's trajectory over the whole log (batch) and report its accuracy.
 
@@ -299,8 +299,10 @@ def _write_map(path: Path, scenario: Scenario, estimates: list[Estimates]) -> st
         sum(row["observable"]) for row in report["cameras"])
     corrected = scenario_from_report(scenario, report)
     write_text_atomic(path, scenario_toml(corrected, f"{scenario.source} corrected by "
-                                          "vo-mrcl smooth --write-map (observed terms only)"))
-    return f"wrote {path}: {observed} observed installation terms corrected"
+                                          "vo-mrcl smooth --write-map: estimates with their "
+                                          "sigmas as the new priors"))
+    return (f"wrote {path}: {len(report['leds'])} LEDs and {len(report['cameras'])} cameras "
+            f"corrected, {observed} terms observable")
 
 
 @app.command()

@@ -312,18 +312,25 @@ def installation_report(inst: Installation, schur: FloatArray, n_other: int) -> 
 
 
 def scenario_from_report(scenario: Scenario, report: dict) -> Scenario:
-    """``scenario`` corrected by an installation report (:func:`installation_report`): each LED
-    and mounting term the log observed takes its estimate; the others keep the scenario's
-    value. Priors are kept, so the result can be refined with another log."""
+    """``scenario`` corrected by an installation report (:func:`installation_report`): every
+    estimated LED position and camera mounting takes its estimate and, as its new prior sigma,
+    its sigma as estimated (the prior's where the log did not inform it), so another log can
+    refine the result. Terms the scenario fixed stay fixed."""
     leds = dict(scenario.leds)
     for row in report.get("leds", []):
         led = leds.get(int(row["id"]))
-        if led is not None and row["observable"]:
-            x, y = row["estimate_m"][:2]
-            leds[led.id] = dataclasses.replace(
-                led, position_world_m=(float(x), float(y), led.position_world_m[2]))
-    mounts = {row["robot"]: np.where(row["observable"], np.r_[row["offset_m"], row["tilt_rad"]],
-                                     0.0) for row in report.get("cameras", [])}
-    robots = tuple(dataclasses.replace(r, camera=mounted_camera(r.camera, mounts[r.name]))
-                   if r.name in mounts else r for r in scenario.robots)
-    return dataclasses.replace(scenario, leds=leds, robots=robots)
+        if led is None:
+            continue
+        x, y = row["estimate_m"][:2]
+        sigma = float(np.sqrt(np.max(np.diag(np.array(row["covariance_m2"])))))
+        leds[led.id] = dataclasses.replace(
+            led, position_world_m=(float(x), float(y), led.position_world_m[2]),
+            position_sigma_m=sigma)
+    robots = list(scenario.robots)
+    for row in report.get("cameras", []):
+        k = next(i for i, r in enumerate(robots) if r.name == row["robot"])
+        sigma = np.sqrt(np.maximum(np.diag(np.array(row["covariance"])), 0.0))
+        camera = mounted_camera(robots[k].camera, np.r_[row["offset_m"], row["tilt_rad"]])
+        robots[k] = dataclasses.replace(robots[k], camera=dataclasses.replace(
+            camera, extrinsic_sigma=tuple(float(v) for v in sigma)))
+    return dataclasses.replace(scenario, leds=leds, robots=tuple(robots))
