@@ -27,7 +27,6 @@ from vo_mrcl.geometry import FloatArray, rotation_to_quat
 from vo_mrcl.scenario import Camera, Scenario
 
 MOUNT_TERMS = ("offset_x_m", "offset_y_m", "roll_rad", "pitch_rad")
-LED_TERMS = ("x_m", "y_m")
 
 
 def mounted_camera(camera: Camera, mount: FloatArray) -> Camera:
