@@ -113,7 +113,7 @@ def test_faults_are_recovered_where_the_report_calls_them_observable(faulty_thre
     obs, true, est, plain = faulty_three
     report = est.info["installation"]
     calibrated, today = _aligned(est, obs, true), _aligned(plain, obs, true)
-    assert calibrated["mean_aligned_m"] < 0.3 * today["mean_aligned_m"]
+    assert calibrated["mean_aligned_m"] < 0.5 * today["mean_aligned_m"]
     for row in report["cameras"]:
         nominal = obs.scenario.robot(row["robot"]).camera
         truth = mount_of(nominal, true.robot(row["robot"]).camera)

@@ -14,10 +14,10 @@ its true geometry is the log's true_scenario.toml.
 Runs of method `graph`, per scenario:
 - faulty log: `uncalibrated` (the nominal scenario without priors: today's graph),
   `calibrated` (with the priors: LED positions and camera mountings estimated),
-  `calibrated_observable_only` (the same with `[solver] installation_min_information = 99`:
-  only what the report calls observable is estimated), `exact` (the true geometry given);
-- exact log: `exact`, `calibration_on` and `calibration_on_observable_only` (the same priors,
-  nothing wrong). ``--speed RUNS``: calibration on against off on the exact log, interleaved,
+  `calibrated_info9` (the same with `[solver] installation_min_information = 9` instead of 99:
+  every direction the log informs nine times the prior), `exact` (the true geometry given);
+- exact log: `exact`, `calibration_on` and `calibration_on_info9` (the same priors, nothing
+  wrong). ``--speed RUNS``: calibration on against off on the exact log, interleaved,
   medians and their ratio.
 
 Per run: mean horizontal error raw and `aligned` (after the SE(2) that best aligns the
@@ -152,10 +152,10 @@ def run(obs: Observations, given: Scenario, true: Scenario) -> tuple[Estimates, 
     return est, score(est, obs, given, true, time.perf_counter() - t)
 
 
-def observable_only(sc: Scenario) -> Scenario:
-    """``sc`` estimating only what the report calls observable (min information 99)."""
+def looser(sc: Scenario) -> Scenario:
+    """``sc`` estimating every direction the log informs nine times as much as the prior."""
     return dataclasses.replace(sc, solver=dataclasses.replace(
-        sc.solver, installation_min_information=99.0))
+        sc.solver, installation_min_information=9.0))
 
 
 def speed(obs_on: Observations, obs_off: Observations, runs: int) -> dict:
@@ -178,7 +178,7 @@ def bench_scenario(faulty: Path, exact: Path, speed_runs: int) -> dict:
     assert true is not None
     out: dict = {"faulty": {}, "exact_log": {}}
     cases = {"uncalibrated": without_priors(believed), "calibrated": believed,
-             "calibrated_observable_only": observable_only(believed), "exact": true}
+             "calibrated_info9": looser(believed), "exact": true}
     read, _ = read_observations(faulty, believed)
     for label, sc in cases.items():
         obs = with_geometry(read, sc)
@@ -192,7 +192,7 @@ def bench_scenario(faulty: Path, exact: Path, speed_runs: int) -> dict:
     priors = dataclasses.replace(believed, text="")  # nominal geometry = truth of this log
     read, _ = read_observations(exact, priors)
     for label, sc in (("exact", nominal), ("calibration_on", priors),
-                      ("calibration_on_observable_only", observable_only(priors))):
+                      ("calibration_on_info9", looser(priors))):
         obs = with_geometry(read, sc)
         est, row = run(obs, sc, nominal)
         if label.startswith("calibration_on"):
@@ -210,10 +210,10 @@ def bench_scenario(faulty: Path, exact: Path, speed_runs: int) -> dict:
         f["exact"]["mean_aligned_m"],
         "calibration_on_vs_off_exact_log": e["calibration_on"]["mean_aligned_m"] /
         e["exact"]["mean_aligned_m"],
-        "observable_only_calibrated_vs_exact_aligned":
-        f["calibrated_observable_only"]["mean_aligned_m"] / f["exact"]["mean_aligned_m"],
-        "observable_only_calibration_on_vs_off_exact_log":
-        e["calibration_on_observable_only"]["mean_aligned_m"] / e["exact"]["mean_aligned_m"],
+        "info9_calibrated_vs_exact_aligned":
+        f["calibrated_info9"]["mean_aligned_m"] / f["exact"]["mean_aligned_m"],
+        "info9_calibration_on_vs_off_exact_log":
+        e["calibration_on_info9"]["mean_aligned_m"] / e["exact"]["mean_aligned_m"],
         "time_calibrated_vs_uncalibrated": f["calibrated"]["seconds"] /
         f["uncalibrated"]["seconds"],
         "time_calibration_on_vs_off_exact_log": e["calibration_on"]["seconds"] /

@@ -62,7 +62,7 @@ class Installation:
     map_cameras: dict[str, Camera] = field(default_factory=dict)
     # Directions with less data information than this many times the prior's are not
     # estimated ([solver] installation_min_information).
-    min_information: float = 9.0
+    min_information: float = 99.0
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> Installation:

@@ -162,9 +162,9 @@ class SolverSettings:
     # graph: rounds re-estimating each robot's odometry noise from the data (0: [noise] as given)
     odometry_noise_rounds: int = 2
     # graph: LED positions and camera mountings with priors are estimated along the directions
-    # where the log carries at least this many times the prior's information (99: only what
-    # the report calls observable)
-    installation_min_information: float = 9.0
+    # where the log carries at least this many times the prior's information (lower, e.g. 9,
+    # where only the initial relative poses tie the LEDs together, as in the paper's setup)
+    installation_min_information: float = 99.0
 
 
 @dataclass(frozen=True)
