@@ -796,8 +796,9 @@ class Problem:
         n = NC * len(tree)
         full = self.solve_calibration(schur, rhs, n)
         new = theta + full[:n]
-        sigma = np.sqrt(np.diag(np.linalg.inv(schur)))[:n]
-        new = np.where(np.abs(new - none) > significance * sigma, new, none)
+        if significance > 0:
+            sigma = np.sqrt(np.diag(np.linalg.inv(schur)))[:n]
+            new = np.where(np.abs(new - none) > significance * sigma, new, none)
         self.step_installation(full[n:])
         return (new - theta).reshape(len(tree), NC)
 

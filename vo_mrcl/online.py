@@ -38,6 +38,7 @@ from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_compose, se2_inverse, world_covariances
 from vo_mrcl.graph import (
+    NC,
     ROBOT_KEY_SHIFT,
     LedMeasurements,
     Problem,
@@ -65,6 +66,7 @@ class OnlineResult:
 ONLINE_CALIB_WINDOW_S = 120.0  # online odometry calibration: fit on this much recent history
 CALIB_SIGMA_UNFITTED = 0.02  # relative odometry error assumed before the first calibration fit
 CALIB_SIGMA_FITTED = 0.002  # ... and after it
+CALIB_FORGET = 0.5  # the share of earlier windows' information a calibration refit keeps
 ANCHOR_SIGMA = (0.005, 0.005, 0.005)  # calibration window: prior on its first poses
 MARGINALIZE_EVERY = 0.5  # fixed lag: marginalize the poses older than the lag every half lag
 NODE_MASK = (1 << ROBOT_KEY_SHIFT) - 1
@@ -237,6 +239,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     update_ns: list[int] = []
     robot_by_index = {r.index + 1: r.name for r in robots}
     fitted: set[str] = set()  # robots whose odometry calibration has been fitted once
+    calib_info: dict[str, FloatArray] = {}  # information of each robot's calibration so far
     calib_s: list[float] = []  # wall time of each periodic calibration refit
     calib_period_ns = int(problem.solver.online_calibration_period_s * 1e9)
     next_calib = (min(int(r.stamps_ns[0]) for r in robots) + calib_period_ns) if robots else 0
@@ -314,7 +317,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             t0 = time.perf_counter()
             for tree in live:
                 members = [r for r in robots if tree_of[r.name] == tree]
-                fitted.update(_refit_calibration(problem, members, latest, stamp))
+                fitted.update(_refit_calibration(problem, members, latest, stamp, calib_info))
             calib_s.append(time.perf_counter() - t0)
         if progress is not None and e % 500 == 0:
             progress(e / max(1, len(events)))
@@ -452,18 +455,22 @@ def _window(r: RobotNodes, lo: int, hi: int) -> RobotNodes:
 
 
 def _refit_calibration(problem: Problem, members: list[RobotNodes],
-                       latest: dict[str, FloatArray], stamp: int) -> list[str]:
+                       latest: dict[str, FloatArray], stamp: int,
+                       info: dict[str, FloatArray]) -> list[str]:
     """Refit the odometry calibration of a tree's robots on the last ``ONLINE_CALIB_WINDOW_S``
     of estimates (causal). The window's graph (odometry + LED factors, its first poses anchored
-    at their current estimates) is solved and one joint calibration step taken (as in batch);
-    the new calibration applies to edges made from now on. Returns the robots refitted."""
+    at their current estimates) is solved and one joint calibration step taken (as in batch).
+    Each robot's step is fused with what earlier windows said (``info``, its information,
+    forgotten by ``CALIB_FORGET`` per refit: the windows overlap, and the calibration may
+    drift), so that one window, poorly conditioned or spent lost, cannot throw it far. The new
+    calibration applies to edges made from now on. Returns the robots refitted."""
     wins = []
     for r in members:
         done = np.flatnonzero((r.stamps_ns <= stamp) & np.all(np.isfinite(latest[r.name]), 1))
+        lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
         if len(done) < 50:
             continue
         hi = int(done[-1]) + 1
-        lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
         wins.append((r, _window(r, lo, hi), latest[r.name][lo:hi]))
     if not wins:
         return []
@@ -478,11 +485,17 @@ def _refit_calibration(problem: Problem, members: list[RobotNodes],
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(10)
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        step = sub.calibration_step(graph, values, [w for _, w, _ in wins])
-    except RuntimeError:  # an ill-posed window: keep the calibration
+        _, schur, rhs = sub.calibration_system(graph, values, [w for _, w, _ in wins])
+        step = np.linalg.solve(schur, rhs)
+        cov = np.linalg.inv(schur)
+    except (RuntimeError, np.linalg.LinAlgError):  # an ill-posed window: keep the calibration
         return []
-    for (r, _, _), d in zip(wins, step, strict=True):
-        r.calibration = r.calibration + d
+    for k, (r, _, _) in enumerate(wins):
+        s = slice(NC * k, NC * (k + 1))
+        window_info = np.linalg.inv(cov[s, s])
+        before = CALIB_FORGET * info.get(r.name, np.zeros((NC, NC)))
+        info[r.name] = before + window_info
+        r.calibration = r.calibration + np.linalg.solve(info[r.name], window_info @ step[s])
     return [r.name for r, _, _ in wins]
 
 
