@@ -20,6 +20,8 @@ def test_demo_runs_every_method_and_the_graph_beats_the_paper(tmp_path: Path) ->
     assert "420 images, 420 LEDs (420 decoded)" in result.line
     graph, paper = by_method["graph"].overall, by_method["closed-form"].overall
     assert graph.mean_m < paper.mean_m
+    # The smoother, with the whole log, is never worse than the filter on the same data.
+    assert graph.mean_m <= by_method["online-filtered"].overall.mean_m
     assert len(read_tum(out / "robot1.tum")) == by_method["graph"].robots["robot1"].stats.n
     # Running it again replaces its own earlier output (the README command is re-runnable),
     # while any other folder is refused as usual.

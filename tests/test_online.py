@@ -94,6 +94,22 @@ def test_fixed_lag_smooths_the_gaps_and_is_never_worse_than_the_filter() -> None
     assert total["long"] < 0.95 * total["filtered"], total
 
 
+@pytest.mark.parametrize("n_robots, seed", [(2, 7), (3, 8)])
+def test_the_batch_graph_is_never_worse_than_the_filter(n_robots: int, seed: int) -> None:
+    # Drifting wheels (1 %) and LEDs missing 30 % of the time: the batch smoother sees the
+    # whole log, the filter only the past.
+    sc = gs.scenario(n_robots)
+    obs = gs.simulate(sc, gs.moving_paths(n_robots, 90.0, seed=seed), seed=seed,
+                      wheel_errors=[(0.01, -0.005)] * n_robots, wheel_noise=0.002,
+                      dropout_fraction=0.3)
+    batch = smooth_graph(obs, covariances=False)
+    filtered = run_online(obs, covariances=False).filtered
+    err = {k: np.mean(np.concatenate([
+        pose_errors(e.robots[n].trajectory, obs.ground_truth[n]).horizontal_m
+        for n in obs.robots])) for k, e in (("batch", batch), ("filtered", filtered))}
+    assert err["batch"] <= err["filtered"], err
+
+
 def test_online_unobservable_robot() -> None:
     sc = gs.scenario(3, calibration_rounds=0)
     robots = list(sc.robots)
