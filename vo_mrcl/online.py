@@ -110,21 +110,24 @@ class _Engine:
         self.next_cut_s = -np.inf
 
     def _tip_params(self, new_keys: list[int]) -> gtsam.ISAM2UpdateParams:
-        """Keep every robot's newest pose last in the elimination order and re-eliminate the
-        previous tips: with chains joined at their start (the relative-pose prior), iSAM2's
-        default ordering otherwise re-eliminates a path through the whole history."""
+        """Keep every robot's newest pose last in the elimination order, re-eliminating the
+        previous tip of each robot that got a new one: with chains joined at their start (the
+        relative-pose prior), iSAM2's default ordering otherwise re-eliminates a path through
+        the whole history."""
+        new = set(new_keys)
+        previous = gtsam.KeyList()
         for k in new_keys:
-            self.tips[k >> ROBOT_KEY_SHIFT] = max(k, self.tips.get(k >> ROBOT_KEY_SHIFT, k))
+            robot = k >> ROBOT_KEY_SHIFT
+            tip = self.tips.get(robot)
+            if tip is not None and tip not in new and k > tip:
+                previous.push_back(tip)
+            self.tips[robot] = max(k, tip if tip is not None else k)
         params = gtsam.ISAM2UpdateParams()
         groups = gtsam.KeyGroupMap()
         for k in self.tips.values():
             groups.insert2(k, 1)
         params.constrainedKeys = groups
-        extra = gtsam.KeyList()
-        for k in self.tips.values():
-            if k not in new_keys:
-                extra.push_back(k)
-        params.extraReelimKeys = extra
+        params.extraReelimKeys = previous
         return params
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
