@@ -171,3 +171,42 @@ def test_online_waits_for_a_chained_robots_reference_to_start() -> None:
             assert r.status == "ok", (lag, name, r.reason)
             err = pose_errors(r.trajectory, obs.ground_truth[name]).horizontal_m
             assert err.mean() < 0.02, (lag, name, err.mean())
+
+
+def test_marginal_prior_is_what_the_removed_factors_say_about_the_kept_pose() -> None:
+    # A chain x0..x3 with a prior on x0: marginalizing x0 and x1 leaves, on x2, the marginal
+    # of the factors that touched them (prior, x0-x1, x1-x2) alone, as GTSAM's Marginals of
+    # that subgraph computes it; its mean is that subgraph's optimum.
+    import gtsam
+
+    from vo_mrcl.online import _marginal_priors
+
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.02, 0.01]))
+    gone = gtsam.NonlinearFactorGraph()
+    gone.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(0.0, 0.0, 0.1), model))
+    gone.add(gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(1.0, 0.0, 0.3), model))
+    gone.add(gtsam.BetweenFactorPose2(1, 2, gtsam.Pose2(1.0, 0.2, -0.2), model))
+    values = gtsam.Values()
+    for k, p in enumerate([(0.01, 0.0, 0.1), (1.0, 0.1, 0.42), (1.9, 0.7, 0.18)]):
+        values.insert(k, gtsam.Pose2(*p))
+    best = gtsam.LevenbergMarquardtOptimizer(gone, values).optimize()
+    (prior,) = _marginal_priors(gone, best, {0, 1})  # at the estimate, as the engine does
+    assert list(prior.keys()) == [2]
+    expected_cov = gtsam.Marginals(gone, best).marginalCovariance(2)
+    # The prior's information at its mean equals the subgraph's marginal information on x2.
+    solo = gtsam.NonlinearFactorGraph()
+    solo.add(prior)
+    at = gtsam.Values()
+    at.insert(2, best.atPose2(2))
+    np.testing.assert_allclose(gtsam.Marginals(solo, at).marginalCovariance(2), expected_cov,
+                               rtol=1e-6, atol=1e-12)
+    mean = prior.prior()
+    assert np.allclose([mean.x(), mean.y(), mean.theta()],
+                       [best.atPose2(2).x(), best.atPose2(2).y(), best.atPose2(2).theta()],
+                       atol=1e-6)
+    # Away from the optimum the prior's mean is one Gauss-Newton step towards it.
+    (near,) = _marginal_priors(gone, values, {0, 1})
+    start = np.array([1.9, 0.7, 0.18])
+    step_to = np.array([near.prior().x(), near.prior().y(), near.prior().theta()])
+    optimum = np.array([best.atPose2(2).x(), best.atPose2(2).y(), best.atPose2(2).theta()])
+    assert np.linalg.norm(step_to - optimum) < 0.1 * np.linalg.norm(start - optimum)
