@@ -56,6 +56,7 @@ from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
 Progress = Callable[[float], None]
 
 ROBOT_KEY_SHIFT = 40  # key = (robot index + 1) << 40 | node index
+NODE_MASK = (1 << ROBOT_KEY_SHIFT) - 1
 SEED_WINDOW_S = 10.0  # length of the windows in which odometry is aligned to the LED map
 # Installation rounds before the first gate (see calibrate_installation), and the step, in prior
 # sigmas, below which they stop.
@@ -216,6 +217,13 @@ def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenar
 def odometry_increments(odom: FloatArray) -> FloatArray:
     """Relative motions (N-1, 3) between consecutive odometry poses (N, 3)."""
     return se2_between(odom[:-1], odom[1:])
+
+
+def nodes_in(values: gtsam.Values, r: RobotNodes) -> tuple[NDArray[np.int64], FloatArray]:
+    """The node indices (K,) of robot ``r``'s poses in ``values`` and those poses (K, 3)."""
+    keys = np.asarray(values.keys(), dtype=np.int64)
+    sel = (keys >> ROBOT_KEY_SHIFT) == r.index + 1
+    return keys[sel] & NODE_MASK, gtsam.utilities.extractPose2(values)[sel]
 
 
 def correct_increments(inc: FloatArray, calib: FloatArray) -> FloatArray:
@@ -536,12 +544,9 @@ class Problem:
 
     def poses_from(self, values: gtsam.Values, r: RobotNodes) -> FloatArray:
         """Poses (N, 3) of robot ``r`` in ``values`` (vectorized read of all Pose2)."""
-        allp = gtsam.utilities.extractPose2(values)
-        keys = np.asarray(values.keys(), dtype=np.int64)
-        sel = (keys >> ROBOT_KEY_SHIFT) == r.index + 1
-        idx = keys[sel] & ((1 << ROBOT_KEY_SHIFT) - 1)
         P = np.zeros((len(r.stamps_ns), 3))
-        P[idx] = allp[sel]
+        nodes, poses = nodes_in(values, r)
+        P[nodes] = poses
         return P
 
     def led_predictions(self, r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]

@@ -39,6 +39,7 @@ from vo_mrcl.estimates import Estimates
 from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_compose, se2_inverse, world_covariances
 from vo_mrcl.graph import (
     NC,
+    NODE_MASK,
     ROBOT_KEY_SHIFT,
     LedMeasurements,
     Problem,
@@ -46,6 +47,7 @@ from vo_mrcl.graph import (
     build_problem,
     correct_increments,
     footprint_misses,
+    nodes_in,
 )
 from vo_mrcl.observations import Observations
 
@@ -69,7 +71,6 @@ CALIB_SIGMA_FITTED = 0.002  # ... and after it
 CALIB_FORGET = 0.5  # the share of earlier windows' information a calibration refit keeps
 ANCHOR_SIGMA = (0.005, 0.005, 0.005)  # calibration window: prior on its first poses
 MARGINALIZE_EVERY = 0.5  # fixed lag: marginalize the poses older than the lag every half lag
-NODE_MASK = (1 << ROBOT_KEY_SHIFT) - 1
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
 RELINEARIZE_SKIP = 10  # iSAM2: check for relinearization every this many updates
 NIS_WINDOW = 50  # a robot's last innovations, whose median scales its gate (consistency)
@@ -151,10 +152,12 @@ class _Engine:
             return
         estimate = self.isam.calculateBestEstimate()
         gone = gtsam.NonlinearFactorGraph()
-        kept = [(keys, f) for keys, f in self.factors if not any(k in old for k in keys)]
+        kept = []
         for keys, f in self.factors:
             if any(k in old for k in keys):
                 gone.add(f)
+            else:
+                kept.append((keys, f))
         for k in sorted(old):
             p = estimate.atPose2(k)
             self.retired.append((k, np.array([p.x(), p.y(), p.theta()])))
@@ -360,11 +363,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             continue
         P = latest[r.name].copy()
         if smoothed_values is not None:
-            keys = np.asarray(smoothed_values.keys(), np.int64)
-            sel = (keys >> ROBOT_KEY_SHIFT) == r.index + 1
-            if np.any(sel):
-                allp = gtsam.utilities.extractPose2(smoothed_values)
-                P[keys[sel] & NODE_MASK] = allp[sel]
+            nodes, poses = nodes_in(smoothed_values, r)
+            P[nodes] = poses
         C = world_covariances(P, body_covs[r.name]) if r.name in body_covs else None
         smoothed[r.name] = (P, C)
         F = filtered[r.name]
@@ -470,10 +470,10 @@ def _refit_calibration(problem: Problem, members: list[RobotNodes],
     wins = []
     for r in members:
         done = np.flatnonzero((r.stamps_ns <= stamp) & np.all(np.isfinite(latest[r.name]), 1))
-        lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
         if len(done) < 50:
             continue
         hi = int(done[-1]) + 1
+        lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
         wins.append((r, _window(r, lo, hi), latest[r.name][lo:hi]))
     if not wins:
         return []
