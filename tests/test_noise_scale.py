@@ -13,13 +13,12 @@ from scipy.stats import chi2
 from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import _lm, seeded_problem, smooth_graph
 from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
-from vo_mrcl.geometry import se2_between
+from vo_mrcl.geometry import compose_increments, se2_between
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.noise_scale import (
     MIN_FACTORS,
-    _chain,
     joint_marginals,
-    leg_covariance_of_chain,
+    leg_covariances,
     robust_scale,
 )
 from vo_mrcl.observations import Observations
@@ -82,7 +81,8 @@ def test_legs_carry_the_increment_noise_to_their_end() -> None:
     inc = np.c_[rng.uniform(0.0, 0.05, 40), np.zeros(40), rng.uniform(-0.2, 0.2, 40)]
     terms = odometry_variances(np.hypot(inc[:, 0], inc[:, 1]), inc[:, 2], NoiseSettings())
     var = terms[0] + terms[1:].sum(0)
-    motion = _chain(inc)[-1]
+    chain = compose_increments(inc)
+    motion = chain[-1]
     samples = []
     for _ in range(3000):
         noisy = [gtsam.Pose2(*z).compose(gtsam.Pose2.Expmap(rng.normal(size=3) * np.sqrt(v)))
@@ -91,7 +91,8 @@ def test_legs_carry_the_increment_noise_to_their_end() -> None:
         for z in noisy:
             end = end.compose(z)
         samples.append(gtsam.Pose2.Logmap(gtsam.Pose2(*motion).between(end)))
-    legs = leg_covariance_of_chain(inc, terms)
+    legs = leg_covariances(chain, terms, np.zeros(len(inc), np.int64),
+                           np.array([len(inc)]), 1).sum(0)[0]
     np.testing.assert_allclose(np.cov(np.array(samples).T), legs, rtol=0.1,
                                atol=0.05 * np.sqrt(np.outer(np.diag(legs), np.diag(legs))).max())
 

@@ -103,6 +103,17 @@ def se2_between(T_w_a: ArrayLike, T_w_b: ArrayLike) -> FloatArray:
     return se2_compose(se2_inverse(T_w_a), T_w_b)
 
 
+def compose_increments(inc: ArrayLike) -> FloatArray:
+    """Poses (K+1, 3) reached by composing planar increments (K, 3) from the origin; the yaw
+    is left unwrapped (the running sum of the turns)."""
+    inc = np.asarray(inc, dtype=float)
+    yaw = np.concatenate([[0.0], np.cumsum(inc[:, 2])])
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    x = np.concatenate([[0.0], np.cumsum(c * inc[:, 0] - s * inc[:, 1])])
+    y = np.concatenate([[0.0], np.cumsum(s * inc[:, 0] + c * inc[:, 1])])
+    return np.stack([x, y, yaw], -1)
+
+
 def se2_adjoint(T_a_b: ArrayLike) -> FloatArray:
     """Adjoints (..., 3, 3) of poses (x, y, yaw), T Exp(d) = Exp(Ad d) T, in GTSAM's tangent
     order (vx, vy, w): they carry a body-tangent error across a motion."""

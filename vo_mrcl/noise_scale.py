@@ -24,10 +24,9 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl import health
 from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
 from vo_mrcl.gating import chi2_threshold
-from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_between
+from vo_mrcl.geometry import FloatArray, compose_increments, se2_adjoint, se2_between
 from vo_mrcl.graph import Problem, RobotNodes
 from vo_mrcl.metrics import spread_sample
 from vo_mrcl.scenario import NoiseSettings
@@ -114,21 +113,12 @@ class Legs:
     terms: FloatArray
 
 
-def _chain(inc: FloatArray) -> FloatArray:
-    """Poses (K+1, 3) reached by composing increments (K, 3) from the origin."""
-    yaw = np.concatenate([[0.0], np.cumsum(inc[:, 2])])
-    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
-    x = np.concatenate([[0.0], np.cumsum(c * inc[:, 0] - s * inc[:, 1])])
-    y = np.concatenate([[0.0], np.cumsum(s * inc[:, 0] + c * inc[:, 1])])
-    return np.stack([x, y, yaw], -1)
-
-
-def _carried(inc: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
-             end: NDArray[np.int64], legs: int) -> FloatArray:
-    """Covariances (5, legs, 3, 3) at their ends of legs made of increments ``inc`` (K, 3) with
-    variance ``terms`` (5, K, 3); ``leg_of`` (K,) is each increment's leg (-1: none),
-    ``end`` (legs,) each leg's last node."""
-    chain = _chain(inc)
+def leg_covariances(chain: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
+                    end: NDArray[np.int64], legs: int) -> FloatArray:
+    """Covariances (5, legs, 3, 3) at their ends of legs along the composed increments
+    ``chain`` (K+1, 3) with variance ``terms`` (5, K, 3), each increment carried to its leg's
+    end by its adjoint; ``leg_of`` (K,) is each increment's leg (-1: none), ``end`` (legs,)
+    each leg's last node."""
     idx = np.flatnonzero(leg_of >= 0)
     Ad = se2_adjoint(se2_between(chain[end[leg_of[idx]]], chain[idx + 1]))
     cov = np.zeros((len(terms), legs, 3, 3))
@@ -137,33 +127,25 @@ def _carried(inc: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
     return cov
 
 
-def leg_covariance_of_chain(inc: FloatArray, terms: FloatArray) -> FloatArray:
-    """Covariance (3, 3) of the composition of increments (K, 3) of variance ``terms``
-    (T, K, 3), all terms summed: one leg."""
-    cov = _carried(inc, terms, np.zeros(len(inc), np.int64), np.array([len(inc)]), 1)
-    return cov.sum(0)[0]
-
-
 def odometry_legs(problem: Problem, r: RobotNodes, at_most: int = LEG_SAMPLE) -> Legs:
     """An even sample of robot ``r``'s legs in which it moved (see :class:`Legs`), at its
     current calibration; the increments of a leg are carried to its end by their adjoints.
-    Nodes where the estimate disagrees with the LEDs (:func:`health.disagreeing`) make no
-    legs; nor do stops (a robot standing still says nothing about its odometry noise)."""
+    Stops make no legs (a robot standing still says nothing about its odometry noise)."""
     m = r.leds
-    nodes = np.unique(m.node[m.active & ~health.disagreeing(r)])
+    nodes = np.unique(m.node[m.active])
     raw, corr, _ = problem.odometry(r)
-    travel = np.concatenate([[0.0], np.cumsum(np.hypot(raw[:, 0], raw[:, 1])
-                                              + MOVED_M_PER_RAD * np.abs(raw[:, 2]))])
+    distance = np.hypot(raw[:, 0], raw[:, 1])
+    travel = np.concatenate([[0.0], np.cumsum(distance + MOVED_M_PER_RAD * np.abs(raw[:, 2]))])
     moved = np.flatnonzero(np.diff(travel[nodes]) > MOVED_M)
     pick = moved[spread_sample(len(moved), at_most)]
     start, end = nodes[pick], nodes[pick + 1]
-    terms = odometry_variances(np.hypot(raw[:, 0], raw[:, 1]), raw[:, 2], problem.noise)
+    terms = odometry_variances(distance, raw[:, 2], problem.noise)
     leg_of = np.full(len(corr), -1)
     for k, (a, b) in enumerate(zip(start, end, strict=True)):
         leg_of[a:b] = k
-    chain = _chain(corr)
+    chain = compose_increments(corr)
     return Legs(start, end, se2_between(chain[start], chain[end]),
-                _carried(corr, terms, leg_of, end, len(start)))
+                leg_covariances(chain, terms, leg_of, end, len(start)))
 
 
 def joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,

@@ -66,6 +66,7 @@ from numpy.typing import NDArray
 from vo_mrcl.errors import ConversionError
 from vo_mrcl.geometry import (
     FloatArray,
+    compose_increments,
     interpolate_se2,
     quat_to_rotation,
     se2_between,
@@ -200,10 +201,7 @@ def integrate_odometry(stamps_ns: NDArray[np.int64], vw: FloatArray,
         raise ValueError("queries before the first odometry sample")
     dt = np.diff(t).astype(float) * 1e-9
     inc = arc_increment(vw[:-1, 0], vw[:-1, 1], dt)
-    yaw = np.concatenate([[0.0], np.cumsum(inc[:, 2])])  # unwrapped heading at each sample
-    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
-    x = np.concatenate([[0.0], np.cumsum(c * inc[:, 0] - s * inc[:, 1])])
-    y = np.concatenate([[0.0], np.cumsum(s * inc[:, 0] + c * inc[:, 1])])
+    x, y, yaw = compose_increments(inc).T  # yaw: unwrapped heading at each sample
     i = np.searchsorted(t, q, side="right") - 1  # last sample at or before the query
     rest = arc_increment(vw[i, 0], vw[i, 1], (q - t[i]).astype(float) * 1e-9)
     c, s = np.cos(yaw[i]), np.sin(yaw[i])
