@@ -89,10 +89,3 @@ def test_missing_data_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err
 
-
-def test_degraded_time_counts_overlapping_spans_once() -> None:
-    ev = load_tool("eval_mrclam")
-    s = 1_000_000_000
-    spans = np.array([[0, 10 * s], [5 * s, 12 * s], [20 * s, 21 * s], [20 * s, 20 * s]])
-    assert ev.covered_s(spans) == pytest.approx(13.0)
-    assert ev.covered_s(np.zeros((0, 2), np.int64)) == 0.0

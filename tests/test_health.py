@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from vo_mrcl import health
 from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.ekf import solve_ekf
@@ -151,3 +152,10 @@ def test_the_smoother_is_never_worse_than_the_filter(seed: int) -> None:
         b = pose_errors(batch.robots[name].trajectory, obs.ground_truth[name]).horizontal_m
         f = pose_errors(filtered.robots[name].trajectory, obs.ground_truth[name]).horizontal_m
         assert b.mean() <= f.mean(), (name, b.mean(), f.mean())
+
+
+def test_degraded_intervals_are_the_union_of_overlapping_spans() -> None:
+    s = 1_000_000_000
+    spans = np.array([[20 * s, 21 * s], [0, 10 * s], [5 * s, 12 * s], [20 * s, 20 * s]])
+    np.testing.assert_array_equal(health.union_of(spans), [[0, 12 * s], [20 * s, 21 * s]])
+    assert health.union_of(np.zeros((0, 2), np.int64)).shape == (0, 2)

@@ -74,17 +74,6 @@ def dead_reckoning(observations: Observations, step: int = 5) -> Estimates:
     return Estimates("dead-reckoning", results)
 
 
-def covered_s(intervals_ns: np.ndarray) -> float:
-    """Seconds covered by the union of (start, end) intervals (they may overlap)."""
-    total, reach = 0, None
-    for a, b in sorted(map(tuple, np.asarray(intervals_ns, np.int64).reshape(-1, 2))):
-        if reach is None or a > reach:
-            total, reach = total + (b - a), b
-        elif b > reach:
-            total, reach = total + (b - reach), b
-    return total * 1e-9
-
-
 def score(est: Estimates, observations: Observations) -> dict:
     """Per-robot and overall statistics of the horizontal error (see the module docstring)."""
     rows: dict[str, dict] = {}
@@ -117,7 +106,7 @@ def score(est: Estimates, observations: Observations) -> dict:
             "sightings": len(observations.robots[name].leds),
             # NEES of the horizontal position per degree of freedom (1: consistent)
             "nees_per_dof": float(np.mean(nees)) / 2.0 if len(nees) else None,
-            "degraded_s": covered_s(res.degraded_intervals_ns),
+            "degraded_s": float(np.sum(np.diff(res.degraded_intervals_ns, axis=1))) * 1e-9,
             "coverage": coverage_fraction(res.observation_times, res.unsolved_times),
             "time_coverage": len(hit) / n_bins if n_bins else float("nan")}
     h = np.concatenate(pooled) if pooled else np.zeros(0)

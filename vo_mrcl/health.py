@@ -161,9 +161,10 @@ def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatAr
              ) -> tuple[NDArray[np.int64], FloatArray | None, str]:
     """Spans where a robot's estimate disagrees with its LED observations: where most of them
     (``leds``, ``active`` = accepted) disagree with the estimate ``poses`` (N, 3) at the nodes
-    ``stamps_ns`` (N,) (:func:`disagreement_spans`), and the filters' ``relocalizations``; the
-    world covariances widened there to cover the disagreement (``MISS_PERCENTILE`` of a span's
-    rejected footprint misses, or the jump), and the reason to report."""
+    ``stamps_ns`` (N,) (:func:`disagreement_spans`), and the filters' ``relocalizations``, as
+    non-overlapping intervals; the world covariances widened there to cover the disagreement
+    (``MISS_PERCENTILE`` of a span's rejected footprint misses, or the jump), and the reason to
+    report (one part per span or jump)."""
     stamps = stamps_ns[leds.node]
     spans = disagreement_spans(stamps, leds.active)
     widened = None if covs is None or not (len(spans) or relocalizations) else covs.copy()
@@ -187,12 +188,23 @@ def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatAr
                      f"{confirmed}: its odometry or its LED ids were wrong)")
     found = [*spans.tolist(), *[[j.lost_ns, e] for j, e in zip(relocalizations, ends,
                                                                strict=True)]]
-    intervals = np.asarray(sorted(found), np.int64).reshape(-1, 2)
+    intervals = union_of(np.asarray(found, np.int64).reshape(-1, 2))
     if not parts:
         return intervals, covs, ""
     more = f" and {len(parts) - 3} more spans" if len(parts) > 3 else ""
     return intervals, widened, ("LED observations disagree with the estimate at "
                                 + ", ".join(parts[:3]) + more)
+
+
+def union_of(intervals_ns: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The union of (start, end) intervals (K, 2), as sorted non-overlapping intervals."""
+    out: list[list[int]] = []
+    for a, b in sorted(intervals_ns.tolist()):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return np.asarray(out, np.int64).reshape(-1, 2)
 
 
 def _widen(covs: FloatArray | None, stamps_ns: NDArray[np.int64], a: int, b: int,
