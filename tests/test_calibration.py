@@ -129,6 +129,19 @@ def test_faults_are_recovered_where_the_report_calls_them_observable(faulty_thre
             assert np.abs(row["shift_m"]).max() < 1e-9
 
 
+def test_the_installation_is_reported_without_odometry_calibration(faulty_three) -> None:
+    # The report comes with the installation's estimate, not with the odometry calibration's
+    # share of the covariances.
+    obs, _, est, _ = faulty_three
+    sc = obs.scenario
+    off = dataclasses.replace(obs, scenario=dataclasses.replace(
+        sc, solver=dataclasses.replace(sc.solver, calibration_rounds=0)))
+    report = smooth_graph(off, covariances=False).info["installation"]
+    assert [c["robot"] for c in report["cameras"]] == [r.name for r in sc.robots]
+    assert [row["id"] for row in report["leds"]] == \
+        [row["id"] for row in est.info["installation"]["leds"]]
+
+
 def test_without_priors_nothing_is_estimated(faulty_three) -> None:
     _, _, _, plain = faulty_three
     assert "installation" not in plain.info

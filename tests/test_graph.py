@@ -204,7 +204,8 @@ def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> No
         expected = -Y[:, 4 * k + term] * eps
         assert np.max(np.abs(dx - expected)) < 0.02 * np.max(np.abs(expected)) + 1e-9
     # The calibration's uncertainty only adds to the poses' covariances.
-    extra = problem.calibration_covariances(graph, values, tree)
+    extra = problem.calibration_covariances(*problem.calibration_system(graph, values, tree)[:2],
+                                            tree)
     for r in tree:
         assert np.all(np.linalg.eigvalsh(extra[r.name]) > -1e-15)
         assert np.max(extra[r.name][:, 2, 2]) > 0

@@ -184,11 +184,16 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
     poses = {r.name: sub.poses_from(values, r) for r in tree}
     covs: dict[str, FloatArray] = {}
+    with_calibration = covariances and rounds > 0
+    if with_calibration or sub.installation.enabled:
+        Y, schur, _ = sub.calibration_system(graph, values, tree)
+        if sub.installation.enabled:
+            sub.report_installation(schur, tree)
     if covariances:
         t = time.perf_counter()
         body = marginal_covariances(graph, values, tree)
-        if rounds:
-            extra = sub.calibration_covariances(graph, values, tree)
+        if with_calibration:
+            extra = sub.calibration_covariances(Y, schur, tree)
             body = {name: c + extra[name] for name, c in body.items()}
         covs = {name: world_covariances(poses[name], c) for name, c in body.items()}
         problem.info.setdefault("marginals_s", 0.0)

@@ -827,16 +827,30 @@ class Problem:
         self.installation.add(step)
         self.apply_installation()
 
-    def calibration_covariances(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+    def report_installation(self, schur: FloatArray, tree: list[RobotNodes]) -> None:
+        """Put the installation as ``tree``'s calibration system ``schur`` estimates it into
+        ``info["installation"]``: each camera of the tree's robots, and each LED from the tree
+        that informs it most (another tree's robots may see it better)."""
+        report = installation_report(self.installation, schur, NC * len(tree))
+        names = {r.name for r in tree}
+        old = self.info.get("installation", {"leds": [], "cameras": []})
+        cameras = [c for c in old["cameras"] if c["robot"] not in names] + [
+            c for c in report["cameras"] if c["robot"] in names]
+        best = {row["id"]: row for row in old["leds"]}
+        for row in report["leds"]:
+            mine = best.get(row["id"])
+            if mine is None or np.nansum(row["sigma_ratio"]) < np.nansum(mine["sigma_ratio"]):
+                best[row["id"]] = row
+        self.info["installation"] = {"leds": [best[i] for i in sorted(best)],
+                                     "cameras": sorted(cameras, key=lambda c: c["robot"])}
+
+    def calibration_covariances(self, Y: FloatArray, schur: FloatArray,
                                 tree: list[RobotNodes]) -> dict[str, FloatArray]:
         """What the calibration's own uncertainty adds to each pose's marginal covariance
-        (body frame, N x 3 x 3 per robot): Y_i S^-1 Y_i' (the block inverse of the joint
+        (body frame, N x 3 x 3 per robot) from the calibration system (``Y``, ``schur``) of
+        :meth:`calibration_system`: Y_i S^-1 Y_i' (the block inverse of the joint
         information), which marginals that hold the calibration fixed leave out."""
-        Y, schur, _ = self.calibration_system(graph, values, tree)
         cov = np.linalg.inv(schur)
-        if self.installation.enabled:
-            n = NC * len(tree)
-            self.info["installation"] = installation_report(self.installation, schur, n)
         # The sparse Jacobian's columns: every pose of the tree, in key order.
         keys = sorted(k for r in tree for k in r.keys)
         col = {k: 3 * i for i, k in enumerate(keys)}
@@ -868,7 +882,8 @@ def calibrate_installation(problem: Problem, tree: list[RobotNodes], values: gts
     reject, taking the very observations that show the fault with them. The seed's gate saw
     the faults as outliers too, so the LED observations are judged again first, by their
     footprint at the solution, as far off as a faulty installation can put it (wrong ids land
-    metres away). Returns the values of the last solve."""
+    metres away). Returns the values of the last solve, before the last step (the caller
+    solves the graph the step made)."""
     inst = problem.installation
     sigma = inst.prior_sigma[inst.free]
     values = solve(problem.graph(), values)
@@ -876,13 +891,14 @@ def calibrate_installation(problem: Problem, tree: list[RobotNodes], values: gts
         if len(r.leds):
             r.leds.active = footprint_residuals(r, problem.poses_from(values, r)) <= \
                 INSTALLATION_GATE_M
-    for _ in range(INSTALLATION_ROUNDS):
+    for k in range(INSTALLATION_ROUNDS):
         _, schur, rhs = problem.calibration_system(problem.graph(), values, tree)
         step = problem.solve_calibration(schur, rhs, NC * len(tree))[NC * len(tree):]
         problem.step_installation(step)
-        values = solve(problem.graph(), values)
-        if np.max(np.abs(step) / sigma, initial=0.0) < INSTALLATION_STEP_TOL:
+        if k + 1 == INSTALLATION_ROUNDS or \
+                np.max(np.abs(step) / sigma, initial=0.0) < INSTALLATION_STEP_TOL:
             break
+        values = solve(problem.graph(), values)
     return values
 
 

@@ -254,16 +254,14 @@ def relative_to_datum(cov: FloatArray, prior_var: FloatArray, G: FloatArray) -> 
     return M @ cov @ M.T
 
 
-def observability(inst: Installation, directions: Directions) -> tuple[FloatArray, FloatArray]:
-    """Sigma ratio (P,) of every parameter as estimated to its prior (NaN for fixed ones), and
-    whether each is observable (P,): ratio at most :data:`OBSERVABLE_SIGMA_RATIO`. A parameter
-    with a part along a held direction keeps that part's prior uncertainty, so it is
-    observable only when the data determine it alone, not just a combination with others.
-    LED positions are judged relative to the map's datum (:func:`map_gauge`): what a log can
-    fix is the map's shape, not where it lies."""
+def observability(inst: Installation, P: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Sigma ratio (P,) of every parameter as estimated (covariance ``P``, every parameter) to
+    its prior (NaN for fixed ones), and whether each is observable (P,): ratio at most
+    :data:`OBSERVABLE_SIGMA_RATIO`. A parameter with a part along a held direction keeps that
+    part's prior uncertainty, so it is observable only when the data determine it alone, not
+    just a combination with others. LED positions are judged relative to the map's datum
+    (:func:`map_gauge`): what a log can fix is the map's shape, not where it lies."""
     free = inst.free
-    P = np.zeros((inst.size, inst.size))
-    P[np.ix_(free, free)] = directions.covariance(inst.min_information)
     prior_var = inst.prior_sigma ** 2
     G = map_gauge(inst)
     post = np.diag(relative_to_datum(P, prior_var, G))
@@ -281,10 +279,10 @@ def installation_report(inst: Installation, schur: FloatArray, n_other: int) -> 
     (``observable``, with :data:`NOT_OBSERVABLE` as the reason where the log does not
     determine it)."""
     directions = Directions.of(schur, n_other, inst.prior_sigma[inst.free])
-    ratio, observable = observability(inst, directions)
     free = inst.free
     P = np.zeros((inst.size, inst.size))
     P[np.ix_(free, free)] = directions.covariance(inst.min_information)
+    ratio, observable = observability(inst, P)
     leds = []
     for k, led_id in enumerate(inst.led_ids):
         s = slice(2 * k, 2 * k + 2)
