@@ -36,7 +36,7 @@ import numpy as np
 
 from vo_mrcl.convert import mrclam as convert_mrclam
 from vo_mrcl.errors import ConversionError
-from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
+from vo_mrcl.estimates import ESTIMATED_INFO_KEYS, Estimates, RobotResult, Trajectory
 from vo_mrcl.geometry import interpolate_se2, se2_compose, se2_inverse
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import coverage_fraction, pose_errors, position_nees
@@ -50,7 +50,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TIME_BIN_NS = 500_000_000
 METHODS = ("dead-reckoning", "closed-form", "ekf", "graph", "online")
 VARIANTS = {"all": False, "one": True}  # name -> --one-at-a-time
-ESTIMATED = ("noise_scales", "odometry_noise", "time_offsets")  # from the data, kept in the JSON
 
 
 def dead_reckoning(observations: Observations, step: int = 5) -> Estimates:
@@ -160,7 +159,7 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
             lag = f" (fixed lag {est.info['fixed_lag_s']:g} s)" if "fixed_lag_s" in est.info else ""
             label = est.method + lag if est.method.startswith("online") else est.method
             out[label] = {"score": score(est, observations), "seconds": seconds, **extra,
-                          **{k: est.info[k] for k in ESTIMATED if k in est.info}}
+                          **{k: est.info[k] for k in ESTIMATED_INFO_KEYS if k in est.info}}
             ov = out[label]["score"]["overall"]
             log(f"  {label}: mean {ov['mean_m']:.3f} m, rmse {ov['rmse_m']:.3f} m, "
                 f"time coverage {ov['time_coverage']:.2f} ({seconds:.1f} s)")

@@ -17,6 +17,10 @@ from numpy.typing import NDArray
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.geometry import FloatArray, quat_to_yaw, yaw_to_quat
 
+# What an estimator estimated from the data, where it did, in ``Estimates.info``: values a
+# user can put in the scenario ([noise], clock offsets, the installation).
+ESTIMATED_INFO_KEYS = ("noise_scales", "odometry_noise", "time_offsets", "installation")
+
 
 @dataclass(frozen=True)
 class Trajectory:

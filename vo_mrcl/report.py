@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from vo_mrcl.estimates import Estimates, Trajectory
+from vo_mrcl.estimates import ESTIMATED_INFO_KEYS, Estimates, Trajectory
 from vo_mrcl.metrics import (
     CHI2_2DOF_95,
     Errors,
@@ -229,8 +229,7 @@ def report_to_json(report: Report) -> dict[str, Any]:
             "label": m.label, "method": m.method, "overall": m.overall.to_dict(),
             "rejected_observations": m.rejected_observations, "robots": robots,
         }
-        # Estimated from the data, where made: [noise] values a user can put in the scenario.
-        for key in ("noise_scales", "odometry_noise", "time_offsets", "installation"):
+        for key in ESTIMATED_INFO_KEYS:
             if key in m.info:
                 entry[key] = m.info[key]
         if m.rest_points:
