@@ -755,8 +755,7 @@ class Problem:
                 lm.led_world[act], lm.kind[act])
             W = self.led_row_weights(r, poses, act)
             rr = first + 2 * np.arange(len(act))[:, None] + np.arange(2)[None, :]  # (M, 2)
-            led_col = np.array([-1 if inst.led_column(int(i)) is None else inst.led_column(int(i))
-                                for i in lm.led_id[act]])
+            led_col = inst.led_columns(lm.led_id[act])
             blocks = [(W @ J_led, led_col[:, None] + np.arange(2)[None, :], led_col >= 0)]
             mc = inst.mount_column(r.name)
             if mc is not None:

@@ -95,6 +95,11 @@ class Installation:
         """First column of LED ``led_id``'s (x, y) in the parameter vector, None if fixed."""
         return 2 * self.led_ids.index(led_id) if led_id in self.led_ids else None
 
+    def led_columns(self, led_ids: NDArray[np.int64]) -> NDArray[np.int64]:
+        """First columns (M,) of the LEDs of measurements ``led_ids`` (M,); -1 where fixed."""
+        column = {led_id: 2 * k for k, led_id in enumerate(self.led_ids)}
+        return np.array([column.get(int(i), -1) for i in led_ids], np.int64)
+
     def mount_column(self, robot: str) -> int | None:
         """First column of robot ``robot``'s mounting terms, None if fixed."""
         if robot not in self.robots:
