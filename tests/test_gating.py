@@ -15,8 +15,10 @@ from scipy.stats import chi2
 from shared import GRAPHS
 
 from vo_mrcl import factors, gating
+from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.geometry import se2_adjoint, se2_inverse
+from vo_mrcl.graph import SPREAD_MAX, SPREAD_MIN_ROWS, residual_spread
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
@@ -155,3 +157,25 @@ def test_online_keeps_every_robot_through_excursions(drifting_log: Path) -> None
     gate = res.smoothed.info["gate"]
     assert gate["accepted"] + gate["accepted_by_id"] + gate["rejected"] == \
         sum(len(r.leds) for r in obs.robots.values())
+
+
+def test_residual_spread_is_the_scale_of_wider_residuals() -> None:
+    rng = np.random.default_rng(4)
+    for s in (0.5, 1.0, 2.0, 2.8, 3.5, 10.0):
+        res = s * np.sqrt(chi2.rvs(2, size=4000, random_state=rng))
+        assert residual_spread(res) == pytest.approx(min(max(1.0, s), SPREAD_MAX), rel=0.05)
+    assert residual_spread(np.full(SPREAD_MIN_ROWS - 1, 9.0)) == 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_odometry_noisier_than_claimed_keeps_the_good_observations(seed: int) -> None:
+    # Wheels 20x noisier than the scenario's [noise] says, no gross errors: the estimate between
+    # LEDs is worse than the model claims, and a gate in model sigmas threw away what it could
+    # not follow (the 60 s 4-robot large room: 10 % of them, 10.2 against 6.3 mm).
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 60.0, seed=seed), seed=seed, wheel_noise=0.01,
+                      dropout_fraction=0.3)
+    est = smooth_graph(obs, covariances=False)
+    total = sum(len(r.leds) for r in obs.robots.values())
+    rejected = sum(res.rejected_observations for res in est.robots.values())
+    assert rejected <= 0.01 * total

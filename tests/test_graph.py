@@ -18,7 +18,8 @@ from vo_mrcl.graph import (
     odometry_increments,
 )
 from vo_mrcl.metrics import pose_errors
-from vo_mrcl.scenario import Robot
+from vo_mrcl.observations import Observations
+from vo_mrcl.scenario import Robot, SolverSettings
 
 
 def _mean_mm(est, obs, name: str) -> float:
@@ -125,6 +126,10 @@ def test_unobservable_robot_is_unlocalized_not_a_crash() -> None:
     assert est.robots["robot3"].status == "unlocalized"
 
 
+def _with_solver(obs: Observations, solver: SolverSettings) -> Observations:
+    return dataclasses.replace(obs, scenario=dataclasses.replace(obs.scenario, solver=solver))
+
+
 def test_wrong_id_outliers_cost_little_accuracy() -> None:
     sc = gs.scenario(2)
     # Odometry noise close to the simulator's, so the comparison is not dominated by how the
@@ -143,14 +148,20 @@ def test_wrong_id_outliers_cost_little_accuracy() -> None:
         for n, r in dirty.robots.items()})
     e_clean = smooth_graph(clean, covariances=False)
     e_dirty = smooth_graph(dirty, covariances=False)
-    e_oracle = smooth_graph(oracle, covariances=False)
+    # With one kernel width for both (the data-driven one differs: 8 % of gross errors call
+    # for a narrower kernel than none), removing exactly the wrong IDs is what the oracle does.
+    fixed = dataclasses.replace(sc.solver, robust_k_from_data=False)
+    e_fixed = smooth_graph(_with_solver(dirty, fixed), covariances=False)
+    e_oracle = smooth_graph(_with_solver(oracle, fixed), covariances=False)
     for name in ("robot1", "robot2"):
         wrong = sum(o.led_id != c.led_id for o, c in zip(dirty.robots[name].leds,
                                                          clean.robots[name].leds, strict=True))
         assert wrong > 0.04 * len(dirty.robots[name].leds)
-        assert e_dirty.robots[name].rejected_observations == wrong  # all of them, nothing else
-        d, o = _mean_mm(e_dirty, dirty, name), _mean_mm(e_oracle, oracle, name)
-        assert d == pytest.approx(o, rel=0.01)
+        for est in (e_dirty, e_fixed):
+            assert est.robots[name].rejected_observations == wrong  # all of them, nothing else
+        o = _mean_mm(e_oracle, oracle, name)
+        assert _mean_mm(e_fixed, dirty, name) == pytest.approx(o, rel=0.01)
+        d = _mean_mm(e_dirty, dirty, name)
         # Against the clean log the cost is that of 8 % fewer frames (sub-mm differences).
         assert d <= 1.2 * _mean_mm(e_clean, clean, name) + 0.5
 

@@ -16,8 +16,11 @@ from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
 from vo_mrcl.geometry import compose_increments, se2_between
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.noise_scale import (
+    KERNEL_WIDTH_RANGE,
     MIN_FACTORS,
+    huber_width,
     joint_marginals,
+    led_contamination,
     leg_covariances,
     robust_scale,
 )
@@ -159,3 +162,42 @@ def test_estimated_odometry_noise_improves_the_estimate() -> None:
     e = np.array(errors)
     assert e[:, 1].mean() < 0.8 * e[:, 0].mean(), e
     assert np.all(e[:, 1] < 1.5 * e[:, 0]), e
+
+
+@pytest.mark.parametrize("contamination, width", [(0.001, 2.630), (0.01, 1.945), (0.05, 1.399),
+                                                  (0.1, 1.140)])
+def test_huber_width_is_huber_minimax_table(contamination: float, width: float) -> None:
+    # Huber (1964), the minimax width of the epsilon-contaminated normal.
+    assert huber_width(contamination) == pytest.approx(width, abs=0.005)
+
+
+def test_huber_width_clips_to_its_range() -> None:
+    lo, hi = KERNEL_WIDTH_RANGE
+    assert huber_width(0.0) == hi
+    assert huber_width(0.4) == lo
+    widths = [huber_width(e) for e in np.linspace(1e-4, 0.2, 30)]
+    assert np.all(np.diff(widths) <= 0.0)
+
+
+@pytest.mark.parametrize("share", [0.0, 0.02, 0.1])
+def test_led_contamination_counts_the_gross_errors(share: float) -> None:
+    rng = np.random.default_rng(1)
+    n, scale = 5000, 1.7
+    d = scale * np.sqrt(chi2.rvs(2, size=n, random_state=rng))
+    bad = rng.random(n) < share
+    d[bad] = scale * rng.uniform(10.0, 50.0, bad.sum())  # wrong IDs: metres off
+    assert led_contamination(d) == pytest.approx(bad.mean(), abs=0.006)
+    assert led_contamination(d[:MIN_FACTORS - 1]) is None
+
+
+def test_the_batch_narrows_the_kernel_of_the_robot_with_wrong_ids() -> None:
+    sc = gs.scenario(2)
+    paths = gs.moving_paths(2, 60.0, seed=2)
+    clean = gs.simulate(sc, paths, seed=2)
+    dirty = gs.simulate(sc, paths, seed=2, wrong_id_fraction=0.08)
+    k_clean = smooth_graph(clean, covariances=False).info["robust_k"]
+    k_dirty = smooth_graph(dirty, covariances=False).info["robust_k"]
+    hi = KERNEL_WIDTH_RANGE[1]
+    for name in k_clean:
+        # 8 % gross errors call for about 1.2 sigmas; clean data for a wide kernel.
+        assert k_dirty[name] < 1.5 < k_clean[name] <= hi

@@ -7,9 +7,11 @@ reported in ``info['time_offsets']``), so the trajectories are on the odometry's
 Each relative-pose tree of robots is an independent graph (nothing joins trees), so a tree that
 cannot be localized is reported ``unlocalized`` without touching the others. The seed is a
 forward pass of the EKF; each LED observation starts active if it passes the chi-square gate
-against the seed and its covariance (:mod:`vo_mrcl.gating`). Per tree: solve, re-gate LED
-residuals at ``gate_sigma`` and refit the odometry calibration, re-solve warm-started
-(``calibration_rounds`` times), then marginal covariances for every pose.
+against the seed and its covariance (:mod:`vo_mrcl.gating`). Per tree: solve, set each robot's
+robust kernel width from the share of gross errors in its residuals, re-gate LED residuals at
+``gate_sigma`` (in units of their spread) and refit the odometry calibration, re-solve
+warm-started (``calibration_rounds`` times); re-estimate the odometry noise and, where it
+changed, gate again from scratch; then marginal covariances for every pose.
 """
 
 from __future__ import annotations
@@ -34,7 +36,12 @@ from vo_mrcl.graph import (
     footprint_gate,
     led_places,
 )
-from vo_mrcl.noise_scale import estimated_noise, led_scales, odometry_variance_scales
+from vo_mrcl.noise_scale import (
+    estimated_noise,
+    kernel_widths,
+    led_scales,
+    odometry_variance_scales,
+)
 from vo_mrcl.observations import Observations
 from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 
@@ -128,6 +135,32 @@ def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> No
         r.calibration = r.calibration + d
 
 
+def _fit_kernel_widths(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> bool:
+    """Set each robot's robust kernel width from its residuals at ``values`` where the scenario
+    asks for it (``robust_k_from_data``); True if any width was set."""
+    if not sub.solver.robust_k_from_data:
+        return False
+    widths = kernel_widths(sub, tree, {r.name: sub.poses_from(values, r) for r in tree})
+    for r in tree:
+        r.robust_k = widths[r.name]
+    sub.info.setdefault("robust_k", {}).update(widths)
+    return any(k is not None for k in widths.values())
+
+
+def _regate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> gtsam.Values:
+    """Gate again from scratch after the odometry noise changed: the gates decided under a
+    noise model the data refuted (odometry noisier than claimed: the stretches the estimate
+    could not follow were rejected, and stay rejected at a solution without them). Every LED
+    measurement is re-admitted, the tree solved with the robust kernel and gated at that
+    solution; returns the solution."""
+    for r in tree:
+        r.leds.active = np.ones(len(r.leds), bool)
+    values, _ = _lm(sub.graph(), values, sub.solver.lm_max_iterations, INTERMEDIATE_TOL,
+                    sub.info)
+    sub.gate({r.name: sub.poses_from(values, r) for r in tree})
+    return values
+
+
 def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFactorGraph,
                  values: gtsam.Values) -> bool:
     """Re-estimate every robot's odometry variance scales at the solution; True if any
@@ -150,8 +183,9 @@ def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFac
 
 def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = True
                ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
-    """Solve one tree: LM, gate + calibrate, re-solve; then re-estimate the odometry noise
-    from the solution and re-solve, a few rounds; poses and world covariances."""
+    """Solve one tree: LM, each robot's kernel width from its residuals, gate + calibrate,
+    re-solve; then re-estimate the odometry noise from the solution, gate again from scratch
+    and re-solve, a few rounds; poses and world covariances."""
     names = {r.name for r in tree}
     sub = Problem({r.name: r for r in tree}, problem.noise, problem.solver, problem.cameras,
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info,
@@ -167,6 +201,8 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     for k in range(rounds + 1):
         graph = sub.graph()
         values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
+        if k == 0 and _fit_kernel_widths(sub, tree, values):
+            graph = sub.graph()
         if k == rounds:
             break
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
@@ -179,6 +215,8 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
             break
         if rounds:
             _calibrate(sub, tree, values)
+        if rounds:
+            values = _regate(sub, tree, values)
         graph = sub.graph()
         values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
     values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)

@@ -66,6 +66,8 @@ INSTALLATION_GATE_M = 0.25  # footprint this far from its LED: not the LED (inst
 CALIB_PRIOR_SIGMA = (0.2, 0.2, 1.0, 0.05)  # weak ridge prior on the 4 calibration terms
 MOUNTED_M_PER_RAD_SIGMA = 1e-3  # m per rad, where the camera mounting is estimated
 NC = 4  # calibration terms per robot
+SPREAD_MIN_ROWS = 30  # fewer LED residuals than this: no spread estimate (the model's)
+SPREAD_MAX = 3.0  # widest residual spread the solution gate follows (model sigmas)
 NO_CALIBRATION = (1.0, 1.0, 0.0, 0.0)  # distance scale, turn scale, rad per m, m per rad
 
 
@@ -117,6 +119,9 @@ class RobotNodes:
     observable: bool = True
     reason: str = ""
     rejected: int = 0
+    # Width of the robust kernel on this robot's LED factors, in sigmas (None: [solver]
+    # robust_k); the batch sets it from the contamination of its residuals (noise_scale).
+    robust_k: float | None = None
 
     def key(self, node: int) -> int:
         return pose_key(self.index, node)
@@ -351,6 +356,20 @@ def seed_tree(robots: list[RobotNodes]) -> dict[str, FloatArray]:
     return out
 
 
+def residual_spread(res: FloatArray) -> float:
+    """The spread of whitened LED residual norms ``res`` (M,) at a solution, in model sigmas,
+    never below 1: the median against a clean chi-square(2)'s. A residual holds the
+    measurement's noise and the estimate's error; where the estimate is worse than the model
+    claims (odometry noisier than its [noise], real data), a gate in model sigmas would throw
+    away good observations the estimate cannot follow without them. At most ``SPREAD_MAX``:
+    a robot whose typical residual is wider than that does not have noisy odometry, its
+    observations contradict it (e.g. every ID wrong), and the gate must not widen to them."""
+    if len(res) < SPREAD_MIN_ROWS:
+        return 1.0
+    spread = float(np.median(res)) / math.sqrt(gating.chi2_threshold(0.5, 2))
+    return min(max(1.0, spread), SPREAD_MAX)
+
+
 def footprint_misses(m: LedMeasurements, poses: FloatArray, rows: NDArray[np.int64]
                      ) -> FloatArray:
     """LED minus footprint (M, 2), horizontally, of LED ``rows`` seen from ``poses`` (M, 3)."""
@@ -429,15 +448,20 @@ class Problem:
 
     # -- factors --
 
-    def led_noise(self, cov: FloatArray, robust: bool = True) -> gtsam.noiseModel.Base:
+    def kernel_width(self, r: RobotNodes) -> float:
+        return self.solver.robust_k if r.robust_k is None else r.robust_k
+
+    def led_noise(self, cov: FloatArray, robust: bool = True, k: float | None = None
+                  ) -> gtsam.noiseModel.Base:
         base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
         kernel = self.solver.robust_kernel.lower()
         if not robust or kernel == "none":
             return base
+        width = self.solver.robust_k if k is None else k
         if kernel == "cauchy":
-            est = gtsam.noiseModel.mEstimator.Cauchy.Create(self.solver.robust_k)
+            est = gtsam.noiseModel.mEstimator.Cauchy.Create(width)
         else:
-            est = gtsam.noiseModel.mEstimator.Huber.Create(self.solver.robust_k)
+            est = gtsam.noiseModel.mEstimator.Huber.Create(width)
         return gtsam.noiseModel.Robust.Create(est, base)
 
     def led_factors(self, r: RobotNodes, rows: NDArray[np.int64] | None = None,
@@ -453,7 +477,7 @@ class Problem:
             ck = m.cov[i].tobytes()
             model = cache.get(ck)
             if model is None:
-                model = cache[ck] = self.led_noise(m.cov[i], robust)
+                model = cache[ck] = self.led_noise(m.cov[i], robust, self.kernel_width(r))
             key = r.key(int(m.node[i]))
             if m.kind[i] == 0:
                 out.append(factors.pixel_factor(key, m.led_world[i], m.value[i], offset, cal,
@@ -490,7 +514,7 @@ class Problem:
 
     def cached_led_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
         """:meth:`led_factors` of the active rows, rebuilt only when gating changed them."""
-        mask = r.leds.active.tobytes()
+        mask = r.leds.active.tobytes() + np.float64(self.kernel_width(r)).tobytes()
         hit = self._led_cache.get(r.name)
         if hit is None or hit[0] != mask:
             hit = self._led_cache[r.name] = (mask, self.led_factors(r))
@@ -618,13 +642,15 @@ class Problem:
 
     def gate(self, poses: dict[str, FloatArray]) -> int:
         """Deactivate LED measurements whose whitened residual exceeds ``gate_sigma`` at the
-        solved poses (implausible IDs or blunders); returns how many changed state."""
+        solved poses (implausible IDs or blunders), in units of the robot's residual spread
+        where that is wider than the model's (:func:`residual_spread`); returns how many
+        changed state."""
         changed = 0
         for r in self.active:
             if not len(r.leds):
                 continue
             res = self.whitened_residuals(r, poses[r.name])
-            new = res <= self.solver.gate_sigma
+            new = res <= self.solver.gate_sigma * residual_spread(res)
             changed += int(np.sum(new != r.leds.active))
             r.leds.active = new
             r.rejected = int(np.sum(~new))
@@ -721,7 +747,7 @@ class Problem:
         R = np.swapaxes(np.linalg.cholesky(np.linalg.inv(m.cov[rows])), 1, 2)
         e = self.led_predictions(r, poses[m.node[rows]], rows) - m.value[rows]
         d = np.linalg.norm(np.einsum("mij,mj->mi", R, e), axis=1)
-        k = self.solver.robust_k
+        k = self.kernel_width(r)
         kernel = self.solver.robust_kernel.lower()
         if kernel == "huber":
             w = np.where(d <= k, 1.0, k / np.maximum(d, 1e-300))

@@ -50,6 +50,10 @@ SIGNIFICANCE = 2.0  # standard errors by which the data must contradict a scale 
 SCALE_RANGE = (1e-3, 1e3)  # variance scales are clipped to these (0.03x-30x the sigma)
 CAP_PROBABILITY = 0.999  # residuals beyond this quantile count as at it
 ROUNDS = 5
+# Robust kernel width from the data: residuals beyond TAIL_SIGMAS robust sigmas count as gross
+# errors; the width stays within KERNEL_WIDTH_RANGE (sigmas).
+TAIL_SIGMAS = 4.0
+KERNEL_WIDTH_RANGE = (1.0, 3.0)
 
 
 def robust_scale(chi2_values: FloatArray, leverage: FloatArray, dof: int) -> float | None:
@@ -270,3 +274,52 @@ def estimated_noise(noise: NoiseSettings, variance_scale: FloatArray) -> dict[st
     a user puts in the scenario to fix them."""
     return {name: float(getattr(noise, name) * math.sqrt(s))
             for name, s in zip(ODOMETRY_COMPONENTS, variance_scale, strict=True)}
+
+
+def huber_width(contamination: float) -> float:
+    """Huber's minimax kernel width k (sigmas) for a Gaussian with a share ``contamination``
+    of gross errors: 2 phi(k) / k - 2 Phi(-k) = eps / (1 - eps) (Huber 1964; eps = 0.05 gives
+    the usual 1.4). Clipped to ``KERNEL_WIDTH_RANGE``."""
+    from scipy.optimize import brentq
+    from scipy.stats import norm
+
+    lo, hi = KERNEL_WIDTH_RANGE
+    eps = min(max(contamination, 0.0), 0.5)
+
+    def excess(k: float) -> float:
+        return 2.0 * norm.pdf(k) / k - 2.0 * norm.sf(k) - eps / (1.0 - eps)
+
+    if excess(hi) >= 0.0:
+        return hi
+    if excess(lo) <= 0.0:
+        return lo
+    return float(brentq(excess, lo, hi))
+
+
+def led_contamination(d: FloatArray, dof: int = 2) -> float | None:
+    """Share of gross errors among whitened LED residual norms ``d`` (M,): those beyond
+    ``TAIL_SIGMAS`` times their robust scale, less the share a clean chi-square(dof) has
+    there. None with fewer than ``MIN_FACTORS``."""
+    from scipy.stats import chi2
+
+    d = np.asarray(d, float)
+    d = d[np.isfinite(d)]
+    if len(d) < MIN_FACTORS:
+        return None
+    s = float(np.median(d)) / math.sqrt(chi2_threshold(0.5, dof))
+    if s <= 0.0:
+        return None
+    clean = float(chi2.sf(TAIL_SIGMAS**2, dof))
+    return max(0.0, float(np.mean(d > TAIL_SIGMAS * s)) - clean)
+
+
+def kernel_widths(problem: Problem, tree: list[RobotNodes], poses: dict[str, FloatArray]
+                  ) -> dict[str, float | None]:
+    """Per robot of ``tree``: the robust kernel width its LED residuals at ``poses`` call for
+    (:func:`huber_width` of :func:`led_contamination` over all its measurements, gated or not:
+    the kernel guards against the gross errors the gate has not caught)."""
+    out: dict[str, float | None] = {}
+    for r in tree:
+        eps = led_contamination(problem.whitened_residuals(r, poses[r.name]))
+        out[r.name] = None if eps is None else huber_width(eps)
+    return out
