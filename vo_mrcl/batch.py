@@ -147,18 +147,13 @@ def _fit_kernel_widths(sub: Problem, tree: list[RobotNodes], values: gtsam.Value
     return any(k is not None for k in widths.values())
 
 
-def _regate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> gtsam.Values:
-    """Gate again from scratch after the odometry noise changed: the gates decided under a
-    noise model the data refuted (odometry noisier than claimed: the stretches the estimate
-    could not follow were rejected, and stay rejected at a solution without them). Every LED
-    measurement is re-admitted, the tree solved with the robust kernel and gated at that
-    solution; returns the solution."""
+def _readmit(tree: list[RobotNodes]) -> None:
+    """Every LED measurement back in, to be gated again at the next solution: after the
+    odometry noise changed, the gates had decided under a noise model the data refuted
+    (odometry noisier than claimed: the stretches the estimate could not follow were
+    rejected, and would stay rejected at a solution without them)."""
     for r in tree:
         r.leds.active = np.ones(len(r.leds), bool)
-    values, _ = _lm(sub.graph(), values, sub.solver.lm_max_iterations, INTERMEDIATE_TOL,
-                    sub.info)
-    sub.gate({r.name: sub.poses_from(values, r) for r in tree})
-    return values
 
 
 def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFactorGraph,
@@ -184,8 +179,8 @@ def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFac
 def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = True
                ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
     """Solve one tree: LM, each robot's kernel width from its residuals, gate + calibrate,
-    re-solve; then re-estimate the odometry noise from the solution, gate again from scratch
-    and re-solve, a few rounds; poses and world covariances."""
+    re-solve; then re-estimate the odometry noise from the solution, solve with every LED
+    measurement and gate again, a few rounds; poses and world covariances."""
     names = {r.name for r in tree}
     sub = Problem({r.name: r for r in tree}, problem.noise, problem.solver, problem.cameras,
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info,
@@ -215,10 +210,12 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
             break
         if rounds:
             _calibrate(sub, tree, values)
-        if rounds:
-            values = _regate(sub, tree, values)
+            _readmit(tree)
         graph = sub.graph()
         values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
+        if rounds:
+            sub.gate({r.name: sub.poses_from(values, r) for r in tree})
+            graph = sub.graph()
     values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
     poses = {r.name: sub.poses_from(values, r) for r in tree}
     covs: dict[str, FloatArray] = {}
