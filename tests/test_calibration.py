@@ -194,6 +194,12 @@ def test_write_map_writes_the_observed_corrections(tmp_path) -> None:
         cam = sc.robot(row["robot"]).camera
         assert mount_of(believed.robot(row["robot"]).camera, cam) == pytest.approx(
             np.r_[row["offset_m"], row["tilt_rad"]], abs=1e-9)
+    # The corrected scenario smooths the log it came from, whose /tf_static has the nominal
+    # mountings: the calibrated extrinsic is used, with a warning.
+    rerun = CliRunner().invoke(app, ["smooth", str(path), "--out", str(tmp_path / "rerun"),
+                                     "--no-figures", "--scenario", str(corrected)])
+    assert rerun.exit_code == 0, rerun.output
+    assert "/tf_static" in rerun.output and "calibrated" in rerun.output
     again = CliRunner().invoke(app, ["--quiet", "smooth", str(path), "--out", str(out),
                                      "--force", "--no-figures", "--write-map",
                                      str(tmp_path / "x.toml"), "--scenario",

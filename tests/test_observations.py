@@ -116,6 +116,13 @@ def test_camera_info_and_tf_static_must_agree_with_the_scenario(tmp_path: Path,
                                   (0.0, 0.05, 0.2), cam.quat_base_camera_xyzw)])
     with pytest.raises(LogError, match=r"/tf_static: .* 50.0 mm"):
         _collect(path)
+    # A scenario whose extrinsic has a sigma (calibrated) may differ from the recording's.
+    calibrated = dataclasses.replace(paper, robots=(dataclasses.replace(
+        paper.robots[0], camera=dataclasses.replace(cam, extrinsic_sigma=(0.01, 0.01, 0.0, 0.0))),
+        *paper.robots[1:]))
+    with LogReader(path) as log:
+        obs = collect(log, calibrated)
+    assert [w for w in obs.warnings if "/tf_static" in w and "50.0 mm" in w and "calibrated" in w]
 
 
 def test_out_of_range_values_are_cleared_or_dropped_and_counted(tmp_path: Path) -> None:

@@ -379,7 +379,9 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     last_report = 0
     for count, record in enumerate(reader.records(kinds=kinds, robots=names)):
         if isinstance(record, CameraInfo | StaticTransform):
-            _check_calibration(record, scenario, reader.path)
+            note = _check_calibration(record, scenario, reader.path)
+            if note and note not in warnings:
+                warnings.append(note)
             continue
         a = acc.get(record.robot)
         if a is None:
@@ -452,8 +454,11 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
 
 
 def _check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
-                       path: object) -> None:
-    """CameraInfo and /tf_static, when present, must agree with the scenario (the contract)."""
+                       path: object) -> str | None:
+    """CameraInfo and /tf_static, when present, must agree with the scenario (the contract).
+    A camera whose scenario extrinsic has a ``sigma`` (estimated, or corrected by ``smooth
+    --write-map``) may differ from the /tf_static the log was recorded with: the warning to
+    give, the scenario's extrinsic used."""
     names = scenario.names
     if isinstance(record, CameraInfo):
         if record.robot not in names:
@@ -473,19 +478,23 @@ def _check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
         if not np.allclose(d[:4], cam.distortion, atol=1e-9) or abs(d[4]) > 1e-12:
             raise LogError(f"{path}: {topic}: d = {list(record.d)} disagrees with the scenario's "
                            "distortion (k1 k2 p1 p2, k3 = 0); fix the scenario")
-        return
+        return None
     robot = record.child_frame.split("/")[0]
     if robot not in names or record.child_frame != f"{robot}/camera_optical" \
             or record.parent_frame != f"{robot}/base_footprint":
-        return
+        return None
     cam = scenario.robot(robot).camera
     dt = np.linalg.norm(np.subtract(record.translation_m, cam.translation_base_camera_m))
     R = quat_to_rotation(np.asarray(record.quat_xyzw) / np.linalg.norm(record.quat_xyzw))
     angle = np.arccos(np.clip((np.trace(R.T @ cam.T_base_camera[:3, :3]) - 1) / 2, -1, 1))
-    if dt > 1e-3 or angle > 1e-3:
-        raise LogError(f"{path}: /tf_static: {record.parent_frame} -> {record.child_frame} is "
-                       f"{dt * 1000:.1f} mm / {np.degrees(angle):.2f} deg from the scenario's "
-                       "camera extrinsic; fix [camera.extrinsic] or the log")
+    if dt <= 1e-3 and angle <= 1e-3:
+        return None
+    where = (f"{path}: /tf_static: {record.parent_frame} -> {record.child_frame} is "
+             f"{dt * 1000:.1f} mm / {np.degrees(angle):.2f} deg from the scenario's camera "
+             "extrinsic")
+    if any(sigma > 0 for sigma in cam.extrinsic_sigma):
+        return f"{where}; the scenario's (it has a sigma: calibrated) is used"
+    raise LogError(f"{where}; fix [camera.extrinsic] or the log")
 
 
 def _check_clock(a: _Collector, record: Odometry | LedObservation | Image | GroundTruth,
