@@ -49,6 +49,9 @@ INTERMEDIATE_TOL = 1e-3
 CALIBRATION_SIGNIFICANCE = 2.0  # standard errors by which a calibration term must differ from none
 NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) ends the noise rounds
 CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
+# The graphs are chains of poses (a few joined at their first): sequential elimination avoids
+# a clique per pose, and takes about half of multifrontal's time per LM iteration.
+LINEAR_SOLVER = "SEQUENTIAL_CHOLESKY"
 
 
 def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
@@ -103,6 +106,7 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_tol)
     params.setAbsoluteErrorTol(1e-9)
+    params.setLinearSolverType(LINEAR_SOLVER)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
     if info is not None:
