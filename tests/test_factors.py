@@ -74,6 +74,22 @@ def test_normalized_and_camera_point_jacobians(pose: np.ndarray) -> None:
         lambda p: factors.normalized_error(p, T, LED, xy).value, pose), atol=1e-7)
 
 
+@pytest.mark.parametrize("pose", POSES)
+def test_pixel_error_in_floats_matches_the_reference(pose: np.ndarray) -> None:
+    cam = _camera()
+    uv = np.array([1000.0, 700.0])
+    ref = factors.pixel_error(pose, cam, LED, uv)
+    one = factors.pixel_error_one(pose, cam, LED, uv)
+    np.testing.assert_allclose(one.value, ref.value, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(one.H, ref.H, rtol=1e-12, atol=1e-9)
+
+
+def test_pixel_error_in_floats_refuses_a_point_behind_the_camera() -> None:
+    cam = _camera(tilted=False)
+    with pytest.raises(ValueError, match="behind the camera"):
+        factors.pixel_error_one(np.zeros(3), cam, np.array([0.0, 0.0, -1.0]), np.zeros(2))
+
+
 def test_distortion_jacobian() -> None:
     dist = (-0.2, 0.05, 0.002, -0.003)
     xy = np.array([0.3, -0.2])

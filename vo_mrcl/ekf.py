@@ -90,7 +90,7 @@ def measurement(pose: FloatArray, camera, kind: int, led_world: FloatArray, valu
     """Innovation z - h(pose) (2,) and the world-frame Jacobian (2, 3) of h of one LED
     measurement (kind 0: pixels, eqs. 1-5; kind 1: normalized position_camera)."""
     if kind == 0:
-        pred = factors.pixel_error(pose, camera, led_world, value)
+        pred = factors.pixel_error_one(pose, camera, led_world, value)
     else:
         pred = factors.normalized_error(pose, camera.T_base_camera, led_world, value)
     return -pred.value, world_jacobian(pred.H, float(pose[2]))
@@ -348,8 +348,8 @@ class _Tree:
                 r.rejected += 1
                 m.active[j] = False
                 continue
-            Pk = self.P[:, k:k + 3]  # (n, 3)
-            S = H @ Pk[k:k + 3] @ H.T + m.cov[j]
+            PH = self.P[:, k:k + 3] @ H.T  # (n, 2)
+            S = H @ PH[k:k + 3] + m.cov[j]
             Si = np.linalg.inv(S)
             d2 = float(y @ Si @ y)
             if not np.isfinite(d2) or d2 > self.gate_chi2:
@@ -363,14 +363,12 @@ class _Tree:
             elif r.log.awaiting_confirmation:
                 r.log.confirm(int(r.stamps_ns[i]), m.led_world[j, None, :2],
                               np.array([_miss(r, pose, j)]))
-            K = Pk @ H.T @ Si  # (n, 2)
+            K = PH @ Si  # (n, 2)
             self.x += K @ y
-            self.x[k + 2] = wrap_angle(self.x[k + 2])
-            self.P -= K @ S @ K.T
+            self.x[2::NS] = wrap_angle(self.x[2::NS])  # every robot's yaw moved
+            self.P -= K @ PH.T  # K S K'
             self.P = 0.5 * (self.P + self.P.T)
             r.updates += 1
-            # Other robots' yaws moved too.
-            self.x[2::NS] = wrap_angle(self.x[2::NS])
 
 
 def _miss(r: _Robot, pose: FloatArray, j: int) -> float:

@@ -19,6 +19,7 @@ camera carries no information on a planar pose beyond the map's LED height, so n
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -112,6 +113,48 @@ def pixel_error(pose: FloatArray, camera: Camera, led_world_m: FloatArray, uv: F
     """Error h(pose) - (u, v) of one LED observation (GTSAM's sign), with its Jacobian."""
     pred = project_led(pose, camera, led_world_m)
     return Prediction(pred.value - np.asarray(uv, dtype=float), pred.H)
+
+
+def pixel_error_one(pose: FloatArray, camera: Camera, led_world_m: FloatArray, uv: FloatArray
+                    ) -> Prediction:
+    """:func:`pixel_error` of one observation in Python floats: a filter updates with one LED
+    at a time, where numpy's cost per call on 3-vectors is most of the work (same model and
+    Jacobian; ``tests/test_factors.py`` compares the two)."""
+    x, y, yaw = (float(v) for v in pose)
+    T = camera.T_base_camera.tolist()
+    lx, ly, lz = (float(v) for v in led_world_m)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = lx - x, ly - y
+    # The LED in the base frame, minus the camera's offset; its Jacobian wrt (vx, vy, w) is
+    # [[-1, 0, by], [0, -1, -bx], [0, 0, 0]] (see led_in_camera).
+    bx, by = c * dx + s * dy, -s * dx + c * dy
+    qx, qy, qz = bx - T[0][3], by - T[1][3], lz - T[2][3]
+    # p_cam = R_bc' q, and its Jacobian rows R_bc[:, i]' d(base).
+    X = T[0][0] * qx + T[1][0] * qy + T[2][0] * qz
+    Y = T[0][1] * qx + T[1][1] * qy + T[2][1] * qz
+    Z = T[0][2] * qx + T[1][2] * qy + T[2][2] * qz
+    if Z < MIN_DEPTH_M:
+        raise ValueError(f"point behind the camera (z = {Z:.3g} m)")
+    Hc = [(-T[0][i], -T[1][i], T[0][i] * by - T[1][i] * bx) for i in range(3)]
+    # Normalized coordinates and their Jacobian composed with Hc.
+    xn, yn = X / Z, Y / Z
+    Nx = [(Hc[0][j] - xn * Hc[2][j]) / Z for j in range(3)]
+    Ny = [(Hc[1][j] - yn * Hc[2][j]) / Z for j in range(3)]
+    k1, k2, p1, p2 = camera.distortion
+    r2 = xn * xn + yn * yn
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    dradial = k1 + 2.0 * k2 * r2
+    xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+    yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+    cross = 2 * xn * yn * dradial + 2 * p1 * xn + 2 * p2 * yn
+    a = radial + 2 * xn * xn * dradial + 2 * p1 * yn + 6 * p2 * xn
+    d = radial + 2 * yn * yn * dradial + 6 * p1 * yn + 2 * p2 * xn
+    fx, fy = camera.fx, camera.fy
+    H = np.array([[fx * (a * Nx[j] + cross * Ny[j]) for j in range(3)],
+                  [fy * (cross * Nx[j] + d * Ny[j]) for j in range(3)]])
+    u_px, v_px = (float(v) for v in uv)
+    value = np.array([fx * xd + camera.cx - u_px, fy * yd + camera.cy - v_px])
+    return Prediction(value, H)
 
 
 def normalized_error(pose: FloatArray, T_base_camera: FloatArray, led_world_m: FloatArray,
