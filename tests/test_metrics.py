@@ -9,7 +9,7 @@ import pytest
 import synth_estimates as synth
 
 from vo_mrcl.estimates import Trajectory
-from vo_mrcl.geometry import interpolate_se2
+from vo_mrcl.geometry import interpolate_se2, wrap_angle
 from vo_mrcl.metrics import (
     CHI2_2DOF_95,
     Errors,
@@ -188,6 +188,43 @@ def test_rest_intervals_and_points() -> None:
     dense = np.arange(truth.stamps_ns[0], truth.stamps_ns[-1], SEC // 50, dtype=np.int64)
     est = Trajectory("robot1", dense, interpolate_se2(truth.stamps_ns, truth.poses, dense))
     assert fraction_at_rest(pose_errors(est, truth), truth) == pytest.approx(36 / 58, abs=0.01)
+
+
+def _greedy_rests(truth: Trajectory, radius_m: float, yaw_tol_rad: float, min_s: float
+                  ) -> np.ndarray:
+    """rest_intervals' definition, sample by sample."""
+    xy, yaw, t = truth.poses[:, :2], truth.poses[:, 2], truth.stamps_ns
+    out, i, n = [], 0, len(truth)
+    while i < n:
+        j = i + 1
+        while j < n and np.hypot(*(xy[j] - xy[i])) <= radius_m and \
+                abs(float(wrap_angle(yaw[j] - yaw[i]))) <= yaw_tol_rad:
+            j += 1
+        if t[j - 1] - t[i] >= min_s * SEC:
+            out.append((t[i], t[j - 1]))
+        i = j
+    return np.asarray(out, np.int64).reshape(-1, 2)
+
+
+def test_rest_intervals_follow_their_definition_on_mixed_motion() -> None:
+    # Rests with sub-radius jitter, creeping (spans longer than the look-ahead), turns on the
+    # spot and fast drives, at 100 Hz.
+    rng = np.random.default_rng(4)
+    speeds = rng.choice([0.0, 0.0, 0.02, 0.3, 1.0], size=40)  # m/s per 1.5 s segment
+    turns = rng.choice([0.0, 0.0, 0.05, 1.0], size=40)  # rad/s
+    dt = 0.01
+    v = np.repeat(speeds, 150) * dt
+    w = np.repeat(turns, 150) * dt
+    yaw = np.cumsum(w)
+    xy = np.cumsum(np.c_[v * np.cos(yaw), v * np.sin(yaw)], axis=0)
+    xy += rng.normal(0.0, 0.0008, xy.shape)
+    truth = Trajectory("r", (np.arange(len(v)) * dt * SEC).astype(np.int64),
+                       np.c_[xy, wrap_angle(yaw)])
+    for radius, min_s in [(0.005, 0.5), (0.02, 0.2), (0.005, 0.0)]:
+        expected = _greedy_rests(truth, radius, 0.01, min_s)
+        assert len(expected) > 3
+        np.testing.assert_array_equal(
+            rest_intervals(truth, radius_m=radius, min_duration_s=min_s), expected)
 
 
 def test_moving_truth_has_no_rest() -> None:

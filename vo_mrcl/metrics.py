@@ -284,6 +284,29 @@ class RestPoint:
     stats: ErrorStats
 
 
+REST_LOOKAHEAD = 16  # samples ahead tested for every start at once (rest_intervals)
+
+
+def _first_outside(xy: FloatArray, yaw: FloatArray, radius_m: float, yaw_tol_rad: float,
+                   ahead: int) -> NDArray[np.int64]:
+    """Per sample i, the first sample j in (i, i + ahead] outside the tolerance of sample i,
+    -1 if none: one vectorized test per offset, of the samples still inside (a moving robot
+    leaves a few-millimetre tolerance within a sample or two)."""
+    n = len(xy)
+    first = np.full(n, -1, np.int64)
+    todo = np.arange(n)
+    for d in range(1, ahead + 1):
+        todo = todo[todo + d < n]
+        if not len(todo):
+            break
+        k = todo + d
+        moved = (np.hypot(*(xy[k] - xy[todo]).T) > radius_m) | (
+            np.abs(wrap_angle(yaw[k] - yaw[todo])) > yaw_tol_rad)
+        first[todo[moved]] = k[moved]
+        todo = todo[~moved]
+    return first
+
+
 def rest_intervals(truth: Trajectory, radius_m: float = 0.005, yaw_tol_rad: float = 0.01,
                    min_duration_s: float = 0.5) -> NDArray[np.int64]:
     """(K, 2) start/end ns of the spans where the truth stays within ``radius_m`` and
@@ -293,35 +316,49 @@ def rest_intervals(truth: Trajectory, radius_m: float = 0.005, yaw_tol_rad: floa
     """
     out: list[tuple[int, int]] = []
     n = len(truth)
-    i = 0
     xy = truth.poses[:, :2]
     yaw = truth.poses[:, 2]
     min_ns = min_duration_s * 1e9
     # A sample whose successor is already outside starts a one-sample span: skipped at once
     # when spans need a duration (a moving robot is made of such samples).
     step_out = np.r_[(np.hypot(*np.diff(xy, axis=0).T) > radius_m)
-                     | (np.abs(wrap_angle(np.diff(yaw))) > yaw_tol_rad), False]
+                     | (np.abs(wrap_angle(np.diff(yaw))) > yaw_tol_rad), False][:n]
     starts = np.flatnonzero(~step_out) if min_ns > 0 else np.arange(n)
+    at = np.searchsorted(starts, np.arange(n))
+    next_start = np.append(starts, n)[at].tolist()  # the first start at or after each sample
+    first = _first_outside(xy, yaw, radius_m, yaw_tol_rad, REST_LOOKAHEAD).tolist()
+    stamps = truth.stamps_ns.tolist()
+    i = 0
     while i < n:
-        i = int(starts[np.searchsorted(starts, i)]) if i <= starts[-1] else n
+        i = next_start[i]
         if i >= n:
             break
-        # Look ahead in windows that double until a sample leaves the tolerance: linear in
-        # the log length overall (scanning xy[i:] at every i was quadratic on hour-long logs).
-        width = 64
-        while True:
-            end = min(n, i + width)
-            moved = (np.hypot(*(xy[i:end] - xy[i]).T) > radius_m) | (
-                np.abs(wrap_angle(yaw[i:end] - yaw[i])) > yaw_tol_rad)
-            stop = np.flatnonzero(moved)
-            if len(stop) or end == n:
-                break
-            width *= 2
-        j = i + (int(stop[0]) if len(stop) else n - i)  # first sample outside
-        if truth.stamps_ns[j - 1] - truth.stamps_ns[i] >= min_ns:
-            out.append((int(truth.stamps_ns[i]), int(truth.stamps_ns[j - 1])))
+        j = first[i] if first[i] >= 0 else _first_outside_beyond(xy, yaw, radius_m,
+                                                                 yaw_tol_rad, i)
+        if stamps[j - 1] - stamps[i] >= min_ns:
+            out.append((stamps[i], stamps[j - 1]))
         i = j if j > i else i + 1
     return np.asarray(out, np.int64).reshape(-1, 2)
+
+
+def _first_outside_beyond(xy: FloatArray, yaw: FloatArray, radius_m: float,
+                          yaw_tol_rad: float, i: int) -> int:
+    """The first sample after ``i`` outside the tolerance of sample ``i`` (``len(xy)`` if
+    none), for a rest longer than the look-ahead: windows that double until a sample leaves,
+    linear in the log length overall (scanning xy[i:] at every i was quadratic on hour-long
+    logs)."""
+    n = len(xy)
+    width = 64
+    while True:
+        end = min(n, i + width)
+        moved = (np.hypot(*(xy[i:end] - xy[i]).T) > radius_m) | (
+            np.abs(wrap_angle(yaw[i:end] - yaw[i])) > yaw_tol_rad)
+        stop = np.flatnonzero(moved)
+        if len(stop):
+            return i + int(stop[0])
+        if end == n:
+            return n
+        width *= 2
 
 
 def rest_points(estimate: Trajectory, truth: Trajectory, *, merge_radius_m: float = 0.02,
