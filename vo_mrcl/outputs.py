@@ -41,6 +41,7 @@ import numpy as np
 from vo_mrcl.cdr import encode_path, encode_poses_with_covariance
 from vo_mrcl.errors import LogError, LogWriteError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, read_tum, write_tum
+from vo_mrcl.figure_worker import FigureWorker
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.metrics import pose_errors, spread_sample
@@ -127,6 +128,7 @@ def write_output_dir(
     inputs: Sequence[str | Path] = (),
     overwrite: bool = False,
     figures: bool = True,
+    figure_worker: FigureWorker | None = None,
 ) -> OutputSummary:
     """Write the output folder ``out_dir`` atomically (layout in the module docstring).
 
@@ -134,7 +136,9 @@ def write_output_dir(
     filtered estimate (written as ``/<robot>/estimate_online`` and scored as a method);
     ``report``: built with :func:`vo_mrcl.report.build_report` when None; ``inputs``: the input
     log(s), never overwritten. Refuses an existing ``out_dir`` unless ``overwrite``, which
-    replaces it only once the new folder is complete. Raises :class:`LogWriteError`.
+    replaces it only once the new folder is complete. ``figure_worker``: draws the figures
+    while the other files are written (:mod:`vo_mrcl.figure_worker`). Raises
+    :class:`LogWriteError`.
     """
     out = Path(out_dir).resolve()  # "." or "x/" have no name to derive the partial from
     methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
@@ -151,8 +155,14 @@ def write_output_dir(
         shutil.rmtree(tmp)
     try:
         tmp.mkdir()
-        _write_contents(tmp, methods, online, folders, truth, scenario, settings, report,
-                        figures)
+        if figures and figure_worker is not None:
+            figure_worker.submit(report, tmp)
+        try:
+            _write_contents(tmp, methods, online, folders, truth, scenario, settings, report,
+                            figures, figure_worker)
+        finally:
+            if figure_worker is not None:
+                figure_worker.close()  # before the partial folder may be removed
         files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file())
         _commit(tmp, out, overwrite)
     except OSError as err:
@@ -205,7 +215,8 @@ def _commit(tmp: Path, out: Path, overwrite: bool) -> None:
 def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | None,
                     folders: list[str], truth: Mapping[str, Trajectory] | None,
                     scenario: Scenario | None, settings: Mapping[str, Any] | None,
-                    report: Report, figures: bool) -> None:
+                    report: Report, figures: bool, figure_worker: FigureWorker | None
+                    ) -> None:
     everything = methods + ([online] if online is not None else [])
     primary = methods[0]
     # TUM files
@@ -240,15 +251,17 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
                     zip(everything, folders, strict=True)],
     }
     _write_json(tmp / ESTIMATES_JSON, meta)
-    report_data = report_to_json(report)
-    if figures:
-        report_data["figures"] = [p.name for p in write_figures(report, tmp)]
-    _write_json(tmp / REPORT_JSON, report_data)
     if scenario is not None and scenario.text:
         (tmp / "scenario.toml").write_text(scenario.text, encoding="utf-8")
     _write_json(tmp / "settings.json", _settings_json(scenario, settings))
     write_estimates_mcap(tmp / ESTIMATES_MCAP, methods, online=online, truth=truth,
                          scenario=scenario, method_topics=folders)
+    report_data = report_to_json(report)
+    if figures:
+        drawn = figure_worker.result() if figure_worker is not None else \
+            write_figures(report, tmp)
+        report_data["figures"] = [p.name for p in drawn]
+    _write_json(tmp / REPORT_JSON, report_data)
 
 
 def truth_at_estimates(estimate: Trajectory, truth: Trajectory) -> Trajectory:

@@ -23,6 +23,7 @@ from vo_mrcl.records import Image, LedObservation
 from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 
 if TYPE_CHECKING:
+    from vo_mrcl.figure_worker import FigureWorker
     from vo_mrcl.frontend import RowTimedDetector
     from vo_mrcl.outputs import OutputSummary
     from vo_mrcl.report import Report
@@ -197,12 +198,14 @@ class RunResult:
 
 def _write(out_dir: Path, results: list[Estimates], observations: Observations,
            scenario: Scenario, log_path: Path, settings: dict[str, object], overwrite: bool,
-           figures: bool, online: Estimates | None = None) -> OutputSummary:
+           figures: bool, online: Estimates | None = None,
+           figure_worker: FigureWorker | None = None) -> OutputSummary:
     from vo_mrcl.outputs import write_output_dir
 
     return write_output_dir(out_dir, results, truth=observations.ground_truth,
                             scenario=scenario, settings=settings, online=online,
-                            inputs=[log_path], overwrite=overwrite, figures=figures)
+                            inputs=[log_path], overwrite=overwrite, figures=figures,
+                            figure_worker=figure_worker)
 
 
 def _status_line(out_dir: Path, results: list[Estimates]) -> str:
@@ -222,17 +225,24 @@ def _status_line(out_dir: Path, results: list[Estimates]) -> str:
 def smooth(log_path: Path, out_dir: Path, *, methods: tuple[str, ...] = ("graph",),
            scenario_path: Path | None = None, overwrite: bool = False, figures: bool = True,
            progress: ProgressFn | None = None) -> RunResult:
-    """Batch job: read, estimate with each method (the first is the primary), write DIR."""
+    """Batch job: read, estimate with each method (the first is the primary), write DIR. The
+    figures are drawn on the second core (:mod:`vo_mrcl.figure_worker`)."""
+    from vo_mrcl.figure_worker import FigureWorker
     from vo_mrcl.outputs import check_output_dir
 
     check_output_dir(out_dir, [log_path], overwrite)
-    scenario = resolve_scenario(log_path, scenario_path)
-    observations, warnings = read_observations(log_path, scenario, progress)
-    results = [estimate_timed(observations, method) for method in methods]
-    settings = {"command": "smooth", "log": str(log_path), "methods": list(methods),
-                "scenario": scenario.source}
-    output = _write(out_dir, results, observations, scenario, log_path, settings, overwrite,
-                    figures)
+    worker = FigureWorker() if figures else None
+    try:
+        scenario = resolve_scenario(log_path, scenario_path)
+        observations, warnings = read_observations(log_path, scenario, progress)
+        results = [estimate_timed(observations, method) for method in methods]
+        settings = {"command": "smooth", "log": str(log_path), "methods": list(methods),
+                    "scenario": scenario.source}
+        output = _write(out_dir, results, observations, scenario, log_path, settings,
+                        overwrite, figures, figure_worker=worker)
+    finally:
+        if worker is not None:
+            worker.close()
     return RunResult(output, results, warnings, _status_line(out_dir, results))
 
 

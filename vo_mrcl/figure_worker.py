@@ -1,0 +1,150 @@
+"""The report's figures drawn in a forked worker process, beside the rest of the output folder.
+
+Drawing the PNGs (matplotlib's import included) takes about as long as everything else a batch
+job writes after its estimate, and the machine has a second core. A :class:`FigureWorker` forks
+when the job starts and imports matplotlib while the job reads and estimates; it is then given
+the one report, draws its figures (:func:`vo_mrcl.report.write_figures`) while the job writes
+the other files, and sends back their paths or its error, which :meth:`FigureWorker.result`
+raises again in the job. The files are the ones the job would have drawn itself, and it draws
+them itself where ``os.fork`` is missing or the worker is gone.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import struct
+import threading
+from pathlib import Path
+from typing import Any
+
+from vo_mrcl.report import Report, write_figures
+
+_LENGTH = struct.Struct(">Q")  # byte count before each pickled message on the pipes
+
+
+def _warm_up() -> None:
+    """Import matplotlib and draw a small figure: the fonts and the PNG writer load on first
+    use. A separate figure on the Agg canvas leaves no state behind."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(1.0, 1.0), dpi=20, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    ax.plot([0.0, 1.0], [0.0, 1.0], label="x")
+    ax.legend()
+    ax.set(xlabel="x", title="x")
+    fig.savefig(io.BytesIO(), format="png")
+
+
+def _send(fd: int, message: Any) -> None:
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    with os.fdopen(os.dup(fd), "wb") as f:
+        f.write(_LENGTH.pack(len(data)) + data)
+
+
+def _receive(fd: int) -> Any:
+    """The next message on ``fd``; None at the end of the pipe (the other side is gone)."""
+    with os.fdopen(os.dup(fd), "rb") as f:
+        head = f.read(_LENGTH.size)
+        if len(head) < _LENGTH.size:
+            return None
+        data = f.read(_LENGTH.unpack(head)[0])
+    return pickle.loads(data)
+
+
+def _sendable(err: BaseException) -> BaseException:
+    """``err`` if it survives pickling, else a RuntimeError with its type and message."""
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:
+        return RuntimeError(f"{type(err).__name__}: {err}")
+
+
+def _serve(jobs: int, replies: int) -> None:
+    """The worker: warm up while the job arrives, draw it, reply, exit (never returns)."""
+    code = 0
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the job handles Ctrl-C and ends us
+        warm = threading.Thread(target=_warm_up, daemon=True)
+        warm.start()
+        job = _receive(jobs)
+        warm.join()
+        if job is not None:
+            report, out_dir = job
+            try:
+                reply: tuple[str, Any] = ("ok", [str(p) for p in write_figures(report, out_dir)])
+            except BaseException as err:
+                reply = ("error", _sendable(err))
+            _send(replies, reply)
+    except BaseException:
+        code = 1
+    finally:
+        os._exit(code)
+
+
+class FigureWorker:
+    """One report's figures, drawn in a process forked at construction (see the module
+    docstring). :meth:`submit` then :meth:`result`; :meth:`close` ends a worker not needed."""
+
+    def __init__(self) -> None:
+        self._pid: int | None = None
+        self._jobs = self._replies = -1
+        self._job: tuple[Report, Path] | None = None
+        if hasattr(os, "fork"):
+            self._fork()
+
+    def _fork(self) -> None:
+        jobs_r, jobs_w = os.pipe()
+        replies_r, replies_w = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            os.close(jobs_w)
+            os.close(replies_r)
+            _serve(jobs_r, replies_w)
+        os.close(jobs_r)
+        os.close(replies_w)
+        self._pid, self._jobs, self._replies = pid, jobs_w, replies_r
+
+    def submit(self, report: Report, out_dir: str | Path) -> None:
+        """Start drawing ``report``'s figures into ``out_dir`` (an existing folder)."""
+        self._job = (report, Path(out_dir))
+        if self._pid is None:
+            return
+        try:
+            _send(self._jobs, self._job)
+        except Exception:  # the worker is gone, or the report cannot travel: result() draws
+            self.close()
+
+    def result(self) -> list[Path]:
+        """The figures' paths once drawn; raises what drawing them raised."""
+        if self._job is None:
+            raise RuntimeError("FigureWorker.result() before submit()")
+        reply = _receive(self._replies) if self._pid is not None else None
+        self.close(finished=reply is not None)
+        if reply is None:
+            return write_figures(*self._job)
+        status, value = reply
+        if status == "error":
+            raise value
+        return [Path(p) for p in value]
+
+    def close(self, finished: bool = False) -> None:
+        """Reap the worker; one that has not ``finished`` (replied) is ended first, by its id
+        (it was started here)."""
+        if self._pid is None:
+            return
+        pid, self._pid = self._pid, None
+        for fd in (self._jobs, self._replies):
+            os.close(fd)
+        try:
+            if not finished:
+                os.kill(pid, signal.SIGTERM)
+            os.waitpid(pid, 0)
+        except (ChildProcessError, ProcessLookupError):
+            pass
