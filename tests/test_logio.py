@@ -321,6 +321,46 @@ def test_fast_odometry_decoder_reads_either_byte_order(frame: str) -> None:
         decode_odometry("r", _odometry_cdr("<", frame, "c", 0, pose)[:-300])
 
 
+def test_fast_odometry_decoder_reuses_a_layout_only_where_it_fits() -> None:
+    from vo_mrcl.cdr import decode_odometry
+
+    # Runs of one layout (all but the first message of a run take the kept layout), then
+    # frame ids and byte orders alternating (none does): each message reads its own fields.
+    frames = ("r/odom", "robot12/odom")
+    cases = [(order, frame, k) for order in "<>" for frame in frames for k in range(3)]
+    cases += [(order, frame, k) for k in range(3) for order in "<>" for frame in frames]
+    for order, frame, k in cases:
+        pose = (0.5 + k, -1.0 - k, 0.1 * k)
+        rec = decode_odometry("r", _odometry_cdr(order, frame, "base", 10**9 * k + 3, pose))
+        assert (rec.stamp_ns, rec.x_m, rec.y_m) == (10**9 * k + 3, 0.5 + k, -1.0 - k)
+        assert rec.yaw_rad == pytest.approx(0.1 * k, abs=1e-12)
+    good = _odometry_cdr("<", "r/odom", "base", 5, (1.0, 2.0, 0.3))
+    decode_odometry("r", good)  # the kept layout is this one's
+    with pytest.raises((struct.error, ValueError)):  # same layout, truncated
+        decode_odometry("r", good[:-8])
+    bad = good.replace(b"r/odom", b"r/\xffdom")  # same lengths, not UTF-8
+    with pytest.raises(UnicodeDecodeError):
+        decode_odometry("r", bad)
+
+
+def test_fast_pose_decoder_reuses_a_layout_only_where_it_fits() -> None:
+    from vo_mrcl.cdr import decode_pose_stamped
+
+    def pose_cdr(frame: str, x: float) -> bytes:
+        name = frame.encode() + b"\x00"
+        body = struct.pack("<iII", 1, 2, len(name)) + name
+        body += b"\x00" * (-len(body) % 8) + struct.pack("<7d", x, 2.0, 0.3, 0.0, 0.0, 0.0, 1.0)
+        return b"\x00\x01\x00\x00" + body
+
+    for k, frame in enumerate(["world", "world", "map", "world", "map"]):
+        rec = decode_pose_stamped("r", pose_cdr(frame, float(k)))
+        assert rec.stamp_ns == 10**9 + 2
+        assert rec.position_m == (float(k), 2.0, 0.3)
+        assert rec.quat_xyzw == (0.0, 0.0, 0.0, 1.0)
+    with pytest.raises((struct.error, ValueError)):
+        decode_pose_stamped("r", pose_cdr("map", 1.0)[:-1])
+
+
 def test_fast_encoders_write_the_bytes_the_generic_encoder_writes() -> None:
     from vo_mrcl import logio
     from vo_mrcl.cdr import encode_led, encode_odometry, encode_pose_stamped

@@ -83,17 +83,77 @@ def _header(data: bytes) -> tuple[_Layouts, int, int]:
     return lay, sec * 1_000_000_000 + nanosec, _string_end(data, length, 16)
 
 
+# A channel's messages have the same frame ids, so the same offsets: the decoders below keep
+# the last layout seen (per type and byte order) as one struct, and a message whose string
+# lengths and bytes match it takes one unpack. Any other goes field by field, and its layout
+# is kept for the next. Each string kept has been checked to be UTF-8.
+_UTF8_CHECKED: set[bytes] = set()
+_LAST_LAYOUT: dict[tuple[str, bool], tuple[tuple[int, ...], struct.Struct]] = {}
+
+
+def _checked(text: bytes) -> None:
+    """Remember ``text`` (a string with its NUL) as checked; at most a few per log."""
+    if len(_UTF8_CHECKED) < 1024:
+        _UTF8_CHECKED.add(text)
+
+
+def _odometry_layout(little: bool, lengths: tuple[int, ...]) -> struct.Struct:
+    """nav_msgs/Odometry from the stamp on, for frame ids of ``lengths`` bytes (with NUL):
+    stamp, frame id, child frame id, pose, twist (covariances skipped, but present)."""
+    n1, n2 = lengths
+    pad1 = -(12 + n1) % 4
+    pad2 = -(12 + n1 + pad1 + 4 + n2) % 8
+    return struct.Struct(("<" if little else ">") +
+                         f"iII{n1}s{pad1}xI{n2}s{pad2}x7d288x6d288x")
+
+
+def _pose_stamped_layout(little: bool, lengths: tuple[int, ...]) -> struct.Struct:
+    """geometry_msgs/PoseStamped from the stamp on, for a frame id of ``lengths[0]`` bytes."""
+    (n1,) = lengths
+    return struct.Struct(("<" if little else ">") + f"iII{n1}s{-(12 + n1) % 8}x7d")
+
+
+def _unpack_known(kind: str, data: bytes) -> tuple | None:
+    """The fields of ``data`` by the last layout of ``kind``, if it fits (else None)."""
+    if len(data) < 4:
+        return None
+    last = _LAST_LAYOUT.get((kind, bool(data[1] & 1)))
+    if last is None:
+        return None
+    lengths, layout = last
+    try:
+        v = layout.unpack_from(data, 4)
+    except struct.error:
+        return None
+    for k, n in enumerate(lengths):
+        if v[2 + 2 * k] != n or v[3 + 2 * k] not in _UTF8_CHECKED:
+            return None
+    return v
+
+
 def decode_odometry(robot: str, data: bytes) -> Odometry:
+    v = _unpack_known("odometry", data)
+    if v is not None:
+        x, y, _z, qx, qy, qz, qw = v[6:13]
+        return Odometry(robot, v[0] * 1_000_000_000 + v[1], x, y, yaw_of_quat(qx, qy, qz, qw),
+                        v[13], v[18])
     lay, stamp, pos = _header(data)
+    frame_end = pos
     pos = _align(pos, 4)
     (length,) = lay.u32.unpack_from(data, pos)
-    pos = _align(_string_end(data, length, pos + 4), 8)  # after child_frame_id
+    child_end = _string_end(data, length, pos + 4)
+    pos = _align(child_end, 8)  # after child_frame_id
     x, y, _z, qx, qy, qz, qw = lay.pose.unpack_from(data, pos)
     pos += 8 * (7 + 36)
-    v, _, _, _, _, w = lay.twist.unpack_from(data, pos)
+    v_mps, _, _, _, _, w = lay.twist.unpack_from(data, pos)
     if pos + 8 * (6 + 36) > len(data):
         raise ValueError("truncated Odometry")
-    return Odometry(robot, stamp, x, y, yaw_of_quat(qx, qy, qz, qw), v, w)
+    little = lay is _LITTLE
+    lengths = (frame_end - 16, length)
+    _checked(data[16:frame_end])
+    _checked(data[child_end - length:child_end])
+    _LAST_LAYOUT["odometry", little] = (lengths, _odometry_layout(little, lengths))
+    return Odometry(robot, stamp, x, y, yaw_of_quat(qx, qy, qz, qw), v_mps, w)
 
 
 def decode_led(robot: str, data: bytes) -> LedObservation:
@@ -107,8 +167,15 @@ def decode_led(robot: str, data: bytes) -> LedObservation:
 
 
 def decode_pose_stamped(robot: str, data: bytes) -> GroundTruth:
+    v = _unpack_known("pose_stamped", data)
+    if v is not None:
+        return GroundTruth(robot, v[0] * 1_000_000_000 + v[1], v[4:7], v[7:11])
     lay, stamp, pos = _header(data)
     x, y, z, qx, qy, qz, qw = lay.pose.unpack_from(data, _align(pos, 8))
+    little = lay is _LITTLE
+    _checked(data[16:pos])
+    _LAST_LAYOUT["pose_stamped", little] = ((pos - 16,), _pose_stamped_layout(little,
+                                                                             (pos - 16,)))
     return GroundTruth(robot, stamp, (x, y, z), (qx, qy, qz, qw))
 
 

@@ -377,35 +377,37 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     time_range = reader.time_range_ns()
     kinds = {Odometry, LedObservation, GroundTruth, Image, CameraInfo, StaticTransform}
     last_report = 0
+    isfinite = math.isfinite
     for count, record in enumerate(reader.records(kinds=kinds, robots=names)):
-        if isinstance(record, CameraInfo | StaticTransform):
+        kind = type(record)  # the high-rate kinds first
+        if kind is not Odometry and kind is not GroundTruth and \
+                isinstance(record, CameraInfo | StaticTransform):
             _check_calibration(record, scenario, reader.path)
             continue
         a = acc.get(record.robot)
         if a is None:
             continue
         _check_clock(a, record, reader.path)
-        if isinstance(record, Odometry):
-            pose = (record.x_m, record.y_m, record.yaw_rad)
-            if not all(map(math.isfinite, pose)):
+        if kind is Odometry:
+            x, y, yaw = record.x_m, record.y_m, record.yaw_rad
+            if not (isfinite(x) and isfinite(y) and isfinite(yaw)):
                 raise LogError(f"{reader.path}: /{record.robot}/odom at {record.stamp_ns} ns: "
                                "non-finite pose; fix the odometry source")
             a.odom_ns.append(record.stamp_ns)
-            a.odom.extend(pose)
-        elif isinstance(record, LedObservation):
-            if has_led[record.robot]:
-                a.frames.append(record.stamp_ns)
-                _add_led(a, record, scenario)
-        elif isinstance(record, Image):
-            if not has_led[record.robot]:
-                a.frames.append(record.stamp_ns)
-                assert detector is not None
-                for obs in detector(record.robot, record):
-                    _add_led(a, obs, scenario)
+            a.odom.extend((x, y, yaw))
         elif isinstance(record, GroundTruth):
             a.gt_ns.append(record.stamp_ns)
             position, q = record.position_m, record.quat_xyzw
             a.gt.extend((position[0], position[1], yaw_of_quat(*q)))
+        elif isinstance(record, LedObservation):
+            if has_led[record.robot]:
+                a.frames.append(record.stamp_ns)
+                _add_led(a, record, scenario)
+        elif isinstance(record, Image) and not has_led[record.robot]:
+            a.frames.append(record.stamp_ns)
+            assert detector is not None
+            for obs in detector(record.robot, record):
+                _add_led(a, obs, scenario)
         if progress is not None and time_range and count - last_report >= 2000:
             last_report = count
             span = max(1, time_range[1] - time_range[0])
