@@ -25,6 +25,7 @@ from vo_mrcl import health
 from vo_mrcl.ekf import solve_ekf
 from vo_mrcl.errors import EstimationError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
+from vo_mrcl.forked import Forked
 from vo_mrcl.geometry import FloatArray, interpolate_se2, world_covariances, wrap_angle
 from vo_mrcl.graph import (
     Problem,
@@ -52,6 +53,9 @@ CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odom
 # The graphs are chains of poses (a few joined at their first): sequential elimination avoids
 # a clique per pose, and takes about half of multifrontal's time per LM iteration.
 LINEAR_SOLVER = "SEQUENTIAL_CHOLESKY"
+# Trees of fewer poses compute their marginals in the process: a fork costs about 10 ms, the
+# marginals of 2,000 poses about 50 ms.
+FORK_MIN_POSES = 2000
 
 
 def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
@@ -187,24 +191,40 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
     values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
     poses = {r.name: sub.poses_from(values, r) for r in tree}
-    covs: dict[str, FloatArray] = {}
-    with_calibration = covariances and rounds > 0
-    if with_calibration or sub.installation.enabled:
-        Y, schur, _ = sub.calibration_system(graph, values, tree)
-        if sub.installation.enabled:
-            sub.report_installation(schur, tree)
-    if covariances:
-        t = time.perf_counter()
-        body = marginal_covariances(graph, values, tree)
-        if with_calibration:
-            extra = sub.calibration_covariances(Y, schur, tree)
-            body = {name: c + extra[name] for name, c in body.items()}
-        covs = {name: world_covariances(poses[name], c) for name, c in body.items()}
-        problem.info.setdefault("marginals_s", 0.0)
-        problem.info["marginals_s"] += time.perf_counter() - t
-        problem.info.setdefault("noise_scales", {}).update(
-            {name: {"led": s} for name, s in led_scales(sub, tree, values, body).items()})
+    covs = _finish(problem, sub, tree, graph, values, poses, covariances)
     return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
+
+
+def _finish(problem: Problem, sub: Problem, tree: list[RobotNodes],
+            graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+            poses: dict[str, FloatArray], covariances: bool) -> dict[str, FloatArray]:
+    """After the last solve: the installation's report and, with ``covariances``, each
+    robot's world covariances (the marginals plus the calibration's part) and LED noise
+    scales. The marginals go to the second core while the calibration system is made here."""
+    with_calibration = covariances and problem.solver.calibration_rounds > 0
+    marginals = Forked(marginal_covariances, graph, values, tree,
+                       in_child=sum(len(r.keys) for r in tree) >= FORK_MIN_POSES) \
+        if covariances else None
+    try:
+        if with_calibration or sub.installation.enabled:
+            Y, schur, _ = sub.calibration_system(graph, values, tree)
+            if sub.installation.enabled:
+                sub.report_installation(schur, tree)
+        if marginals is None:
+            return {}
+        t = time.perf_counter()  # what the covariances add after the calibration system
+        body = marginals.result()
+    finally:
+        if marginals is not None:
+            marginals.close()
+    if with_calibration:
+        extra = sub.calibration_covariances(Y, schur, tree)
+        body = {name: c + extra[name] for name, c in body.items()}
+    covs = {name: world_covariances(poses[name], c) for name, c in body.items()}
+    problem.info["marginals_s"] = problem.info.get("marginals_s", 0.0) + time.perf_counter() - t
+    problem.info.setdefault("noise_scales", {}).update(
+        {name: {"led": s} for name, s in led_scales(sub, tree, values, body).items()})
+    return covs
 
 
 class _IndeterminateError(Exception):

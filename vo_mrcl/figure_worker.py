@@ -12,16 +12,12 @@ them itself where ``os.fork`` is missing or the worker is gone.
 from __future__ import annotations
 
 import os
-import pickle
-import signal
-import struct
 import threading
 from pathlib import Path
 from typing import Any
 
+from vo_mrcl.forked import end_child, receive, send, sendable, start_child
 from vo_mrcl.report import Report, write_figures
-
-_LENGTH = struct.Struct(">Q")  # byte count before each pickled message on the pipes
 
 
 def _warm_up() -> None:
@@ -41,47 +37,22 @@ def _warm_up() -> None:
     fig.savefig(io.BytesIO(), format="png")
 
 
-def _send(fd: int, message: Any) -> None:
-    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-    with os.fdopen(os.dup(fd), "wb") as f:
-        f.write(_LENGTH.pack(len(data)) + data)
-
-
-def _receive(fd: int) -> Any:
-    """The next message on ``fd``; None at the end of the pipe (the other side is gone)."""
-    with os.fdopen(os.dup(fd), "rb") as f:
-        head = f.read(_LENGTH.size)
-        if len(head) < _LENGTH.size:
-            return None
-        data = f.read(_LENGTH.unpack(head)[0])
-    return pickle.loads(data)
-
-
-def _sendable(err: BaseException) -> BaseException:
-    """``err`` if it survives pickling, else a RuntimeError with its type and message."""
-    try:
-        pickle.loads(pickle.dumps(err))
-        return err
-    except Exception:
-        return RuntimeError(f"{type(err).__name__}: {err}")
-
-
 def _serve(jobs: int, replies: int) -> None:
     """The worker: warm up while the job arrives, draw it, reply, exit (never returns)."""
     code = 0
     try:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the job handles Ctrl-C and ends us
+        start_child()
         warm = threading.Thread(target=_warm_up, daemon=True)
         warm.start()
-        job = _receive(jobs)
+        job = receive(jobs)
         warm.join()
         if job is not None:
             report, out_dir = job
             try:
                 reply: tuple[str, Any] = ("ok", [str(p) for p in write_figures(report, out_dir)])
             except BaseException as err:
-                reply = ("error", _sendable(err))
-            _send(replies, reply)
+                reply = ("error", sendable(err))
+            send(replies, reply)
     except BaseException:
         code = 1
     finally:
@@ -117,7 +88,7 @@ class FigureWorker:
         if self._pid is None:
             return
         try:
-            _send(self._jobs, self._job)
+            send(self._jobs, self._job)
         except Exception:  # the worker is gone, or the report cannot travel: result() draws
             self.close()
 
@@ -125,7 +96,7 @@ class FigureWorker:
         """The figures' paths once drawn; raises what drawing them raised."""
         if self._job is None:
             raise RuntimeError("FigureWorker.result() before submit()")
-        reply = _receive(self._replies) if self._pid is not None else None
+        reply = receive(self._replies) if self._pid is not None else None
         self.close(finished=reply is not None)
         if reply is None:
             return write_figures(*self._job)
@@ -135,16 +106,10 @@ class FigureWorker:
         return [Path(p) for p in value]
 
     def close(self, finished: bool = False) -> None:
-        """Reap the worker; one that has not ``finished`` (replied) is ended first, by its id
-        (it was started here)."""
+        """Reap the worker (ending it first unless it ``finished``); twice is harmless."""
         if self._pid is None:
             return
         pid, self._pid = self._pid, None
         for fd in (self._jobs, self._replies):
             os.close(fd)
-        try:
-            if not finished:
-                os.kill(pid, signal.SIGTERM)
-            os.waitpid(pid, 0)
-        except (ChildProcessError, ProcessLookupError):
-            pass
+        end_child(pid, finished)
