@@ -108,7 +108,10 @@ def stage_times(path: Path) -> dict[str, float]:
     one after the other): start-up and imports (a fresh interpreter importing the CLI and the
     batch; matplotlib is counted with the figures), reading, the graph's seed (clock offsets,
     EKF forward pass, closed form), its LM solves, noise rounds, covariances and the rest of
-    the solve (gating, calibration, graphs), the report, the other outputs and the figures."""
+    the solve (gating, calibration, graphs), the report, the other outputs and the figures.
+    In ``vo-mrcl smooth`` the marginals are computed on the second core while the calibration
+    system is made (``covariances`` is what they add after it) and the figures are drawn by a
+    worker while the other outputs are written; here the figures are drawn after them."""
     from vo_mrcl.outputs import write_output_dir
     from vo_mrcl.report import build_report, write_figures
 

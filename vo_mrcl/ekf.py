@@ -176,7 +176,7 @@ def propagate_run(state: FloatArray, inc: FloatArray, q_sigma: FloatArray, P: Fl
         Phi = F @ Phi
         covs[j] = P
     states = np.empty((K, NS))
-    states[:, :3] = np.reshape(poses, (K, 3))
+    states[:, :3] = poses
     states[:, 2] = wrap_angle(states[:, 2])
     states[:, 3:] = state[3:]
     return states, covs, Phi

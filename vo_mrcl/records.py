@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from vo_mrcl.errors import LogError
@@ -58,6 +57,8 @@ class Image:
 
     def grey(self) -> np.ndarray:
         """The image as a (height, width) uint8 array."""
+        import cv2  # here: logs of LED observations never need it (and it is slow to import)
+
         where = f"/{self.robot}/camera/image_raw{'/compressed' if self.compressed else ''}"
         if self.compressed:
             fmt = self.encoding.lower()
@@ -100,6 +101,8 @@ class Image:
             h, w = grey.shape
             return Image(robot, stamp_ns, "mono8", np.ascontiguousarray(grey).tobytes(),
                          w, h, w, frame_id=frame)
+        import cv2
+
         ext = ".png" if compress == "png" else ".jpg"
         ok, buf = cv2.imencode(ext, grey)
         if not ok:
