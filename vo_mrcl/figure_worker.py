@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from vo_mrcl.forked import end_child, receive, send, sendable, start_child
+from vo_mrcl.forked import end_child, exit_child, receive, send, sendable, start_child
 from vo_mrcl.report import Report, write_figures
 
 
@@ -56,7 +56,7 @@ def _serve(jobs: int, replies: int) -> None:
     except BaseException:
         code = 1
     finally:
-        os._exit(code)
+        exit_child(code)
 
 
 class FigureWorker:

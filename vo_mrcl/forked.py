@@ -10,6 +10,7 @@ a lock another thread held at the fork stays held in the child's copies of the o
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import signal
@@ -54,6 +55,15 @@ def start_child() -> None:
     sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115 (lives as long as the child)
     sys.stderr = open(2, "w", closefd=False)  # noqa: SIM115
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def exit_child(code: int) -> None:
+    """End a forked child: what it wrote goes out, nothing of the parent's runs (at-exit
+    handlers, buffers it inherited)."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed pipe must not keep the child alive
+            stream.flush()
+    os._exit(code)
 
 
 def end_child(pid: int, finished: bool) -> None:
@@ -119,4 +129,4 @@ def _serve(replies: int, fn: Callable[..., Any], args: tuple) -> None:
     except BaseException:
         code = 1
     finally:
-        os._exit(code)
+        exit_child(code)
