@@ -47,6 +47,7 @@ from vo_mrcl.estimates import (
     format_tum,
     read_tum,
     write_text_atomic,
+    write_tum,
 )
 from vo_mrcl.figure_worker import FigureWorker
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
@@ -226,28 +227,29 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
                     ) -> None:
     everything = methods + ([online] if online is not None else [])
     primary = methods[0]
-    tum = _TumTexts(truth or {})
-    for name, result in primary.robots.items():
-        write_text_atomic(tmp / f"{name}.tum", tum.of(result.trajectory))
+    if truth:
+        (tmp / "ground_truth" / "full").mkdir(parents=True)
+        for name, tr in truth.items():
+            write_tum(tmp / "ground_truth" / "full" / f"{name}.tum", tr)
     for est, folder in zip(everything, folders, strict=True):
         d = tmp / "methods" / folder
         d.mkdir(parents=True)
         covs = {}
         for name, result in est.robots.items():
-            write_text_atomic(d / f"{name}.tum", tum.of(result.trajectory))
+            # The primary's files at the top are the same texts: formatted once.
+            text = format_tum(result.trajectory)
+            write_text_atomic(d / f"{name}.tum", text)
+            if est is primary:
+                write_text_atomic(tmp / f"{name}.tum", text)
             if result.trajectory.covariances is not None:
                 covs[name] = result.trajectory.covariances
             if truth and name in truth:
-                write_text_atomic(d / f"{name}.truth.tum", tum.truth_at(result.trajectory, name))
+                text = format_tum(truth_at_estimates(result.trajectory, truth[name]))
+                write_text_atomic(d / f"{name}.truth.tum", text)
+                if est is primary:
+                    write_text_atomic(tmp / "ground_truth" / f"{name}.tum", text)
         if covs:
             np.savez_compressed(d / "covariances.npz", **covs)
-    if truth:
-        (tmp / "ground_truth" / "full").mkdir(parents=True)
-        for name, tr in truth.items():
-            write_text_atomic(tmp / "ground_truth" / "full" / f"{name}.tum", tum.of(tr))
-            if name in primary.robots:
-                write_text_atomic(tmp / "ground_truth" / f"{name}.tum",
-                                  tum.truth_at(primary.robots[name].trajectory, name))
     # metadata
     meta = {
         "version": OUTPUT_VERSION,
@@ -268,32 +270,6 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
             write_figures(report, tmp)
         report_data["figures"] = [p.name for p in drawn]
     _write_json(tmp / REPORT_JSON, report_data)
-
-
-class _TumTexts:
-    """TUM texts of the trajectories written, each formatted once: the primary method's go
-    to the folder's top and to its method folder, with the same truth beside both. The
-    trajectories are held while their ids are keys."""
-
-    def __init__(self, truth: Mapping[str, Trajectory]) -> None:
-        self.truth = truth
-        self._held: list[Trajectory] = []
-        self._texts: dict[tuple[int, str], str] = {}
-
-    def of(self, trajectory: Trajectory) -> str:
-        return self._text((id(trajectory), ""), trajectory, lambda: trajectory)
-
-    def truth_at(self, estimate: Trajectory, robot: str) -> str:
-        """The text of :func:`truth_at_estimates` of ``estimate`` and ``robot``'s truth."""
-        return self._text((id(estimate), robot), estimate,
-                          lambda: truth_at_estimates(estimate, self.truth[robot]))
-
-    def _text(self, key: tuple[int, str], held: Trajectory,
-              make: Callable[[], Trajectory]) -> str:
-        if key not in self._texts:
-            self._held.append(held)
-            self._texts[key] = format_tum(make())
-        return self._texts[key]
 
 
 def truth_at_estimates(estimate: Trajectory, truth: Trajectory) -> Trajectory:
