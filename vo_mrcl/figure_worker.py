@@ -11,6 +11,7 @@ them itself where ``os.fork`` is missing or the worker is gone.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from pathlib import Path
@@ -22,7 +23,13 @@ from vo_mrcl.report import Report, write_figures
 
 def _warm_up() -> None:
     """Import matplotlib and draw a small figure: the fonts and the PNG writer load on first
-    use. A separate figure on the Agg canvas leaves no state behind."""
+    use. A separate figure on the Agg canvas leaves no state behind. A failure here is left
+    to the real drawing to report."""
+    with contextlib.suppress(Exception):
+        _draw_a_small_figure()
+
+
+def _draw_a_small_figure() -> None:
     import io
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
