@@ -1,7 +1,7 @@
 """Robustness benchmark: odometry that drifts metres between LEDs, excursions, dropouts.
 
     python tools/bench_robust.py --out DIR [--cache DIR] [--minutes 20] [--seed 1]
-        [--scenarios two,four] [--methods graph,online,ekf] [--speed RUNS]
+        [--scenarios two,four] [--methods graph,online,ekf] [--speed RUNS] [--baseline SRC]
 
 Logs: `vo-mrcl simulate` (detection-only) of graphs/robust_two_robot.toml (2 robots, 4 LEDs,
 6 x 4 m) and graphs/robust_four_robot.toml (4 robots, 6 LEDs, 8 x 6 m, relative poses chained
@@ -13,13 +13,15 @@ Per method and robot: mean / max horizontal error, status, rejected LED observat
 also the per-update latency. ``--speed RUNS``: the whole process (``vo-mrcl smooth LOG --out``:
 start-up, reading, estimate, report, figures and outputs) against one Levenberg-Marquardt solve
 of the same problem in GTSAM's built-in factors, interleaved, RUNS times each; medians and
-their ratio; then the seconds per stage of one more run (:func:`stage_times`). Writes
-OUT/bench_robust.json and .md (atomically) and prints the Markdown.
+their ratio (``--baseline SRC``: another checkout's whole process interleaved as well, e.g.
+the commit before a change); then the seconds per stage of one more run (:func:`stage_times`).
+Writes OUT/bench_robust.json and .md (atomically) and prints the Markdown.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -87,20 +89,36 @@ def run_methods(obs: Observations, methods: list[str]) -> dict[str, dict]:
     return results
 
 
-def whole_process_speed(path: Path, obs: Observations, runs: int) -> dict:
-    """Medians of ``runs`` interleaved whole-process smooths and C++ LM solves, and the ratio."""
-    whole, cpp = [], []
+def _smooth_seconds(path: Path, out: Path, source: Path | None = None) -> float:
+    """Wall time of one ``vo-mrcl smooth`` of ``path``: this checkout's, or that of the
+    source tree ``source`` (a folder holding ``vo_mrcl/``)."""
+    env = None if source is None else {**os.environ, "PYTHONPATH": str(source)}
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "vo_mrcl.cli", "smooth", str(path), "--out", str(out),
+                    "--force"], check=True, stdout=subprocess.DEVNULL, env=env,
+                   cwd=None if source is None else out.parent)
+    return time.perf_counter() - t
+
+
+def whole_process_speed(path: Path, obs: Observations, runs: int,
+                        baseline: Path | None = None) -> dict:
+    """Medians of ``runs`` interleaved whole-process smooths and C++ LM solves, and the ratio;
+    with ``baseline`` (another source tree), its smooths interleaved too."""
+    whole, cpp, base = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(runs):
-            t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "vo_mrcl.cli", "smooth", str(path), "--out",
-                            str(Path(tmp) / "out"), "--force"], check=True,
-                           stdout=subprocess.DEVNULL)
-            whole.append(time.perf_counter() - t)
+            whole.append(_smooth_seconds(path, Path(tmp) / "out"))
+            if baseline is not None:
+                base.append(_smooth_seconds(path, Path(tmp) / "baseline", baseline))
             cpp.append(cpp_graph_time(obs))
     w, c = float(np.median(whole)), float(np.median(cpp))
-    return {"whole_s": whole, "cpp_one_lm_s": cpp, "whole_median_s": w,
-            "cpp_median_s": c, "ratio": w / c}
+    out = {"whole_s": whole, "cpp_one_lm_s": cpp, "whole_median_s": w,
+           "cpp_median_s": c, "ratio": w / c}
+    if base:
+        b = float(np.median(base))
+        out.update(baseline=str(baseline), baseline_s=base, baseline_median_s=b,
+                   baseline_ratio=b / c)
+    return out
 
 
 def stage_times(path: Path) -> dict[str, float]:
@@ -164,6 +182,10 @@ def markdown(R: dict) -> str:
     for scen, sp in R.get("speed", {}).items():
         lines.append(f"| {scen} | whole process | {sp['whole_median_s']:.2f} s | C++ LM "
                      f"{sp['cpp_median_s']:.2f} s | ratio {sp['ratio']:.2f} | | | |")
+        if "baseline_median_s" in sp:
+            lines.append(f"| {scen} | baseline whole process | {sp['baseline_median_s']:.2f} s "
+                         f"| C++ LM {sp['cpp_median_s']:.2f} s | ratio "
+                         f"{sp['baseline_ratio']:.2f} | | | |")
         stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in sp["stages_s"].items())
         lines.append(f"| {scen} | stages (s) | {stages} | | | | | |")
     return "\n".join(lines) + "\n"
@@ -179,6 +201,9 @@ def main() -> None:
     ap.add_argument("--methods", default="graph,online,ekf")
     ap.add_argument("--speed", type=int, default=0, metavar="RUNS",
                     help="also time the whole process against one C++ LM solve, RUNS times")
+    ap.add_argument("--baseline", type=Path, default=None, metavar="SRC",
+                    help="with --speed: also time the whole process of the source tree SRC "
+                         "(a checkout holding vo_mrcl/), interleaved")
     args = ap.parse_args()
     cache = args.cache or args.out / "logs"
     cache.mkdir(parents=True, exist_ok=True)
@@ -189,7 +214,8 @@ def main() -> None:
         obs, _ = read_observations(path, resolve_scenario(path, None))
         R["scenarios"][name] = run_methods(obs, [m for m in args.methods.split(",") if m])
         if args.speed:
-            R.setdefault("speed", {})[name] = whole_process_speed(path, obs, args.speed)
+            R.setdefault("speed", {})[name] = whole_process_speed(path, obs, args.speed,
+                                                                  args.baseline)
             R["speed"][name]["stages_s"] = stage_times(path)
         print(f"{name}: done", file=sys.stderr)
     text = markdown(R)
