@@ -313,20 +313,25 @@ def online(
         "--fixed-lag", help="Smoothing window in seconds (default: the scenario's [solver] "
         "fixed_lag_s, 60); 0 keeps the whole history.")
     ] = None,
+    max_latency: Annotated[float | None, typer.Option(
+        "--max-latency", help="Seconds a message may arrive behind newer ones and still be "
+        "put in its place (default 0.5); later ones are dropped and counted.")
+    ] = None,
     scenario: ScenarioOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     no_figures: NoFigOpt = False,
 ) -> None:
-    """Estimate incrementally (iSAM2) in time order, as a live system would.
+    """Estimate incrementally, one message at a time in log order, as a live system would
+    (iSAM2 on a fixed-lag window; memory stays bounded on long logs).
 
     Example: vo-mrcl online run.mcap --out run_online --fixed-lag 30
     """
     from vo_mrcl import pipeline
 
     _run_estimation(lambda update: pipeline.online(
-        log, out_dir, fixed_lag_s=fixed_lag, scenario_path=scenario, overwrite=force,
-        figures=not no_figures, progress=update), as_json)
+        log, out_dir, fixed_lag_s=fixed_lag, max_latency_s=max_latency, scenario_path=scenario,
+        overwrite=force, figures=not no_figures, progress=update), as_json)
 
 
 @app.command()

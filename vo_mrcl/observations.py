@@ -518,22 +518,43 @@ def _check_odometry_jumps(robot: str, stamps_ns: NDArray[np.int64], poses: Float
 
 
 def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
+    usable = screen_led(obs, scenario, a)
+    if usable is not None:
+        a.leds.append(usable)
+
+
+def screen_led(obs: LedObservation, scenario: Scenario, counts: _Collector | LedCounts
+               ) -> LedObservation | None:
+    """The observation as an estimator may use it (unusable parts cleared: see
+    :func:`_sanitized`), or None when it is undecoded, not in the map or unusable; what was
+    wrong is counted in ``counts`` (any object with :class:`_Collector`'s counters)."""
     if obs.led_id == 0:
-        a.undecoded += 1
-        return
+        counts.undecoded += 1
+        return None
     led = scenario.leds.get(obs.led_id)
     if led is None:
-        a.unknown_ids += 1
-        return
-    obs = _sanitized(obs, scenario.robot(obs.robot).camera, a)
-    if obs is None:
-        a.non_finite += 1
-        return
-    world = np.asarray(obs.position_world_m, dtype=float)
+        counts.unknown_ids += 1
+        return None
+    clean = _sanitized(obs, scenario.robot(obs.robot).camera, counts)
+    if clean is None:
+        counts.non_finite += 1
+        return None
+    world = np.asarray(clean.position_world_m, dtype=float)
     if np.all(np.isfinite(world)) and np.linalg.norm(world - led.position_world_m) > \
             MAP_TOLERANCE_M:
-        a.map_mismatch += 1
-    a.leds.append(obs)
+        counts.map_mismatch += 1
+    return clean
+
+
+@dataclass
+class LedCounts:
+    """LED observations dropped or repaired by :func:`screen_led`, by cause."""
+
+    undecoded: int = 0
+    unknown_ids: int = 0
+    map_mismatch: int = 0
+    non_finite: int = 0
+    bad_covariance: int = 0
 
 
 def _valid_covariance(values: tuple[float, ...], n: int) -> bool:
@@ -564,7 +585,8 @@ def _valid_covariance(values: tuple[float, ...], n: int) -> bool:
     return f - c * c / a - e2 * e2 / d2 > 0
 
 
-def _sanitized(obs: LedObservation, camera: Camera, a: _Collector) -> LedObservation | None:
+def _sanitized(obs: LedObservation, camera: Camera, a: _Collector | LedCounts
+               ) -> LedObservation | None:
     """The observation with unusable parts cleared, or None if nothing usable is left.
 
     Pixels must be finite and inside the image (with one image of margin: a centroid can sit

@@ -269,7 +269,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                                            else CALIB_SIGMA_UNFITTED)
                     gates.propagate(r, z, s)
                 rows = led_rows[r.name].get(i, [])
-                ok, back = gates.test(r, rows, pred) if rows else ([], False)
+                ok, back = (gates.test(r, rows, pred, int(r.stamps_ns[i])) if rows
+                            else ([], False))
                 if back:
                     moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
                     jump_m = float(np.hypot(*(moved - pred)[:2]))
@@ -475,6 +476,14 @@ def _refit_calibration(problem: Problem, members: list[RobotNodes],
         hi = int(done[-1]) + 1
         lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
         wins.append((r, _window(r, lo, hi), latest[r.name][lo:hi]))
+    return fit_calibration(problem, wins, info)
+
+
+def fit_calibration(problem: Problem, wins: list[tuple[RobotNodes, RobotNodes, FloatArray]],
+                    info: dict[str, FloatArray]) -> list[str]:
+    """One calibration step on the windows ``wins`` (robot, its recent nodes as a robot of
+    their own, their estimates) fused into each robot's calibration (see
+    :func:`_refit_calibration`); returns the robots refitted."""
     if not wins:
         return []
     sub = Problem({w.name: w for _, w, _ in wins}, problem.noise, problem.solver,
@@ -580,9 +589,10 @@ class _Gates:
         passed = d2 <= self.problem.gate_threshold * scale
         return passed, passed & both
 
-    def test(self, r: RobotNodes, rows: list[int], pred: FloatArray) -> tuple[list[int], bool]:
-        """The LED rows of a node that pass the gate at its prediction ``pred``, and whether
-        they re-localize ``r`` (it was lost)."""
+    def test(self, r: RobotNodes, rows: list[int], pred: FloatArray, stamp_ns: int
+             ) -> tuple[list[int], bool]:
+        """The LED rows of a node at ``stamp_ns`` that pass the gate at its prediction
+        ``pred``, and whether they re-localize ``r`` (it was lost)."""
         idx = np.asarray(rows, np.int64)
         n = len(idx)
         passed, by_id = self._passes(r, idx, pred)
@@ -596,8 +606,7 @@ class _Gates:
             log = self.logs[r.name]
             if (self.streak[r.name] >= gating.LOST_AFTER_REJECTIONS and r.name in self.cov
                     and not log.lost):
-                log.lose(int(r.stamps_ns[r.leds.node[idx[0]]]),
-                         float(np.trace(self.cov[r.name][:2, :2])))
+                log.lose(stamp_ns, float(np.trace(self.cov[r.name][:2, :2])))
                 self.cov[r.name] = self.cov[r.name] + np.diag(np.square(gating.RELOCALIZE_SIGMA))
             return [], False
         ok = idx[passed]
@@ -605,8 +614,7 @@ class _Gates:
         back = log.lost
         if log.awaiting_confirmation and not back:
             miss = footprint_misses(r.leds, np.tile(pred, (len(ok), 1)), ok)
-            log.confirm(int(r.stamps_ns[r.leds.node[ok[0]]]), r.leds.led_world[ok, :2],
-                        np.hypot(*miss.T))
+            log.confirm(stamp_ns, r.leds.led_world[ok, :2], np.hypot(*miss.T))
         self.streak[r.name] = 0
         H = gating.numerical_jacobian(
             lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))

@@ -10,16 +10,19 @@ from __future__ import annotations
 
 import functools
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from vo_mrcl.errors import EstimationError, FrontEndError, LogError, ScenarioError
-from vo_mrcl.estimates import Estimates
+from vo_mrcl.estimates import Estimates, Trajectory
 from vo_mrcl.logio import LogReader
 from vo_mrcl.observations import Detector, Observations, collect
-from vo_mrcl.records import Image, LedObservation
+from vo_mrcl.records import GroundTruth, Image, LedObservation
 from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 
 if TYPE_CHECKING:
@@ -243,20 +246,21 @@ def report(dirs: list[Path], static: bool | None = None) -> Report:
 
 
 def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
-           scenario_path: Path | None = None, overwrite: bool = False, figures: bool = True,
+           max_latency_s: float | None = None, scenario_path: Path | None = None,
+           overwrite: bool = False, figures: bool = True,
            progress: ProgressFn | None = None) -> RunResult:
-    """Online job: iSAM2 (or a fixed-lag window) fed in time order; the smoothed estimate is the
-    primary, the filtered one (what was known at each time) goes beside it."""
-    import numpy as np
-
-    from vo_mrcl.online import run_online
-    from vo_mrcl.outputs import check_output_dir
+    """Online job: the log's messages fed one at a time, in log order, to the streaming
+    estimator (:mod:`vo_mrcl.streaming`); the smoothed estimate is the primary, the filtered
+    one (what was known at each time) goes beside it."""
+    from vo_mrcl.outputs import check_output_dir, write_output_dir
+    from vo_mrcl.streaming import DEFAULT_MAX_LATENCY_S
 
     check_output_dir(out_dir, [log_path], overwrite)
     scenario = resolve_scenario(log_path, scenario_path)
-    observations, warnings = read_observations(log_path, scenario, progress)
+    latency = DEFAULT_MAX_LATENCY_S if max_latency_s is None else max_latency_s
     try:
-        result = run_online(observations, fixed_lag_s=fixed_lag_s)
+        smoothed, filtered, truth, warnings = stream_log(log_path, scenario, fixed_lag_s,
+                                                          latency, progress)
     except RuntimeError as err:
         if "ndetermin" not in str(err):
             raise
@@ -265,22 +269,97 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
             f"{log_path}: online: the incremental system became indeterminate (GTSAM: "
             f"{str(err).strip().splitlines()[0]}); use `vo-mrcl smooth` for this log, or "
             "another --fixed-lag") from err
-    lat = result.latencies_s
-    if lat.size:
-        result.smoothed.info.update({
-            "latency_median_ms": float(np.median(lat) * 1e3),
-            "latency_p99_ms": float(np.percentile(lat, 99) * 1e3),
-            "updates": int(lat.size)})
+    info = smoothed.info
+    if "latency_p50_s" in info:
+        info.update({"latency_median_ms": info["latency_p50_s"] * 1e3,
+                     "latency_p99_ms": info["latency_p99_s"] * 1e3})
     settings = {"command": "online", "log": str(log_path), "fixed_lag_s": fixed_lag_s,
-                "scenario": scenario.source}
-    output = _write(out_dir, [result.smoothed], observations, scenario, log_path, settings,
-                    overwrite, figures, online=result.filtered)
-    line = _status_line(out_dir, [result.smoothed])
-    if lat.size:
-        line += (f"; {lat.size} updates, latency median "
-                 f"{result.smoothed.info['latency_median_ms']:.2f} ms, p99 "
-                 f"{result.smoothed.info['latency_p99_ms']:.2f} ms")
-    return RunResult(output, [result.smoothed, result.filtered], warnings, line)
+                "max_latency_s": latency, "scenario": scenario.source}
+    output = write_output_dir(out_dir, [smoothed], truth=truth, scenario=scenario,
+                              settings=settings, online=filtered, inputs=[log_path],
+                              overwrite=overwrite, figures=figures)
+    line = _status_line(out_dir, [smoothed])
+    if "latency_median_ms" in info:
+        line += (f"; {info['updates']} updates, latency median "
+                 f"{info['latency_median_ms']:.2f} ms, p99 {info['latency_p99_ms']:.2f} ms")
+    return RunResult(output, [smoothed, filtered], warnings, line)
+
+
+def stream_log(log_path: Path, scenario: Scenario, fixed_lag_s: float | None,
+                max_latency_s: float, progress: ProgressFn | None
+                ) -> tuple[Estimates, Estimates, dict[str, Trajectory], list[str]]:
+    """One pass over the log through the streaming estimator: (smoothed, filtered, ground
+    truth, warnings). Only the estimator's window and the output poses are held."""
+    from vo_mrcl.streaming import ClockCheck, OnlineRecorder, StreamingEstimator
+
+    with LogReader(log_path) as log:
+        topics = _estimator_topics(log, scenario)
+        estimator = StreamingEstimator(scenario, fixed_lag_s=fixed_lag_s,
+                                       max_latency_s=max_latency_s,
+                                       detector=image_detector(scenario, log_path))
+        recorder = OnlineRecorder(estimator)
+        truth = TruthRecorder()
+        clock = ClockCheck("log_time")
+        span = log.time_range_ns()
+        for count, (schema, channel, message) in enumerate(log.raw_messages(topics)):
+            for record in log.decode(schema, channel, message):
+                clock.add(channel.topic, record.stamp_ns, message.log_time)
+                if isinstance(record, GroundTruth):
+                    truth.add(record)
+                else:
+                    estimator.add(record)
+            recorder.take(estimator.take_outputs())
+            if progress is not None and span and count % 2000 == 0:
+                progress(min(1.0, (message.log_time - span[0]) / max(1, span[1] - span[0])))
+        estimator.finish()
+        recorder.take(estimator.take_outputs())
+        late = clock.warning(str(log_path))
+        warnings = [*scenario.warnings, *log.warnings, *([late] if late else []),
+                    *estimator.warnings(str(log_path))]
+    smoothed, filtered = recorder.estimates()
+    return smoothed, filtered, truth.trajectories(), warnings
+
+
+def _estimator_topics(log: LogReader, scenario: Scenario) -> list[str]:
+    """Each scenario robot's odometry, ground truth and LED topic (its images where it has
+    no LED topic), as :func:`vo_mrcl.observations.collect` reads them."""
+    present = {t.topic for t in log.topics()}
+    topics = []
+    for name in scenario.names:
+        if f"/{name}/odom" not in present:
+            raise LogError(f"{log.path}: required topic /{name}/odom is missing (robot "
+                           f"{name!r} of {scenario.source}); record it or remove the robot "
+                           "from the scenario")
+        topics += [t for t in (f"/{name}/odom", f"/{name}/ground_truth") if t in present]
+        if f"/{name}/led" in present:
+            topics.append(f"/{name}/led")
+        else:
+            topics += [t for t in (f"/{name}/camera/image_raw",
+                                   f"/{name}/camera/image_raw/compressed") if t in present]
+    return topics
+
+
+class TruthRecorder:
+    """Ground truth as it streams by, in flat arrays (for the report's accuracy only)."""
+
+    def __init__(self) -> None:
+        self.stamps: dict[str, array[int]] = {}
+        self.poses: dict[str, array[float]] = {}
+
+    def add(self, gt: GroundTruth) -> None:
+        self.stamps.setdefault(gt.robot, array("q")).append(gt.stamp_ns)
+        self.poses.setdefault(gt.robot, array("d")).extend(gt.pose.tolist())
+
+    def trajectories(self) -> dict[str, Trajectory]:
+        out = {}
+        for name, stamps in self.stamps.items():
+            t = np.frombuffer(stamps, np.int64)
+            P = np.frombuffer(self.poses[name], np.float64).reshape(-1, 3)
+            order = np.argsort(t, kind="stable")
+            t, P = t[order], P[order]
+            keep = np.concatenate([[True], np.diff(t) > 0])
+            out[name] = Trajectory(name, t[keep], P[keep].copy())
+        return out
 
 
 # Package data (pyproject's [tool.setuptools.package-data]), so every install can run the demo.
