@@ -4,9 +4,14 @@ Simulates (``vo-mrcl simulate``, moving protocol) a 2-robot detection-only log o
 ``--detection-minutes`` (default 60) and an image log of ``--image-minutes`` (default 10, the
 low-noise image settings of graphs/paper_two_robot_sample.toml), plus short versions of each
 (a tenth as long) to show that memory does not grow with log length beyond the outputs. Each
-log then goes through ``vo-mrcl smooth`` (graph, closed-form) and ``vo-mrcl online --fixed-lag
-3``, every job in its own process; the peak resident set size of each process comes from
-``os.wait4`` (per child, unlike RUSAGE_CHILDREN which keeps the maximum over all children).
+log then goes through ``vo-mrcl smooth`` (graph, closed-form) and ``vo-mrcl online`` (the
+streaming estimator, default fixed lag), every job in its own process; the peak resident set
+size of each process comes from ``os.wait4`` (per child, unlike RUSAGE_CHILDREN which keeps
+the maximum over all children).
+
+``--latency LOG...`` instead runs the default ``vo-mrcl online`` on each given log and prints
+its update latency (p50, p99) over the whole run and in its first and last minute (flat:
+last / first <= 1.5).
 
 ``--stages`` also runs each detection log's jobs stage by stage in one process (read, estimate,
 write; Linux: the peak of each stage from VmHWM, reset between stages) and prints the growth
@@ -15,6 +20,7 @@ from the short to the long log per pose (KiB/pose) of each stage.
     python tools/bench_load.py [--detection-minutes 60] [--image-minutes 10]
                                [--image-short-minutes M] [--skip-images] [--skip-detections]
                                [--stages] [--workdir DIR --reuse] [--out bench_out/load.json]
+    python tools/bench_load.py --latency LOG [LOG ...]
 """
 
 from __future__ import annotations
@@ -77,7 +83,7 @@ def stage_child(log: Path, method: str) -> None:
     from vo_mrcl.pipeline import estimate_timed, read_observations, resolve_scenario
 
     if method == "online":
-        from vo_mrcl.online import run_online
+        from vo_mrcl.pipeline import stream_log
     elif method == "graph":
         import vo_mrcl.batch  # noqa: F401 - its imports (GTSAM) are not the estimate's memory
     row: dict[str, object] = {"log": log.name, "method": method}
@@ -92,22 +98,27 @@ def stage_child(log: Path, method: str) -> None:
 
     scenario = resolve_scenario(log, None)
     mark("start")
-    observations, _ = read_observations(log, scenario)
-    mark("read")
     online = None
-    if method == "online":
-        result = run_online(observations, fixed_lag_s=3.0)
-        results, online = [result.smoothed], result.filtered
+    if method == "online":  # reading and estimating are one stream: all in "estimate"
+        mark("read")
+        smoothed, online, truth, _ = stream_log(log, scenario, None, 0.5, None)
+        results = [smoothed]
+        leds = 0
     else:
+        observations, _ = read_observations(log, scenario)
+        mark("read")
         results = [estimate_timed(observations, method)]
+        truth = observations.ground_truth
+        leds = sum(len(r.leds) for r in observations.robots.values())
     mark("estimate")
     with tempfile.TemporaryDirectory() as tmp:
-        write_output_dir(Path(tmp) / "out", results, truth=observations.ground_truth,
+        write_output_dir(Path(tmp) / "out", results, truth=truth,
                          scenario=scenario, settings={"command": "bench_load"}, online=online,
                          inputs=[log], figures=False)
         mark("write")
     row["poses"] = sum(len(r.trajectory) for r in results[0].robots.values())
-    row["leds"] = sum(len(r.leds) for r in observations.robots.values())
+    if leds:
+        row["leds"] = leds
     print(json.dumps(row), flush=True)
 
 
@@ -176,8 +187,8 @@ def bench_log(work: Path, name: str, scenario: Path, minutes: float, detections_
                          "--method", "graph", "--force", "--no-figures"],
         "smooth closed-form": ["smooth", str(log), "--out", str(work / f"{name}_cf"),
                                "--method", "closed-form", "--force", "--no-figures"],
-        "online --fixed-lag 3": ["online", str(log), "--out", str(work / f"{name}_online"),
-                                 "--fixed-lag", "3", "--force", "--no-figures"],
+        "online": ["online", str(log), "--out", str(work / f"{name}_online"), "--force",
+                   "--no-figures"],
     }
     for label, args in jobs.items():
         row = run_wait4(args, f"{name}: {label}")
@@ -188,6 +199,32 @@ def bench_log(work: Path, name: str, scenario: Path, minutes: float, detections_
         rows.append(row)
         print(json.dumps(row), flush=True)
     return rows
+
+
+def bench_latency(logs: list[Path], out: Path | None) -> None:
+    """--latency: the default ``vo-mrcl online`` on each log, its update latency overall and
+    in the first and last minute, from its estimates.json."""
+    rows = []
+    for log in logs:
+        with tempfile.TemporaryDirectory() as tmp:
+            run = run_wait4(["online", str(log), "--out", f"{tmp}/out", "--no-figures"],
+                            f"{log.name}: online")
+            if run["exit"] != 0:
+                raise SystemExit(f"{log}: online failed: {run.get('stderr')}")
+            info = json.loads(Path(f"{tmp}/out/estimates.json").read_text())["methods"][0]["info"]
+        ms = {k[:-2] + "_ms": round(v * 1e3, 3) for k, v in info.items()
+              if k.startswith("latency_") and k.endswith("_s")}
+        row = {"log": log.name, "updates": info["updates"], **ms,
+               "p50_last_over_first": round(ms["latency_last_minute_p50_ms"]
+                                            / ms["latency_first_minute_p50_ms"], 2),
+               "p99_last_over_first": round(ms["latency_last_minute_p99_ms"]
+                                            / ms["latency_first_minute_p99_ms"], 2),
+               "seconds": run["seconds"], "peak_rss_mib": run["peak_rss_mib"]}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rows, indent=2) + "\n")
 
 
 def main() -> None:
@@ -207,7 +244,12 @@ def main() -> None:
     parser.add_argument("--stage-child", nargs=2, metavar=("LOG", "METHOD"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=None, help="Also write the rows as JSON.")
+    parser.add_argument("--latency", type=Path, nargs="+", metavar="LOG",
+                        help="Only measure the default online's update latency on these logs.")
     args = parser.parse_args()
+    if args.latency:
+        bench_latency(args.latency, args.out)
+        return
     if args.stage_child:
         stage_child(Path(args.stage_child[0]), args.stage_child[1])
         return

@@ -1,17 +1,22 @@
-"""Peak memory of streaming a detection-only log: 6 minutes vs 60 minutes, same rates.
+"""Peak memory of ``vo-mrcl online`` (the streaming estimator, default fixed lag): 6 vs 60 minutes.
 
-Writes two logs (2 robots, odometry and ground truth at 30 Hz, one LED observation at 10 Hz),
-then reads each in a fresh process with ``LogReader.records()`` and reports the peak resident
-memory and the read rate. Flat memory means the 60-minute peak is close to the 6-minute one.
+Simulates two 2-robot detection-only logs of the paper's layout (moving protocol, odometry and
+ground truth at 30 Hz, LEDs at 10 Hz; ``vo-mrcl simulate``), then runs ``vo-mrcl online LOG
+--no-figures`` on each in its own process and reports its peak resident memory (``os.wait4``,
+the child's own) and wall time, and the same for a plain read of the log
+(``LogReader.records()``). Flat memory means the 60-minute peak is close to the 6-minute one
+(goal: <= 1.2x); what still grows is the output (about 100 bytes a pose and 50 a ground-truth
+sample, written at the end).
 
-    python tools/bench_memory.py [--out bench_out/memory.json]
+    python tools/bench_memory.py [--minutes 6 60] [--workdir DIR --reuse]
+                                 [--out bench_out/memory.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
+import os
 import resource
 import subprocess
 import sys
@@ -19,72 +24,72 @@ import tempfile
 import time
 from pathlib import Path
 
-ODOM_HZ = 30
-LED_HZ = 10
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "graphs" / "paper_two_robot.toml"
+CLI = [sys.executable, "-m", "vo_mrcl.cli", "--quiet"]
 
 
-def write_log(path: Path, minutes: float) -> int:
-    from vo_mrcl.logio import LogWriter
-    from vo_mrcl.records import GroundTruth, LedObservation, Odometry
-
-    count = 0
-    n = int(minutes * 60 * ODOM_HZ)
-    with LogWriter(path, overwrite=True) as log:
-        for i in range(n):
-            t = 1_000_000_000 + i * (1_000_000_000 // ODOM_HZ)
-            for k, robot in enumerate(("robot1", "robot2")):
-                a = 0.01 * i + k
-                log.write(Odometry(robot, t, math.cos(a), math.sin(a), a % 3.0, 0.1, 0.1))
-                log.write(GroundTruth(robot, t, (math.cos(a), math.sin(a), 0.0),
-                                      (0.0, 0.0, math.sin(a / 2), math.cos(a / 2))))
-                count += 2
-                if i % (ODOM_HZ // LED_HZ) == 0:
-                    log.write(LedObservation(robot, t, 2, (3.0, 0.8, 2.7), (0.1, 0.2, 2.5),
-                                             1000.0 + i % 7, 700.0, 90.0))
-                    count += 1
-    return count
+def run_child(args: list[str]) -> dict[str, object]:
+    """Run ``args``; its wall time, its own peak RSS (MiB) and the last line it printed."""
+    start = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as out:
+        proc = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        seconds = time.perf_counter() - start
+        out.seek(0)
+        lines = out.read().strip().splitlines()
+    code = os.waitstatus_to_exitcode(status)
+    if code != 0:
+        raise SystemExit(f"{' '.join(args)} failed ({code}):\n" + "\n".join(lines[-20:]))
+    return {"seconds": round(seconds, 2), "peak_rss_mib": round(usage.ru_maxrss / 1024, 1),
+            "line": (lines or [""])[-1][:300]}
 
 
 def read_log(path: str) -> None:
-    """Child process: stream every record, print peak RSS (MiB) and seconds as JSON."""
+    """Child process: stream every record, print the count as JSON."""
     from vo_mrcl.logio import LogReader
 
-    start = time.perf_counter()
-    n = 0
     with LogReader(path) as log:
-        for _ in log.records():
-            n += 1
-    elapsed = time.perf_counter() - start
-    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"records": n, "seconds": elapsed, "peak_rss_mib": peak_mib}))
+        n = sum(1 for _ in log.records())
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"records": n, "peak_rss_mib": peak}))
+
+
+def bench(work: Path, minutes: float, reuse: bool) -> dict[str, object]:
+    log = work / f"paper_moving_{minutes:g}min.mcap"
+    if not (reuse and log.is_file()):
+        run_child([*CLI, "simulate", str(SCENARIO), "--out", str(log), "--protocol", "moving",
+                   "--duration", str(minutes * 60), "--seed", "1", "--detections-only",
+                   "--force"])
+    read = run_child([sys.executable, __file__, "--read", str(log)])
+    online = run_child([*CLI, "online", str(log), "--out", str(work / f"online_{minutes:g}"),
+                        "--force", "--no-figures"])
+    row = {"minutes": minutes, "log_mib": round(log.stat().st_size / 2**20, 1),
+           "read_peak_mib": read["peak_rss_mib"], "read_s": read["seconds"],
+           "online_peak_mib": online["peak_rss_mib"], "online_s": online["seconds"],
+           "online_line": online["line"]}
+    print(f"{minutes:5g} min: log {row['log_mib']} MiB; read peak {row['read_peak_mib']} MiB "
+          f"({row['read_s']} s); online peak {row['online_peak_mib']} MiB "
+          f"({row['online_s']} s)", flush=True)
+    return row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench_out/memory.json"))
     parser.add_argument("--minutes", type=float, nargs=2, default=(6.0, 60.0))
+    parser.add_argument("--workdir", type=Path, help="Keep the logs and outputs here.")
+    parser.add_argument("--reuse", action="store_true", help="Reuse logs in --workdir.")
     args = parser.parse_args()
-    results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for minutes in args.minutes:
-            path = Path(tmp) / f"log_{minutes:g}min.mcap"
-            t0 = time.perf_counter()
-            messages = write_log(path, minutes)
-            write_s = time.perf_counter() - t0
-            out = subprocess.run([sys.executable, __file__, "--read", str(path)],
-                                 check=True, capture_output=True, text=True).stdout
-            row = {"minutes": minutes, "messages": messages,
-                   "file_mib": path.stat().st_size / 2**20, "write_s": write_s,
-                   **json.loads(out)}
-            row["records_per_s"] = row["records"] / row["seconds"]
-            results.append(row)
-            print(f"{minutes:5.0f} min: {messages} messages, {row['file_mib']:.1f} MiB, "
-                  f"read {row['seconds']:.1f} s ({row['records_per_s']:.0f} rec/s), "
-                  f"peak RSS {row['peak_rss_mib']:.1f} MiB")
-    ratio = results[-1]["peak_rss_mib"] / results[0]["peak_rss_mib"]
-    print(f"peak RSS ratio {args.minutes[1]:g} min / {args.minutes[0]:g} min: {ratio:.3f}")
+        work = args.workdir or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        rows = [bench(work, m, args.reuse) for m in args.minutes]
+    ratios = {k: rows[-1][k] / rows[0][k] for k in ("read_peak_mib", "online_peak_mib")}
+    print(f"peak RSS ratio {args.minutes[1]:g} / {args.minutes[0]:g} min: online "
+          f"{ratios['online_peak_mib']:.3f}, read {ratios['read_peak_mib']:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"runs": results, "peak_ratio": ratio}, indent=2))
+    args.out.write_text(json.dumps({"runs": rows, "peak_ratio": ratios}, indent=2))
 
 
 if __name__ == "__main__":

@@ -382,8 +382,8 @@ def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
     """The README's main job on the bundled sample: detect, every method, one report."""
     import tempfile
 
-    from vo_mrcl.online import run_online
     from vo_mrcl.outputs import check_output_dir
+    from vo_mrcl.streaming import run_streaming
 
     if not SAMPLE_LOG.is_file():
         raise ScenarioError(f"{SAMPLE_LOG}: the bundled sample log is missing; reinstall "
@@ -399,13 +399,13 @@ def demo(out_dir: Path, *, overwrite: bool = False, figures: bool = True,
     warnings = [*job.warnings, *warnings]
     results = [estimate_timed(observations, method) for method in METHODS]
     t0 = time.perf_counter()
-    on = run_online(observations)
-    on.smoothed.info.setdefault("total_s", time.perf_counter() - t0)
-    results.append(on.smoothed)
+    smoothed, filtered = run_streaming(observations)
+    smoothed.info.setdefault("total_s", time.perf_counter() - t0)
+    results.append(smoothed)
     settings = {"command": "demo", "log": str(SAMPLE_LOG), "methods": [*METHODS, "online"],
                 "scenario": scenario.source}
     output = _write(out_dir, results, observations, scenario, SAMPLE_LOG, settings,
-                    overwrite, figures, online=on.filtered)
+                    overwrite, figures, online=filtered)
     detected_line = job.line.replace(f"wrote {detected}", f"detected {SAMPLE_LOG.name}")
     return RunResult(output, results, warnings,
                      f"{detected_line}\n{_status_line(out_dir, results)}")

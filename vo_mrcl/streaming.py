@@ -611,6 +611,7 @@ class StreamingEstimator:
         if len(lat):
             out.update({"latency_p50_s": float(np.median(lat)),
                         "latency_p99_s": float(np.percentile(lat, 99))})
+            out.update(_first_and_last_minute(lat, np.asarray(self.update_stamps_ns)))
         return out
 
     # --- odometry calibration ---------------------------------------------------------------
@@ -751,6 +752,18 @@ def _restamped(obs: LedObservation, stamp_ns: int) -> LedObservation:
     from dataclasses import replace
 
     return replace(obs, stamp_ns=stamp_ns)
+
+
+def _first_and_last_minute(lat: FloatArray, stamps_ns: FloatArray) -> dict[str, float]:
+    """Update latency p50/p99 (s) in the first and the last minute of the run: flat means
+    the cost of an update does not grow with the run."""
+    out = {}
+    minute = 60_000_000_000
+    for name, sel in (("first", stamps_ns < stamps_ns[0] + minute),
+                      ("last", stamps_ns > stamps_ns[-1] - minute)):
+        out[f"latency_{name}_minute_p50_s"] = float(np.median(lat[sel]))
+        out[f"latency_{name}_minute_p99_s"] = float(np.percentile(lat[sel], 99))
+    return out
 
 
 def _triple(p: FloatArray) -> tuple[float, float, float]:
