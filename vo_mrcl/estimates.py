@@ -113,8 +113,24 @@ def write_text_atomic(path: str | Path, text: str) -> None:
                             "permissions") from err
 
 
+TUM_BLOCK = 4096  # poses formatted at a time: the text of a long run is never held whole
+
+
 def write_tum(path: str | Path, trajectory: Trajectory) -> None:
-    write_text_atomic(path, format_tum(trajectory))
+    """Write a TUM file via a temporary file and a rename, a block of poses at a time."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.partial")
+    t = trajectory
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            for start in range(0, len(t), TUM_BLOCK):
+                s = slice(start, start + TUM_BLOCK)
+                f.write(format_tum(Trajectory(t.robot, t.stamps_ns[s], t.poses[s], None, t.z_m)))
+        os.replace(tmp, p)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise LogWriteError(f"{p}: cannot write ({err.strerror}); check space and "
+                            "permissions") from err
 
 
 def read_tum(path: str | Path, robot: str = "") -> Trajectory:

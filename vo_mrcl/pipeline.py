@@ -355,10 +355,12 @@ class TruthRecorder:
         for name, stamps in self.stamps.items():
             t = np.frombuffer(stamps, np.int64)
             P = np.frombuffer(self.poses[name], np.float64).reshape(-1, 3)
-            order = np.argsort(t, kind="stable")
-            t, P = t[order], P[order]
-            keep = np.concatenate([[True], np.diff(t) > 0])
-            out[name] = Trajectory(name, t[keep], P[keep].copy())
+            if len(t) > 1 and not np.all(np.diff(t) > 0):  # else no copy: the log's order
+                order = np.argsort(t, kind="stable")
+                t, P = t[order], P[order]
+                keep = np.concatenate([[True], np.diff(t) > 0])
+                t, P = t[keep], P[keep]
+            out[name] = Trajectory(name, t, P)
         return out
 
 

@@ -37,6 +37,7 @@ from typing import Literal
 
 import gtsam
 import numpy as np
+from numpy.typing import NDArray
 
 from vo_mrcl import factors, health
 from vo_mrcl.batch import results_from
@@ -56,6 +57,7 @@ from vo_mrcl.graph import (
     Problem,
     RobotNodes,
     correct_increments,
+    footprint_residuals,
     led_measurements,
     seed_tree,
 )
@@ -150,6 +152,7 @@ class _Robot:
     newest_odom: tuple[int, FloatArray] | None = None  # newest received, for estimate()
     led_counts: LedCounts = field(default_factory=LedCounts)
     timing: RobotObservations | None = None  # the camera's pixel times (no data)
+    places: set[tuple[float, float]] = field(default_factory=set)  # LED positions seen
 
     @property
     def name(self) -> str:
@@ -183,8 +186,8 @@ class StreamingEstimator:
         self.live: set[str] = set()  # trees (root names) in the engine
         self.late: dict[str, int] = {}  # topic -> messages dropped as later than the latency
         self.duplicates = 0
-        self.latencies_s: list[float] = []
-        self.update_stamps_ns: list[int] = []
+        self.latencies_s = array("d")  # wall time of each engine update (8 bytes each)
+        self.update_stamps_ns = array("q")
         self.calibration_refit_s: list[float] = []
         self._heap: list[tuple[int, int, int, object]] = []
         self._seq = itertools.count()
@@ -197,6 +200,7 @@ class StreamingEstimator:
         period = solver.online_calibration_period_s
         self._calib_period_ns = round(period * 1e9) if period > 0 else 0
         self._next_calib_ns: int | None = None
+        self._next_try_ns: dict[str, int] = {}  # tree -> when to try to start it again
 
     # --- input ------------------------------------------------------------------------------
 
@@ -346,6 +350,8 @@ class StreamingEstimator:
         r.last_node_ns = stamp_ns
         r.nodes[node.index] = node
         r.waiting.append(node)
+        if len(node.leds) and len(r.places) < 2:
+            r.places.update(tuple(xy) for xy in np.round(node.leds.led_world[:, :2], 3).tolist())
         if node.index == 0:
             self.started.add(r.name)
             self._join_started()
@@ -404,16 +410,24 @@ class StreamingEstimator:
 
     def _try_start(self, root: str) -> None:
         """Start a tree once its joined robots have seen LEDs at two places: the first poses
-        come from aligning what they saw so far to the map (:func:`vo_mrcl.graph.seed_tree`)."""
+        come from aligning what they saw so far to the map (:func:`vo_mrcl.graph.seed_tree`),
+        and the LEDs whose footprints land within ``gate_distance_m`` of their LED there
+        must still cover two places. Tried again after a tenth of the time waited so far
+        (at least a second): the alignment looks at every waiting node."""
         members = [r for r in self.robots.values() if r.shell.root == root
                    and r.name in self.joined]
-        places = {tuple(np.round(n.leds.led_world[j, :2], 3)) for r in members
-                  for n in r.waiting for j in range(len(n.leds))}
-        if len(places) < 2:
+        now_ns = max(r.last_node_ns or 0 for r in members)
+        if len(set().union(*(r.places for r in members))) < 2 or \
+                now_ns < self._next_try_ns.get(root, now_ns):
             return
-        seeds = seed_tree([_as_robot_nodes(r, r.waiting) for r in members if r.waiting])
-        if not seeds:
+        first_ns = min(r.waiting[0].stamp_ns for r in members if r.waiting)
+        self._next_try_ns[root] = now_ns + max(1_000_000_000, (now_ns - first_ns) // 10)
+        waiting = {r.name: _as_robot_nodes(r, r.waiting) for r in members if r.waiting}
+        seeds = seed_tree(list(waiting.values()))
+        if not seeds or len(self._fitting_places(waiting, seeds)) < 2:
             return
+        for r in members:
+            r.shell.rejected = 0  # the engine's gate decides from here on
         graph = gtsam.NonlinearFactorGraph()
         for r in members:
             if r.ref is not None:
@@ -428,6 +442,19 @@ class StreamingEstimator:
         firsts = {r.name: seeds[r.name][0] for r in members if r.name in seeds}
         self.live.add(root)
         self._update(items, graph=graph, firsts=firsts, now_ns=items[-1][1].stamp_ns)
+
+    def _fitting_places(self, waiting: Mapping[str, RobotNodes],
+                        seeds: Mapping[str, FloatArray]) -> set[tuple[float, float]]:
+        """LED positions whose footprints land within ``gate_distance_m`` of them at the
+        seeds; each robot's others are counted as rejected (so far)."""
+        places: set[tuple[float, float]] = set()
+        for name, rn in waiting.items():
+            if name not in seeds or not len(rn.leds):
+                continue
+            ok = footprint_residuals(rn, seeds[name]) <= self.problem.solver.gate_distance_m
+            self.robots[name].shell.rejected = int(np.sum(~ok))
+            places.update(tuple(xy) for xy in np.round(rn.leds.led_world[ok, :2], 3).tolist())
+        return places
 
     def _update(self, items: list[tuple[_Robot, _Node]], *,
                 graph: gtsam.NonlinearFactorGraph | None = None,
@@ -587,6 +614,23 @@ class StreamingEstimator:
                            "position_world that disagrees with the map; the map is used")
         return out
 
+    def unlocalized_reason(self, robot: str) -> str:
+        """Why ``robot`` has no estimate (yet), naming the robots of its tree."""
+        r = self.robots[robot]
+        members = sorted(n for n, x in self.robots.items() if x.shell.root == r.shell.root)
+        places = set().union(*(self.robots[m].places for m in members))
+        if r.next_index == 0:
+            why = "no odometry message"
+        elif not places:
+            why = "no LED observation"
+        elif len(places) < 2:
+            why = "only one LED position seen (yaw about it is unobservable)"
+        elif robot not in self.joined:
+            why = f"its reference robot {r.ref} never started (no LED fix through the link)"
+        else:
+            why = "the LED footprints did not fix the odometry frame"
+        return f"{why} in robots {', '.join(members)}"
+
     def window_poses(self) -> int:
         """Poses in the engine's window now (all of them without a lag)."""
         if self.engine.lag is not None:
@@ -595,7 +639,7 @@ class StreamingEstimator:
 
     def info(self) -> dict[str, object]:
         """Counters and timings of the run so far, for ``Estimates.info``."""
-        lat = np.asarray(self.latencies_s)
+        lat = np.frombuffer(self.latencies_s, np.float64) if self.latencies_s else np.zeros(0)
         out: dict[str, object] = {
             "updates": len(lat), "fixed_lag_s": float(self.fixed_lag_s or 0.0),
             "max_latency_s": self.max_latency_ns * 1e-9,
@@ -611,7 +655,8 @@ class StreamingEstimator:
         if len(lat):
             out.update({"latency_p50_s": float(np.median(lat)),
                         "latency_p99_s": float(np.percentile(lat, 99))})
-            out.update(_first_and_last_minute(lat, np.asarray(self.update_stamps_ns)))
+            out.update(_first_and_last_minute(lat, np.frombuffer(self.update_stamps_ns,
+                                                                 np.int64)))
         return out
 
     # --- odometry calibration ---------------------------------------------------------------
@@ -754,7 +799,7 @@ def _restamped(obs: LedObservation, stamp_ns: int) -> LedObservation:
     return replace(obs, stamp_ns=stamp_ns)
 
 
-def _first_and_last_minute(lat: FloatArray, stamps_ns: FloatArray) -> dict[str, float]:
+def _first_and_last_minute(lat: FloatArray, stamps_ns: NDArray[np.int64]) -> dict[str, float]:
     """Update latency p50/p99 (s) in the first and the last minute of the run: flat means
     the cost of an update does not grow with the run."""
     out = {}
@@ -885,8 +930,7 @@ class OnlineRecorder:
                        rejected=shell.rejected)
         if not len(stamps):
             r.observable = False
-            r.reason = ("its tree never saw LEDs at two places, so the LED map never fixed "
-                        "this robot")
+            r.reason = self.estimator.unlocalized_reason(name)
             return r, None, None
         P = np.frombuffer(t.smoothed, np.float64).reshape(-1, 3).copy()
         f_nodes = np.frombuffer(t.filtered_node, np.int64)
