@@ -212,6 +212,10 @@ def bench_latency(logs: list[Path], out: Path | None) -> None:
             if run["exit"] != 0:
                 raise SystemExit(f"{log}: online failed: {run.get('stderr')}")
             info = json.loads(Path(f"{tmp}/out/estimates.json").read_text())["methods"][0]["info"]
+            report = json.loads(Path(f"{tmp}/out/report.json").read_text())["methods"]
+        mean_cm = {m["method"]: {name: round(r["stats"]["mean_m"] * 100, 2)
+                                 for name, r in m["robots"].items() if r.get("stats")}
+                   for m in report}
         ms = {k[:-2] + "_ms": round(v * 1e3, 3) for k, v in info.items()
               if k.startswith("latency_") and k.endswith("_s")}
         row = {"log": log.name, "updates": info["updates"], **ms,
@@ -219,7 +223,8 @@ def bench_latency(logs: list[Path], out: Path | None) -> None:
                                             / ms["latency_first_minute_p50_ms"], 2),
                "p99_last_over_first": round(ms["latency_last_minute_p99_ms"]
                                             / ms["latency_first_minute_p99_ms"], 2),
-               "seconds": run["seconds"], "peak_rss_mib": run["peak_rss_mib"]}
+               "seconds": run["seconds"], "peak_rss_mib": run["peak_rss_mib"],
+               "mean_cm": mean_cm}
         rows.append(row)
         print(json.dumps(row), flush=True)
     if out is not None:

@@ -379,7 +379,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     last_report = 0
     for count, record in enumerate(reader.records(kinds=kinds, robots=names)):
         if isinstance(record, CameraInfo | StaticTransform):
-            _check_calibration(record, scenario, reader.path)
+            check_calibration(record, scenario, reader.path)
             continue
         a = acc.get(record.robot)
         if a is None:
@@ -451,7 +451,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     return Observations(scenario, robots, truth, warnings, str(reader.path))
 
 
-def _check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
+def check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
                        path: object) -> None:
     """CameraInfo and /tf_static, when present, must agree with the scenario (the contract)."""
     names = scenario.names

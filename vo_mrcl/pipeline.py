@@ -20,9 +20,9 @@ import numpy as np
 
 from vo_mrcl.errors import EstimationError, FrontEndError, LogError, ScenarioError
 from vo_mrcl.estimates import Estimates, Trajectory
-from vo_mrcl.logio import LogReader
-from vo_mrcl.observations import Detector, Observations, collect
-from vo_mrcl.records import GroundTruth, Image, LedObservation
+from vo_mrcl.logio import TF_STATIC, LogReader
+from vo_mrcl.observations import Detector, Observations, check_calibration, collect
+from vo_mrcl.records import CameraInfo, GroundTruth, Image, LedObservation, StaticTransform
 from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 
 if TYPE_CHECKING:
@@ -306,6 +306,8 @@ def stream_log(log_path: Path, scenario: Scenario, fixed_lag_s: float | None,
                 clock.add(channel.topic, record.stamp_ns, message.log_time)
                 if isinstance(record, GroundTruth):
                     truth.add(record)
+                elif isinstance(record, CameraInfo | StaticTransform):
+                    check_calibration(record, scenario, log.path)
                 else:
                     estimator.add(record)
             recorder.take(estimator.take_outputs())
@@ -324,13 +326,14 @@ def _estimator_topics(log: LogReader, scenario: Scenario) -> list[str]:
     """Each scenario robot's odometry, ground truth and LED topic (its images where it has
     no LED topic), as :func:`vo_mrcl.observations.collect` reads them."""
     present = {t.topic for t in log.topics()}
-    topics = []
+    topics = [TF_STATIC] if TF_STATIC in present else []
     for name in scenario.names:
         if f"/{name}/odom" not in present:
             raise LogError(f"{log.path}: required topic /{name}/odom is missing (robot "
                            f"{name!r} of {scenario.source}); record it or remove the robot "
                            "from the scenario")
-        topics += [t for t in (f"/{name}/odom", f"/{name}/ground_truth") if t in present]
+        topics += [t for t in (f"/{name}/odom", f"/{name}/ground_truth",
+                               f"/{name}/camera/camera_info") if t in present]
         if f"/{name}/led" in present:
             topics.append(f"/{name}/led")
         else:

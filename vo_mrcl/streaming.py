@@ -403,8 +403,10 @@ class StreamingEstimator:
         graph.add(gtsam.BetweenFactorPose2(a.shell.key(ref_node.index), r.shell.key(0),
                                            gtsam.Pose2(*Z),
                                            gtsam.noiseModel.Gaussian.Covariance(cov)))
-        if not early:  # a late joiner is gated by the link's uncertainty, not by distance
-            self.gates.cov[r.name] = cov
+        if not early:  # a late joiner is gated by the link's and its reference's uncertainty
+            A = se2_adjoint(se2_inverse(Z))
+            P_a = self.gates.cov.get(a.name, np.zeros((3, 3)))
+            self.gates.cov[r.name] = cov + A @ P_a @ A.T
         assert ref_node.pose is not None
         return se2_compose(ref_node.pose, Z)
 
