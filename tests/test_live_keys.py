@@ -13,6 +13,7 @@ from vo_mrcl.ros2_keys import (
     Node,
     Qos,
     dds_type_name,
+    definitions_of_schema,
     gid_of,
     mangle,
     topic_key,
@@ -40,6 +41,8 @@ KNOWN_HASHES = {
         "d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47",
     "sensor_msgs/msg/CompressedImage":
         "15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a",
+    "diagnostic_msgs/msg/DiagnosticArray":
+        "5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e",
 }
 
 
@@ -50,6 +53,17 @@ def test_string_hash_is_the_design_documents():
 @pytest.mark.parametrize("ros_type", sorted(KNOWN_HASHES))
 def test_standard_message_hashes_match_ros2(ros_type: str):
     assert type_hash(ros_type) == "RIHS01_" + KNOWN_HASHES[ros_type]
+
+
+def test_hash_of_an_embedded_schema_is_the_hash_of_its_definitions():
+    from vo_mrcl.schemas import schema_text
+
+    for short in ("nav_msgs/Odometry", "tf2_msgs/TFMessage", "vo_mrcl_msgs/LedObservation"):
+        ros_type = short.replace("/", "/msg/")
+        embedded = definitions_of_schema(ros_type, schema_text(short))
+        assert type_hash(ros_type, embedded) == type_hash(ros_type)
+    with pytest.raises(ValueError, match="MSG"):
+        definitions_of_schema("a/msg/B", "int32 x\n" + "=" * 80 + "\nint32 y\n")
 
 
 def test_led_hash_follows_its_definition():

@@ -115,6 +115,20 @@ def type_description(short: str, definitions: Mapping[str, str] = DEFINITIONS
             "referenced_type_descriptions": [seen[k] for k in sorted(seen)]}
 
 
+def definitions_of_schema(ros_type: str, text: str) -> dict[str, str]:
+    """The definitions (short name -> text) in an MCAP ``ros2msg`` schema: the type's own text,
+    then each dependency after a ``====`` line and ``MSG: pkg/Name``. Hashing these gives the
+    hash of the type as the recorder knew it, which is what its publishers used."""
+    blocks = re.split(r"^=+\s*$", text, flags=re.MULTILINE)
+    out = {short_type_name(ros_type): blocks[0]}
+    for block in blocks[1:]:
+        head, _, body = block.strip("\n").partition("\n")
+        if not head.startswith("MSG:"):
+            raise ValueError(f"{ros_type}: schema block without its 'MSG: pkg/Name' line")
+        out[short_type_name(head[4:].strip())] = body
+    return out
+
+
 def type_hash(ros_type: str, definitions: Mapping[str, str] = DEFINITIONS) -> str:
     """RIHS01 hash of a message type, e.g. ``RIHS01_df66...`` for ``std_msgs/msg/String``.
 

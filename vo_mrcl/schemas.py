@@ -67,6 +67,15 @@ DEFINITIONS: dict[str, str] = {
         "string text\nstring mesh_resource\nvisualization_msgs/MeshFile mesh_file\n"
         "bool mesh_use_embedded_materials\n"
     ),
+    "diagnostic_msgs/KeyValue": "string key\nstring value\n",
+    "diagnostic_msgs/DiagnosticStatus": (
+        "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\n"
+        "byte level\nstring name\nstring message\nstring hardware_id\n"
+        "diagnostic_msgs/KeyValue[] values\n"
+    ),
+    "diagnostic_msgs/DiagnosticArray": (
+        "std_msgs/Header header\ndiagnostic_msgs/DiagnosticStatus[] status\n"
+    ),
     "visualization_msgs/UVCoordinate": "float32 u\nfloat32 v\n",
     "visualization_msgs/MeshFile": "string filename\nuint8[] data\n",
     "visualization_msgs/MarkerArray": "visualization_msgs/Marker[] markers\n",
