@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -447,6 +449,128 @@ def convert_mrclam(
         out.print(mrclam.format_summary(summary), highlight=False)
         out.print(f"wrote {out_path}" + (f" and {scenario_out}" if scenario_out else ""),
                   highlight=False)
+
+    _run(job)
+
+
+
+# --- live over Zenoh ---------------------------------------------------------------------------
+
+ConnectOpt = Annotated[list[str] | None, typer.Option(
+    "--connect", metavar="ENDPOINT", help="Zenoh endpoint to connect to, e.g. "
+    "tcp/10.0.0.5:7447 (repeatable).")]
+ListenOpt = Annotated[list[str] | None, typer.Option(
+    "--listen", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable); a "
+    "non-loopback address lets the network in.")]
+ZenohConfigOpt = Annotated[Path | None, typer.Option(
+    "--zenoh-config", help="Zenoh configuration (JSON5): TLS, authentication, access control. "
+    "--connect/--listen replace its endpoints.")]
+DomainOpt = Annotated[int, typer.Option(
+    "--domain-id", envvar="ROS_DOMAIN_ID", help="ROS 2 domain id of the keys.")]
+
+
+def _endpoints(given: list[str] | None, default: tuple[str, ...], config: Path | None
+               ) -> list[str]:
+    """The endpoints given, else the loopback default (none when a config file rules)."""
+    if given:
+        return list(given)
+    return [] if config is not None else list(default)
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGINT or SIGTERM, so a long-running command can finish its outputs."""
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@app.command()
+def play(
+    log: LogArg,
+    rate: Annotated[float, typer.Option(help="Speed, x real time.")] = 1.0,
+    robots: Annotated[str | None, typer.Option(
+        help="Robots to publish, e.g. robot1,robot2 [default: all].")] = None,
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    wait: Annotated[float, typer.Option(
+        help="Wait up to this many seconds for subscribers before starting.")] = 0.0,
+    domain_id: DomainOpt = 0,
+) -> None:
+    """Publish a log's robot topics onto Zenoh in real time, as rmw_zenoh does.
+
+    Connects to tcp/127.0.0.1:7447 (where `vo-mrcl live` listens) unless told otherwise.
+    Example: vo-mrcl play run.mcap --rate 2 --robots robot1,robot2
+    """
+    from vo_mrcl.play import play_log
+    from vo_mrcl.ros2_zenoh import DEFAULT_PLAY_CONNECT
+
+    def job() -> None:
+        with _stop_on_signals() as stop:
+            stats = play_log(
+                log, _endpoints(connect, DEFAULT_PLAY_CONNECT, zenoh_config), list(listen or []),
+                zenoh_config, rate=rate, robots=robots.split(",") if robots else None,
+                wait_s=wait, domain_id=domain_id, stop=stop, warn=_warn_one)
+        out.print(f"published {stats.total} messages on {len(stats.published)} topics in "
+                  f"{stats.duration_s:.1f} s (at worst {1000 * stats.max_lateness_s:.1f} ms "
+                  "behind schedule)", highlight=False)
+
+    _run(job)
+
+
+def _warn_one(text: str) -> None:
+    _say("warning:", "yellow", text)
+
+
+@app.command()
+def live(
+    scenario: Annotated[Path, typer.Option("--scenario", "-s", help="Scenario TOML.")],
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    record: Annotated[Path | None, typer.Option(
+        help="Write every message received and published to this MCAP.")] = None,
+    duration: Annotated[float | None, typer.Option(
+        help="Stop after this many seconds [default: at SIGINT/SIGTERM].")] = None,
+    no_estimator: Annotated[bool, typer.Option(
+        "--no-estimator", help="Check, record and report the inputs only.")] = False,
+    domain_id: DomainOpt = 0,
+    force: ForceOpt = False,
+) -> None:
+    """Estimate live: subscribe to each robot's /<robot>/odom and /<robot>/led over Zenoh and
+    publish /<robot>/estimate, /<robot>/path, /tf and /vo_mrcl/status.
+
+    Listens on tcp/127.0.0.1:7447 unless told otherwise; stops at Ctrl-C with the recording
+    complete. Example: vo-mrcl live --scenario graphs/paper.toml --record live.mcap
+    """
+    from vo_mrcl import live as live_mod
+    from vo_mrcl.ros2_zenoh import DEFAULT_LIVE_LISTEN, open_node
+    from vo_mrcl.scenario import load_scenario
+
+    def job() -> None:
+        scen = load_scenario(scenario)
+        estimator = None if no_estimator else live_mod.make_estimator(scen)
+        node = open_node("vo_mrcl_live", list(connect or []),
+                         _endpoints(listen, DEFAULT_LIVE_LISTEN, zenoh_config), zenoh_config,
+                         domain_id, _warn_one)
+        try:
+            with _stop_on_signals() as stop:
+                console.print("live: listening; Ctrl-C stops", highlight=False)
+                result = live_mod.run_live(scen, node, stop, record=record, overwrite=force,
+                                           estimator=estimator, duration_s=duration,
+                                           warn=_warn_one)
+        finally:
+            node.close()
+        for line in live_mod.summary_lines(result):
+            out.print(line, highlight=False)
+        if record is not None:
+            out.print(f"wrote {record}", highlight=False)
 
     _run(job)
 

@@ -144,10 +144,11 @@ def _strip(name: str) -> str:
 
 
 def topic_key(topic: str, ros_type: str, domain_id: int = 0,
-              definitions: Mapping[str, str] = DEFINITIONS) -> str:
-    """The key expression rmw_zenoh publishes ``topic`` (fully qualified) of ``ros_type`` on."""
+              definitions: Mapping[str, str] = DEFINITIONS, rihs01: str | None = None) -> str:
+    """The key expression rmw_zenoh publishes ``topic`` (fully qualified) of ``ros_type`` on;
+    ``rihs01`` gives the hash instead of computing it from ``definitions``."""
     return (f"{domain_id}/{_strip(topic)}/{dds_type_name(ros_type)}/"
-            f"{type_hash(ros_type, definitions)}")
+            f"{rihs01 or type_hash(ros_type, definitions)}")
 
 
 def mangle(name: str) -> str:
@@ -197,12 +198,13 @@ class Node:
         return self._prefix(self.node_id, "NN")
 
     def endpoint_token(self, kind: str, entity_id: int, topic: str, ros_type: str,
-                       qos: Qos, definitions: Mapping[str, str] = DEFINITIONS) -> str:
+                       qos: Qos, definitions: Mapping[str, str] = DEFINITIONS,
+                       rihs01: str | None = None) -> str:
         """Token of a publisher (``MP``) or subscription (``MS``) of this node on ``topic``."""
         if kind not in ("MP", "MS", "SS", "SC"):
             raise ValueError(f"entity kind {kind!r}: use MP, MS, SS or SC")
         return (f"{self._prefix(entity_id, kind)}/{mangle(topic)}/{dds_type_name(ros_type)}/"
-                f"{type_hash(ros_type, definitions)}/{qos.key()}")
+                f"{rihs01 or type_hash(ros_type, definitions)}/{qos.key()}")
 
 
 _ATTACHMENT = struct.Struct(f"<qqB{GID_SIZE}s")

@@ -1,0 +1,425 @@
+"""``vo-mrcl live``: the estimator on a live fleet, over Zenoh as ROS 2's ``rmw_zenoh`` does it.
+
+Each robot's ``/<robot>/odom`` and ``/<robot>/led`` arrive on Zenoh threads, which only queue
+them; one loop takes them in arrival order, one at a time: it drops duplicates (the same
+payload again), decodes (a malformed payload is counted and reported once per topic, never
+fatal), feeds the estimator, publishes ``/<robot>/estimate`` (PoseWithCovarianceStamped in
+``world``) after each odometry message, ``/tf`` (``world`` -> ``<robot>/odom``), each robot's
+recent ``/<robot>/path`` and a ``/vo_mrcl/status`` DiagnosticArray once a second, and writes
+every message received and published to the recording. Robots may fall silent (their status
+goes stale) and their publishers may restart (a new GID in the attachment; the status says so).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+from mcap_ros2._dynamic import serialize_dynamic
+
+from vo_mrcl.cdr import decode_led, decode_odometry, encode_path, encode_poses_with_covariance
+from vo_mrcl.errors import VoMrclError
+from vo_mrcl.geometry import se2_compose, se2_inverse, yaw_to_quat
+from vo_mrcl.logio import LogWriter
+from vo_mrcl.records import LedObservation, Odometry
+from vo_mrcl.ros2_keys import full_type_name
+from vo_mrcl.ros2_zenoh import LiveError, Received, RosNode, RosPublisher
+from vo_mrcl.scenario import Scenario
+from vo_mrcl.schemas import schema_text
+
+WORLD = "world"
+STATUS_TOPIC = "/vo_mrcl/status"
+INPUTS = {"odom": "nav_msgs/Odometry", "led": "vo_mrcl_msgs/LedObservation"}
+OK, WARN, STALE = 0, 1, 3  # diagnostic_msgs/DiagnosticStatus levels
+Warn = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """An estimator's answer for one robot: T_world_base at ``stamp_ns`` with the 3x3
+    covariance (row-major) of (x, y, yaw), and the robot's state (``ok``, ``degraded``, ...)."""
+
+    robot: str
+    stamp_ns: int
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    covariance: tuple[float, ...]
+    status: str = "ok"
+
+
+class Estimator(Protocol):
+    """What ``live`` needs of an estimator: messages one at a time, an estimate at any time."""
+
+    def add_odometry(self, odom: Odometry) -> None: ...
+
+    def add_led(self, obs: LedObservation) -> None: ...
+
+    def estimate(self, robot: str) -> PoseEstimate | None: ...
+
+
+@dataclass
+class LiveSettings:
+    stale_after_s: float = 2.0  # a robot with no message for this long is reported stale
+    status_period_s: float = 1.0  # status and paths are published this often
+    path_length: int = 600  # poses per /<robot>/path (the most recent ones)
+    stamp_warning_s: float = 0.5  # warn once when stamps and arrival differ by more than this
+    recent_payloads: int = 256  # per topic, for spotting duplicates
+    queue_size: int = 100_000  # samples waiting for the loop; beyond it they are dropped
+
+
+@dataclass
+class TopicHealth:
+    """Counts of one input topic."""
+
+    received: int = 0
+    malformed: int = 0
+    duplicates: int = 0
+    foreign: int = 0  # samples of another type or type hash on the topic
+    restarts: int = 0  # publisher GID changes
+    last_arrival_ns: int = 0
+    gid: bytes | None = None
+    recent: deque[int] = field(default_factory=deque)
+    recent_set: set[int] = field(default_factory=set)
+
+    def seen_before(self, payload: bytes, keep: int) -> bool:
+        """True if this exact payload came in recently; remembers it otherwise."""
+        digest = hash(payload)
+        if digest in self.recent_set:
+            return True
+        self.recent.append(digest)
+        self.recent_set.add(digest)
+        if len(self.recent) > keep:
+            self.recent_set.discard(self.recent.popleft())
+        return False
+
+
+@dataclass
+class RobotState:
+    """Per robot: its inputs' health, its latest odometry and estimates."""
+
+    topics: dict[str, TopicHealth] = field(
+        default_factory=lambda: {name: TopicHealth() for name in INPUTS})
+    last_odometry: Odometry | None = None
+    estimates: deque[PoseEstimate] = field(default_factory=deque)
+    events: list[str] = field(default_factory=list)  # since the last status
+    stamp_warned: bool = False
+
+    def last_arrival_ns(self) -> int:
+        return max(t.last_arrival_ns for t in self.topics.values())
+
+
+def _encoder(short: str) -> Callable[[dict], bytes]:
+    return serialize_dynamic(full_type_name(short), schema_text(short))[full_type_name(short)]
+
+
+def _header(stamp_ns: int, frame_id: str) -> dict:
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id}
+
+
+def _finite_odometry(odom: Odometry) -> bool:
+    return all(math.isfinite(v) for v in (odom.x_m, odom.y_m, odom.yaw_rad, odom.v_mps,
+                                          odom.w_radps)) and odom.stamp_ns > 0
+
+
+def _usable_led(obs: LedObservation) -> bool:
+    return obs.stamp_ns > 0 and (obs.has_pixels or all(
+        math.isfinite(v) for v in obs.position_camera_m))
+
+
+class Live:
+    """The receiving side: subscriptions, the one processing loop and the publications.
+
+    ``estimator`` None runs without estimates (inputs are still checked, recorded and
+    reported). ``recorder`` (a :class:`LogWriter`, closed by the caller) gets every message
+    received and published, by its header stamp."""
+
+    def __init__(self, node: RosNode, robots: list[str], estimator: Estimator | None = None,
+                 recorder: LogWriter | None = None, settings: LiveSettings | None = None,
+                 warn: Warn = lambda text: None) -> None:
+        self.node, self.robots, self.estimator = node, robots, estimator
+        self.recorder, self.settings, self.warn = recorder, settings or LiveSettings(), warn
+        self.state = {robot: RobotState() for robot in robots}
+        self.queue: queue.Queue[Received] = queue.Queue(self.settings.queue_size)
+        self.overflow = 0
+        self.latest_stamp_ns = 0  # the newest header stamp received
+        self._foreign: list[tuple[str, str]] = []  # appended on Zenoh threads
+        self._warned: set[str] = set()
+        self._encode_tf = _encoder("tf2_msgs/TFMessage")
+        self._encode_status = _encoder("diagnostic_msgs/DiagnosticArray")
+        self._publishers: dict[str, RosPublisher] = {}
+        for robot in robots:
+            for name, short in INPUTS.items():
+                node.subscribe(f"/{robot}/{name}", full_type_name(short), self._enqueue,
+                               self._on_foreign)
+            self._publisher(f"/{robot}/estimate", "geometry_msgs/PoseWithCovarianceStamped")
+            self._publisher(f"/{robot}/path", "nav_msgs/Path")
+        self._publisher("/tf", "tf2_msgs/TFMessage")
+        self._publisher(STATUS_TOPIC, "diagnostic_msgs/DiagnosticArray")
+
+    def _publisher(self, topic: str, short: str) -> None:
+        self._publishers[topic] = self.node.publisher(topic, full_type_name(short))
+
+    # -- Zenoh threads: queue only --
+
+    def _enqueue(self, sample: Received) -> None:
+        try:
+            self.queue.put_nowait(sample)
+        except queue.Full:
+            self.overflow += 1
+
+    def _on_foreign(self, topic: str, key: str) -> None:
+        self._foreign.append((topic, key))
+
+    # -- the loop --
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Process samples until ``stop`` is set (or ``duration_s`` has passed)."""
+        end = None if duration_s is None else time.monotonic() + duration_s
+        next_status = time.monotonic() + self.settings.status_period_s
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            try:
+                sample = self.queue.get(timeout=0.05)
+            except queue.Empty:
+                sample = None
+            if sample is not None:
+                self.handle(sample)
+            if time.monotonic() >= next_status:
+                next_status += self.settings.status_period_s
+                self.publish_periodic()
+        while True:  # what arrived before the stop is still processed
+            try:
+                self.handle(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        self.publish_periodic()
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.warn(text)
+
+    def handle(self, sample: Received) -> None:
+        """One received sample: deduplicate, decode, check, record, estimate, publish."""
+        robot, name = sample.topic[1:].split("/", 1)
+        health = self.state[robot].topics[name]
+        health.received += 1
+        health.last_arrival_ns = sample.arrival_ns
+        if health.seen_before(sample.payload, self.settings.recent_payloads):
+            health.duplicates += 1
+            return
+        self._check_publisher(robot, sample, health)
+        record = self._decode(robot, name, sample, health)
+        if record is None:
+            return
+        self._check_stamp(robot, record.stamp_ns, sample.arrival_ns)
+        self.latest_stamp_ns = max(self.latest_stamp_ns, record.stamp_ns)
+        if self.recorder is not None:
+            self.recorder.write_encoded(sample.topic, INPUTS[name], sample.payload,
+                                        record.stamp_ns)
+        if isinstance(record, Odometry):
+            self.state[robot].last_odometry = record
+            self._estimate(robot, lambda: self.estimator.add_odometry(record))
+            self._publish_estimate(robot)
+        else:
+            self._estimate(robot, lambda: self.estimator.add_led(record))
+
+    def _decode(self, robot: str, name: str, sample: Received, health: TopicHealth
+                ) -> Odometry | LedObservation | None:
+        try:
+            if name == "odom":
+                record = decode_odometry(robot, sample.payload)
+                ok = _finite_odometry(record)
+            else:
+                record = decode_led(robot, sample.payload)
+                ok = _usable_led(record)
+            if not ok:
+                raise ValueError("non-finite or missing values")
+        except Exception as err:  # bytes off the network: any failure to decode is malformed
+            health.malformed += 1
+            self._warn_once(f"malformed {sample.topic}",
+                            f"{sample.topic}: malformed {INPUTS[name]} payload of "
+                            f"{len(sample.payload)} bytes ({type(err).__name__}: {err}); it and "
+                            "any like it are dropped and counted in the status")
+            return None
+        return record
+
+    def _check_publisher(self, robot: str, sample: Received, health: TopicHealth) -> None:
+        if sample.attachment is None:
+            return
+        gid = sample.attachment.gid
+        if health.gid is not None and gid != health.gid:
+            health.restarts += 1
+            self.state[robot].events.append(f"{sample.topic} publisher restarted")
+        health.gid = gid
+
+    def _check_stamp(self, robot: str, stamp_ns: int, arrival_ns: int) -> None:
+        state = self.state[robot]
+        offset_s = (arrival_ns - stamp_ns) / 1e9
+        if not state.stamp_warned and abs(offset_s) > self.settings.stamp_warning_s:
+            state.stamp_warned = True
+            self.warn(f"/{robot}: messages arrive {offset_s:+.3f} s after their header.stamp "
+                      f"(more than {self.settings.stamp_warning_s} s): the robot's clock is "
+                      "off, the network is slow, or a replayed log kept its recorded stamps; "
+                      "estimates use header.stamp")
+
+    def _estimate(self, robot: str, feed: Callable[[], None]) -> None:
+        if self.estimator is None:
+            return
+        try:
+            feed()
+        except VoMrclError as err:
+            self._warn_once(f"estimator {robot}", f"/{robot}: the estimator refused a "
+                            f"message ({err}); later refusals are not reported")
+
+    # -- publications --
+
+    def _put(self, topic: str, short: str, payload: bytes, stamp_ns: int) -> None:
+        self._publishers[topic].put(payload)
+        if self.recorder is not None:
+            self.recorder.write_encoded(topic, short, payload, stamp_ns)
+
+    def _publish_estimate(self, robot: str) -> None:
+        """``/<robot>/estimate`` and ``/tf`` (world -> <robot>/odom at the estimate's time)."""
+        if self.estimator is None:
+            return
+        est = self.estimator.estimate(robot)
+        state = self.state[robot]
+        if est is None or (state.estimates and state.estimates[-1] == est):
+            return
+        state.estimates.append(est)
+        if len(state.estimates) > self.settings.path_length:
+            state.estimates.popleft()
+        cov3 = np.asarray(est.covariance, float).reshape(3, 3)
+        cov6 = np.zeros((6, 6))
+        ix = [0, 1, 5]  # x, y, yaw among (x, y, z, roll, pitch, yaw)
+        cov6[np.ix_(ix, ix)] = cov3
+        quat = yaw_to_quat(est.yaw_rad)
+        payload = encode_poses_with_covariance(
+            np.array([est.stamp_ns]), WORLD, np.array([[est.x_m, est.y_m, 0.0]]),
+            quat.reshape(1, 4), cov6.reshape(1, 36))[0]
+        self._put(f"/{robot}/estimate", "geometry_msgs/PoseWithCovarianceStamped", payload,
+                  est.stamp_ns)
+        odom = state.last_odometry
+        if odom is not None:
+            self._publish_tf(robot, est, odom)
+
+    def _publish_tf(self, robot: str, est: PoseEstimate, odom: Odometry) -> None:
+        T_world_odom = se2_compose([est.x_m, est.y_m, est.yaw_rad], se2_inverse(odom.pose))
+        q = yaw_to_quat(T_world_odom[2])
+        message = {"transforms": [{
+            "header": _header(est.stamp_ns, WORLD), "child_frame_id": f"{robot}/odom",
+            "transform": {
+                "translation": {"x": float(T_world_odom[0]), "y": float(T_world_odom[1]),
+                                "z": 0.0},
+                "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]),
+                             "w": float(q[3])}}}]}
+        self._put("/tf", "tf2_msgs/TFMessage", self._encode_tf(message), est.stamp_ns)
+
+    def publish_periodic(self) -> None:
+        """Every robot's path, then the status of all robots."""
+        for robot in self.robots:
+            self._publish_path(robot)
+        self._report_foreign()
+        now_ns = time.time_ns()
+        statuses = [self._robot_status(robot, now_ns) for robot in self.robots]
+        stamp_ns = self.latest_stamp_ns or now_ns  # the fleet's clock, as the estimates use
+        message = {"header": _header(stamp_ns, ""), "status": statuses}
+        self._put(STATUS_TOPIC, "diagnostic_msgs/DiagnosticArray",
+                  self._encode_status(message), stamp_ns)
+
+    def _publish_path(self, robot: str) -> None:
+        poses = self.state[robot].estimates
+        if not poses:
+            return
+        stamps = np.array([p.stamp_ns for p in poses], np.int64)
+        positions = np.array([[p.x_m, p.y_m, 0.0] for p in poses])
+        quats = yaw_to_quat(np.array([p.yaw_rad for p in poses]))
+        self._put(f"/{robot}/path", "nav_msgs/Path",
+                  encode_path(int(stamps[-1]), WORLD, stamps, positions, quats),
+                  int(stamps[-1]))
+
+    def _report_foreign(self) -> None:
+        while self._foreign:
+            topic, key = self._foreign.pop()
+            robot, name = topic[1:].split("/", 1)
+            self.state[robot].topics[name].foreign += 1
+            self._warn_once(f"foreign {topic}", (
+                f"{topic}: a publisher uses key {key}, not vo_mrcl's type or type hash "
+                f"({INPUTS[name]}); its message definition differs, so its samples are "
+                "ignored: publish the contract's definition"))
+
+    def _robot_status(self, robot: str, now_ns: int) -> dict:
+        """One DiagnosticStatus: level OK, WARN (problems since the last status) or STALE."""
+        state = self.state[robot]
+        last = state.last_arrival_ns()
+        age_s = (now_ns - last) / 1e9 if last else math.inf
+        est = state.estimates[-1] if state.estimates else None
+        problems = list(state.events)
+        state.events.clear()
+        level = OK
+        if age_s > self.settings.stale_after_s:
+            level, problems = STALE, [f"no message for {age_s:.1f} s", *problems]
+        elif problems:
+            level = WARN
+        values = {"estimate": est.status if est else "none",
+                  "last_message_age_s": f"{age_s:.3f}",
+                  "queue": str(self.queue.qsize()), "dropped_overload": str(self.overflow)}
+        for name, health in state.topics.items():
+            for counter in ("received", "malformed", "duplicates", "foreign", "restarts"):
+                values[f"{name}_{counter}"] = str(getattr(health, counter))
+        return {"level": level, "name": f"vo_mrcl/{robot}", "hardware_id": robot,
+                "message": "; ".join(problems) or "ok",
+                "values": [{"key": k, "value": v} for k, v in values.items()]}
+
+
+def summary_lines(live: Live) -> list[str]:
+    """One line per robot: what came in and what was wrong with it."""
+    lines = []
+    for robot, state in live.state.items():
+        parts = [f"{name} {h.received} received, {h.malformed} malformed, {h.duplicates} "
+                 f"duplicates" for name, h in state.topics.items()]
+        lines.append(f"/{robot}: " + "; ".join(parts) + f"; {len(state.estimates)} estimates "
+                     "kept")
+    if live.overflow:
+        lines.append(f"{live.overflow} samples dropped: the loop fell behind")
+    return lines
+
+
+def run_live(scenario: Scenario, node: RosNode, stop: threading.Event, *,
+             record: Path | None = None, overwrite: bool = False,
+             estimator: Estimator | None = None, duration_s: float | None = None,
+             settings: LiveSettings | None = None, warn: Warn = lambda text: None) -> Live:
+    """Run ``live`` on ``node`` for ``scenario``'s robots until ``stop`` (or ``duration_s``);
+    the recording (with the scenario embedded) is complete when this returns."""
+    robots = [r.name for r in scenario.robots]
+    writer = LogWriter(record, scenario.text, overwrite=overwrite) if record else None
+    try:
+        live = Live(node, robots, estimator, writer, settings, warn)
+        live.run(stop, duration_s)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    if writer is not None:
+        writer.close()
+    return live
+
+
+def make_estimator(scenario: Scenario) -> Estimator:
+    """The streaming estimator of :mod:`vo_mrcl.streaming` for ``scenario``'s fleet."""
+    try:
+        from vo_mrcl import streaming
+    except ImportError as err:
+        raise LiveError("this build has no streaming estimator (vo_mrcl.streaming); run "
+                        "`vo-mrcl live --no-estimator` to check and record the inputs") from err
+    return streaming.StreamingEstimator(scenario)  # type: ignore[return-value]
