@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from mcap_ros2._dynamic import generate_dynamic
 
 from vo_mrcl.cdr import encode_led, encode_odometry
 from vo_mrcl.geometry import se2_compose, yaw_to_quat
@@ -21,8 +20,7 @@ from vo_mrcl.live import STALE, WARN, Live, LiveSettings, PoseEstimate
 from vo_mrcl.logio import LogReader
 from vo_mrcl.records import LedObservation, Odometry
 from vo_mrcl.ros2_keys import Attachment, Node, Qos, topic_key
-from vo_mrcl.ros2_zenoh import LiveError, Received, RosNode, open_node, session_config
-from vo_mrcl.schemas import schema_text
+from vo_mrcl.ros2_zenoh import LiveError, Received, open_node, session_config
 
 
 def free_port() -> int:
@@ -38,11 +36,6 @@ def wait_until(condition, timeout_s: float = 10.0) -> bool:
             return False
         time.sleep(0.02)
     return True
-
-
-def decoder(short: str):
-    name = short.replace("/", "/msg/")
-    return generate_dynamic(name, schema_text(short))[name]
 
 
 def odom_payload(robot: str, stamp_ns: int, pose: tuple[float, float, float]) -> bytes:
@@ -72,7 +65,7 @@ def test_sessions_listen_only_where_told_without_multicast(tmp_path: Path):
     assert len(warnings) == 1 and "tcp/0.0.0.0:7447" in warnings[0] and "TLS" in warnings[0]
     bad = tmp_path / "zenoh.json5"
     bad.write_text("{ mode: ")
-    with pytest.raises(LiveError, match="zenoh.json5"):
+    with pytest.raises(LiveError, match=r"zenoh\.json5"):
         session_config([], [], bad)
 
 
