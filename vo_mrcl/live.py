@@ -112,6 +112,7 @@ class RobotState:
     estimates: deque[PoseEstimate] = field(default_factory=deque)
     events: list[str] = field(default_factory=list)  # since the last status
     stamp_warned: bool = False
+    status: str = "none"  # the estimator's word on the robot (ok, degraded, unlocalized)
 
     def last_arrival_ns(self) -> int:
         return max(t.last_arrival_ns for t in self.topics.values())
@@ -124,6 +125,19 @@ def _encoder(short: str) -> Callable[[dict], bytes]:
 def _header(stamp_ns: int, frame_id: str) -> dict:
     sec, nanosec = divmod(stamp_ns, 1_000_000_000)
     return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id}
+
+
+def _covariance6(covariance3: object) -> np.ndarray:
+    """The 6x6 (x, y, z, roll, pitch, yaw) covariance of a planar one; an unknown (NaN) one is
+    written as ROS does: -1 in the first element."""
+    cov3 = np.asarray(covariance3, float).reshape(3, 3)
+    cov6 = np.zeros((6, 6))
+    if not np.all(np.isfinite(cov3)):
+        cov6[0, 0] = -1.0
+        return cov6
+    ix = [0, 1, 5]
+    cov6[np.ix_(ix, ix)] = cov3
+    return cov6
 
 
 def _finite_odometry(odom: Odometry) -> bool:
@@ -294,16 +308,16 @@ class Live:
             return
         est = self.estimator.estimate(robot)
         state = self.state[robot]
-        if est is None or (state.estimates and state.estimates[-1] == est):
+        state.status = est.status if est is not None else "none"
+        if est is None or not all(math.isfinite(v) for v in (est.x_m, est.y_m, est.yaw_rad)):
+            return  # not localized yet: nothing to publish
+        if state.estimates and state.estimates[-1].stamp_ns == est.stamp_ns:
             return
         state.estimates.append(est)
         if len(state.estimates) > self.settings.path_length:
             state.estimates.popleft()
-        cov3 = np.asarray(est.covariance, float).reshape(3, 3)
-        cov6 = np.zeros((6, 6))
-        ix = [0, 1, 5]  # x, y, yaw among (x, y, z, roll, pitch, yaw)
-        cov6[np.ix_(ix, ix)] = cov3
         quat = yaw_to_quat(est.yaw_rad)
+        cov6 = _covariance6(est.covariance)
         payload = encode_poses_with_covariance(
             np.array([est.stamp_ns]), WORLD, np.array([[est.x_m, est.y_m, 0.0]]),
             quat.reshape(1, 4), cov6.reshape(1, 36))[0]
@@ -363,7 +377,6 @@ class Live:
         state = self.state[robot]
         last = state.last_arrival_ns()
         age_s = (now_ns - last) / 1e9 if last else math.inf
-        est = state.estimates[-1] if state.estimates else None
         problems = list(state.events)
         state.events.clear()
         level = OK
@@ -371,7 +384,7 @@ class Live:
             level, problems = STALE, [f"no message for {age_s:.1f} s", *problems]
         elif problems:
             level = WARN
-        values = {"estimate": est.status if est else "none",
+        values = {"estimate": state.status,
                   "last_message_age_s": f"{age_s:.3f}",
                   "queue": str(self.queue.qsize()), "dropped_overload": str(self.overflow)}
         for name, health in state.topics.items():
