@@ -204,3 +204,6 @@ def check_recording(path: Path, T_world_odom: np.ndarray) -> None:
     status = messages["/vo_mrcl/status"][-1].status
     values = {kv.key: kv.value for kv in status[0].values}
     assert values["odom_malformed"] == "3" and values["odom_duplicates"] == "1"
+    own = {kv.key: kv.value for kv in status[-1].values}
+    assert status[-1].name == "vo_mrcl/live" and own["dropped_overload"] == "0"
+    assert float(own["latency_p99_ms"]) >= float(own["latency_p50_ms"]) >= 0

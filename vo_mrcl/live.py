@@ -74,6 +74,7 @@ class LiveSettings:
     stamp_warning_s: float = 0.5  # warn once when stamps and arrival differ by more than this
     recent_payloads: int = 256  # per topic, for spotting duplicates
     queue_size: int = 100_000  # samples waiting for the loop; beyond it they are dropped
+    latency_window: int = 10_000  # the status's latency percentiles cover this many samples
 
 
 @dataclass
@@ -166,6 +167,7 @@ class Live:
         self.queue: queue.Queue[Received] = queue.Queue(self.settings.queue_size)
         self.overflow = 0
         self.latest_stamp_ns = 0  # the newest header stamp received
+        self.latencies_ns: deque[int] = deque(maxlen=self.settings.latency_window)
         self._foreign: list[tuple[str, str]] = []  # appended on Zenoh threads
         self._warned: set[str] = set()
         self._encode_tf = _encoder("tf2_msgs/TFMessage")
@@ -246,6 +248,8 @@ class Live:
             self._publish_estimate(robot)
         else:
             self._estimate(robot, lambda: self.estimator.add_led(record))
+        if sample.attachment is not None:  # publication (robot's clock) to handled (ours)
+            self.latencies_ns.append(time.time_ns() - sample.attachment.source_stamp_ns)
 
     def _decode(self, robot: str, name: str, sample: Received, health: TopicHealth
                 ) -> Odometry | LedObservation | None:
@@ -346,6 +350,7 @@ class Live:
         self._report_foreign()
         now_ns = time.time_ns()
         statuses = [self._robot_status(robot, now_ns) for robot in self.robots]
+        statuses.append(self._own_status())
         stamp_ns = self.latest_stamp_ns or now_ns  # the fleet's clock, as the estimates use
         message = {"header": _header(stamp_ns, ""), "status": statuses}
         self._put(STATUS_TOPIC, "diagnostic_msgs/DiagnosticArray",
@@ -372,6 +377,20 @@ class Live:
                 f"({INPUTS[name]}); its message definition differs, so its samples are "
                 "ignored: publish the contract's definition"))
 
+    def _own_status(self) -> dict:
+        """The loop's own DiagnosticStatus: its backlog, what it dropped, and the latency from
+        a sample's publication (its attachment's source time) to the end of its handling,
+        over the last ``latency_window`` samples (meaningful with synchronized clocks)."""
+        values = {"queue": str(self.queue.qsize()), "dropped_overload": str(self.overflow)}
+        if self.latencies_ns:
+            ms = np.percentile(np.fromiter(self.latencies_ns, np.int64), [50, 99]) / 1e6
+            values |= {"latency_p50_ms": f"{ms[0]:.3f}", "latency_p99_ms": f"{ms[1]:.3f}"}
+        level = WARN if self.overflow else OK
+        return {"level": level, "name": "vo_mrcl/live", "hardware_id": self.node.name,
+                "message": f"{self.overflow} samples dropped: the loop fell behind"
+                if self.overflow else "ok",
+                "values": [{"key": k, "value": v} for k, v in values.items()]}
+
     def _robot_status(self, robot: str, now_ns: int) -> dict:
         """One DiagnosticStatus: level OK, WARN (problems since the last status) or STALE."""
         state = self.state[robot]
@@ -384,9 +403,7 @@ class Live:
             level, problems = STALE, [f"no message for {age_s:.1f} s", *problems]
         elif problems:
             level = WARN
-        values = {"estimate": state.status,
-                  "last_message_age_s": f"{age_s:.3f}",
-                  "queue": str(self.queue.qsize()), "dropped_overload": str(self.overflow)}
+        values = {"estimate": state.status, "last_message_age_s": f"{age_s:.3f}"}
         for name, health in state.topics.items():
             for counter in ("received", "malformed", "duplicates", "foreign", "restarts"):
                 values[f"{name}_{counter}"] = str(getattr(health, counter))
