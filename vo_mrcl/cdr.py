@@ -222,3 +222,19 @@ def encode_path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions_m
     parts.append(_stamped(stamps_ns[:1], frame_id, values[:1], at).tobytes())
     parts.append(_stamped(stamps_ns[1:], frame_id, values[1:], 0).tobytes())
     return b"".join(parts)
+
+
+def encode_transforms(stamp_ns: int, parent_frame: str, transforms: list[tuple[str, tuple[
+        float, ...], tuple[float, ...]]]) -> bytes:
+    """``tf2_msgs/TFMessage`` of transforms (child frame, translation (3), quat_xyzw (4)), all
+    from ``parent_frame`` at ``stamp_ns``: the live /tf, at estimate rate."""
+    parts = [_ENCAPSULATION_LE, struct.pack("<I", len(transforms))]
+    n = 4
+    for child, translation, quat in transforms:
+        n = _pad_to(parts, n, 4)
+        n = _put_header(parts, n, stamp_ns, parent_frame)
+        n = _put_string(parts, n, child)
+        n = _pad_to(parts, n, 8)
+        parts.append(struct.pack("<7d", *translation, *quat))
+        n += 56
+    return b"".join(parts)

@@ -25,9 +25,15 @@ from typing import Protocol
 import numpy as np
 from mcap_ros2._dynamic import serialize_dynamic
 
-from vo_mrcl.cdr import decode_led, decode_odometry, encode_path, encode_poses_with_covariance
+from vo_mrcl.cdr import (
+    decode_led,
+    decode_odometry,
+    encode_path,
+    encode_poses_with_covariance,
+    encode_transforms,
+)
 from vo_mrcl.errors import VoMrclError
-from vo_mrcl.geometry import se2_compose, se2_inverse, yaw_to_quat
+from vo_mrcl.geometry import yaw_to_quat
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.records import LedObservation, Odometry
 from vo_mrcl.ros2_keys import full_type_name
@@ -128,6 +134,16 @@ def _header(stamp_ns: int, frame_id: str) -> dict:
     return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id}
 
 
+def _world_from_odom(T_world_base: tuple[float, float, float],
+                     T_odom_base: tuple[float, float, float]) -> tuple[float, float, float]:
+    """T_world_odom = T_world_base * T_odom_base^-1, in plain floats (once per estimate)."""
+    yaw = T_world_base[2] - T_odom_base[2]
+    c, s = math.cos(yaw), math.sin(yaw)
+    x = T_world_base[0] - (c * T_odom_base[0] - s * T_odom_base[1])
+    y = T_world_base[1] - (s * T_odom_base[0] + c * T_odom_base[1])
+    return x, y, math.atan2(math.sin(yaw), math.cos(yaw))
+
+
 def _covariance6(covariance3: object) -> np.ndarray:
     """The 6x6 (x, y, z, roll, pitch, yaw) covariance of a planar one; an unknown (NaN) one is
     written as ROS does: -1 in the first element."""
@@ -170,7 +186,6 @@ class Live:
         self.latencies_ns: deque[int] = deque(maxlen=self.settings.latency_window)
         self._foreign: list[tuple[str, str]] = []  # appended on Zenoh threads
         self._warned: set[str] = set()
-        self._encode_tf = _encoder("tf2_msgs/TFMessage")
         self._encode_status = _encoder("diagnostic_msgs/DiagnosticArray")
         self._publishers: dict[str, RosPublisher] = {}
         for robot in robots:
@@ -332,16 +347,12 @@ class Live:
             self._publish_tf(robot, est, odom)
 
     def _publish_tf(self, robot: str, est: PoseEstimate, odom: Odometry) -> None:
-        T_world_odom = se2_compose([est.x_m, est.y_m, est.yaw_rad], se2_inverse(odom.pose))
-        q = yaw_to_quat(T_world_odom[2])
-        message = {"transforms": [{
-            "header": _header(est.stamp_ns, WORLD), "child_frame_id": f"{robot}/odom",
-            "transform": {
-                "translation": {"x": float(T_world_odom[0]), "y": float(T_world_odom[1]),
-                                "z": 0.0},
-                "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]),
-                             "w": float(q[3])}}}]}
-        self._put("/tf", "tf2_msgs/TFMessage", self._encode_tf(message), est.stamp_ns)
+        x, y, yaw = _world_from_odom((est.x_m, est.y_m, est.yaw_rad),
+                                     (odom.x_m, odom.y_m, odom.yaw_rad))
+        quat = (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
+        self._put("/tf", "tf2_msgs/TFMessage",
+                  encode_transforms(est.stamp_ns, WORLD, [(f"{robot}/odom", (x, y, 0.0), quat)]),
+                  est.stamp_ns)
 
     def publish_periodic(self) -> None:
         """Every robot's path, then the status of all robots."""
