@@ -238,3 +238,15 @@ def encode_transforms(stamp_ns: int, parent_frame: str, transforms: list[tuple[s
         parts.append(struct.pack("<7d", *translation, *quat))
         n += 56
     return b"".join(parts)
+
+
+def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[float, ...],
+                                quat_xyzw: tuple[float, ...], covariance: tuple[float, ...]
+                                ) -> bytes:
+    """One ``geometry_msgs/PoseWithCovarianceStamped`` (row-major 6x6 ``covariance``): the
+    live estimate, once per odometry message (the batch encoder's arrays cost more for one)."""
+    parts = [_ENCAPSULATION_LE]
+    n = _put_header(parts, 0, stamp_ns, frame_id)
+    _pad_to(parts, n, 8)
+    parts.append(struct.pack("<43d", *position_m, *quat_xyzw, *covariance))
+    return b"".join(parts)

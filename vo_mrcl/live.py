@@ -29,7 +29,7 @@ from vo_mrcl.cdr import (
     decode_led,
     decode_odometry,
     encode_path,
-    encode_poses_with_covariance,
+    encode_pose_with_covariance,
     encode_transforms,
 )
 from vo_mrcl.errors import VoMrclError
@@ -144,17 +144,18 @@ def _world_from_odom(T_world_base: tuple[float, float, float],
     return x, y, math.atan2(math.sin(yaw), math.cos(yaw))
 
 
-def _covariance6(covariance3: object) -> np.ndarray:
-    """The 6x6 (x, y, z, roll, pitch, yaw) covariance of a planar one; an unknown (NaN) one is
-    written as ROS does: -1 in the first element."""
-    cov3 = np.asarray(covariance3, float).reshape(3, 3)
-    cov6 = np.zeros((6, 6))
-    if not np.all(np.isfinite(cov3)):
-        cov6[0, 0] = -1.0
-        return cov6
-    ix = [0, 1, 5]
-    cov6[np.ix_(ix, ix)] = cov3
-    return cov6
+def _covariance6(covariance3: object) -> tuple[float, ...]:
+    """The row-major 6x6 (x, y, z, roll, pitch, yaw) covariance of a planar one; an unknown
+    (NaN) one is written as ROS does: -1 in the first element."""
+    cov3 = [float(v) for v in np.ravel(covariance3)]
+    cov6 = [0.0] * 36
+    if not all(math.isfinite(v) for v in cov3):
+        cov6[0] = -1.0
+        return tuple(cov6)
+    for i, row in enumerate((0, 1, 5)):
+        for j, col in enumerate((0, 1, 5)):
+            cov6[6 * row + col] = cov3[3 * i + j]
+    return tuple(cov6)
 
 
 def _finite_odometry(odom: Odometry) -> bool:
@@ -335,11 +336,9 @@ class Live:
         state.estimates.append(est)
         if len(state.estimates) > self.settings.path_length:
             state.estimates.popleft()
-        quat = yaw_to_quat(est.yaw_rad)
-        cov6 = _covariance6(est.covariance)
-        payload = encode_poses_with_covariance(
-            np.array([est.stamp_ns]), WORLD, np.array([[est.x_m, est.y_m, 0.0]]),
-            quat.reshape(1, 4), cov6.reshape(1, 36))[0]
+        quat = (0.0, 0.0, math.sin(0.5 * est.yaw_rad), math.cos(0.5 * est.yaw_rad))
+        payload = encode_pose_with_covariance(est.stamp_ns, WORLD, (est.x_m, est.y_m, 0.0), quat,
+                                              _covariance6(est.covariance))
         self._put(f"/{robot}/estimate", "geometry_msgs/PoseWithCovarianceStamped", payload,
                   est.stamp_ns)
         odom = state.last_odometry
