@@ -22,7 +22,8 @@ from vo_mrcl.logio import LogReader
 from vo_mrcl.ros2_zenoh import Received, open_node
 from vo_mrcl.schemas import schema_text
 
-INPUT_TOPICS = ["/robot1/odom", "/robot2/odom", "/robot1/led", "/robot2/led"]
+INPUT_TOPICS = [f"/{robot}/{name}" for robot in ("robot1", "robot2")
+                for name in ("odom", "led", "ground_truth")]
 
 
 def free_port() -> int:

@@ -28,6 +28,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 from vo_mrcl.cdr import (
     decode_led,
     decode_odometry,
+    decode_pose_stamped,
     encode_path,
     encode_pose_with_covariance,
     encode_transforms,
@@ -35,7 +36,7 @@ from vo_mrcl.cdr import (
 from vo_mrcl.errors import VoMrclError
 from vo_mrcl.geometry import yaw_to_quat
 from vo_mrcl.logio import LogWriter
-from vo_mrcl.records import LedObservation, Odometry
+from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.ros2_keys import full_type_name
 from vo_mrcl.ros2_zenoh import LiveError, Received, RosNode, RosPublisher
 from vo_mrcl.scenario import Scenario
@@ -43,7 +44,10 @@ from vo_mrcl.schemas import schema_text
 
 WORLD = "world"
 STATUS_TOPIC = "/vo_mrcl/status"
-INPUTS = {"odom": "nav_msgs/Odometry", "led": "vo_mrcl_msgs/LedObservation"}
+# What live subscribes to per robot; ground truth (when a simulation or a motion-capture system
+# publishes it) is only recorded, so that `vo-mrcl smooth` can score the recording.
+INPUTS = {"odom": "nav_msgs/Odometry", "led": "vo_mrcl_msgs/LedObservation",
+          "ground_truth": "geometry_msgs/PoseStamped"}
 OK, WARN, STALE = 0, 1, 3  # diagnostic_msgs/DiagnosticStatus levels
 Warn = Callable[[str], None]
 
@@ -262,20 +266,23 @@ class Live:
             self.state[robot].last_odometry = record
             self._estimate(robot, lambda: self.estimator.add_odometry(record))
             self._publish_estimate(robot)
-        else:
+        elif isinstance(record, LedObservation):
             self._estimate(robot, lambda: self.estimator.add_led(record))
         if sample.attachment is not None:  # publication (robot's clock) to handled (ours)
             self.latencies_ns.append(time.time_ns() - sample.attachment.source_stamp_ns)
 
     def _decode(self, robot: str, name: str, sample: Received, health: TopicHealth
-                ) -> Odometry | LedObservation | None:
+                ) -> Odometry | LedObservation | GroundTruth | None:
         try:
             if name == "odom":
                 record = decode_odometry(robot, sample.payload)
                 ok = _finite_odometry(record)
-            else:
+            elif name == "led":
                 record = decode_led(robot, sample.payload)
                 ok = _usable_led(record)
+            else:
+                record = decode_pose_stamped(robot, sample.payload)
+                ok = record.stamp_ns > 0
             if not ok:
                 raise ValueError("non-finite or missing values")
         except Exception as err:  # bytes off the network: any failure to decode is malformed
