@@ -195,3 +195,81 @@ def test_tls_session_exchanges_messages_and_a_stranger_gets_nothing(tmp_path: Pa
     finally:
         for node in (plain, stranger, robot, base):
             node.close()
+
+
+# --- estimates ----------------------------------------------------------------------------------
+
+
+def estimates_of(received: list[Received]) -> dict[int, tuple[float, float]]:
+    """stamp -> (x, y) of PoseWithCovarianceStamped payloads."""
+    name = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    decode = generate_dynamic(name, schema_text("geometry_msgs/PoseWithCovarianceStamped"))[name]
+    out = {}
+    for sample in received:
+        m = decode(sample.payload)
+        out[m.header.stamp.sec * 10**9 + m.header.stamp.nanosec] = (
+            m.pose.pose.position.x, m.pose.pose.position.y)
+    return out
+
+
+def test_live_estimates_match_the_streaming_estimator_and_online(tmp_path: Path,
+                                                                 small_log: Path):
+    import numpy as np
+
+    from vo_mrcl.pipeline import online
+    from vo_mrcl.records import LedObservation, Odometry
+    from vo_mrcl.scenario import load_scenario
+    from vo_mrcl.streaming import StreamingEstimator
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    live = subprocess.Popen(cli("live", "--scenario", str(PAPER_SCENARIO), "--listen", endpoint),
+                            env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    got: dict[str, list[Received]] = {"robot1": [], "robot2": []}
+    try:
+        listener = open_node("test_listener", [endpoint], [], None)
+        for robot, samples in got.items():
+            listener.subscribe(f"/{robot}/estimate",
+                               "geometry_msgs/msg/PoseWithCovarianceStamped", samples.append)
+        statuses: list[Received] = []
+        listener.subscribe("/vo_mrcl/status", "diagnostic_msgs/msg/DiagnosticArray",
+                           statuses.append)
+        assert wait_until(lambda: statuses, 30), "live never published a status"
+        play = subprocess.run(cli("play", str(small_log), "--connect", endpoint, "--wait", "20"),
+                              env=env(), capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        time.sleep(1.0)
+        listener.close()
+    finally:
+        live.send_signal(signal.SIGINT)
+        _, err = live.communicate(timeout=30)
+    assert live.returncode == 0, err
+    # The same messages in log order through the same estimator, in this process.
+    offline = StreamingEstimator(load_scenario(PAPER_SCENARIO))
+    expected: dict[str, dict[int, tuple[float, float]]] = {"robot1": {}, "robot2": {}}
+    with LogReader(small_log) as reader:
+        for record in reader.records(kinds={Odometry, LedObservation}):
+            offline.add(record)
+            if isinstance(record, Odometry):
+                e = offline.estimate(record.robot)
+                if np.isfinite(e.x_m):
+                    expected[record.robot][e.stamp_ns] = (e.x_m, e.y_m)
+    run = online(small_log, tmp_path / "online", figures=False)
+    assert run is not None
+    for robot in ("robot1", "robot2"):
+        live_xy = estimates_of(got[robot])
+        assert len(live_xy) > 0.8 * len(expected[robot]) > 0
+        common = sorted(set(live_xy) & set(expected[robot]))
+        assert len(common) > 0.8 * len(live_xy)
+        gap = [np.hypot(*np.subtract(live_xy[t], expected[robot][t])) for t in common]
+        assert max(gap) < 0.01, f"{robot}: live differs from the estimator by {max(gap):.4f} m"
+        # Beside `vo-mrcl online`'s filtered estimate at its node times (within live's span).
+        tum = np.loadtxt(tmp_path / "online" / "methods" / "online-filtered" / f"{robot}.tum")
+        stamps = np.array(sorted(live_xy), float)
+        xy = np.array([live_xy[t] for t in sorted(live_xy)])
+        t_node = tum[:, 0] * 1e9
+        inside = (t_node >= stamps[0]) & (t_node <= stamps[-1])
+        assert inside.sum() > 10
+        dx = np.interp(t_node[inside], stamps, xy[:, 0]) - tum[inside, 1]
+        dy = np.interp(t_node[inside], stamps, xy[:, 1]) - tum[inside, 2]
+        assert np.max(np.hypot(dx, dy)) < 0.01
