@@ -12,8 +12,9 @@ an estimate stamped like it; the end-to-end latency is the estimate's arrival he
 odometry message's publication (one clock: same machine). Without an estimator
 (``--no-estimator``, or a build without vo_mrcl.streaming) there are no estimates, and the
 figure reported is live's own publication-to-handled latency from its status.
-"Nothing dropped": every message published was received by live (its status counts) and the
-loop dropped nothing. Writes OUT/bench_live.json and OUT/bench_live.md.
+"Nothing dropped": every message published was handled by live (its status counts, once its
+queue has drained after the play) and the loop dropped nothing. Writes OUT/bench_live.json and
+OUT/bench_live.md.
 """
 
 from __future__ import annotations
@@ -110,6 +111,26 @@ def listen(node: RosNode, robots: list[str]) -> tuple[dict[str, list[tuple[int, 
     return estimates, statuses
 
 
+def drained(statuses: list[Received], published: int, timeout_s: float
+            ) -> dict[str, dict[str, str]]:
+    """The first status after the play in which live has handled every message published and
+    its queue is empty (or the last one within ``timeout_s``)."""
+    seen = len(statuses)
+    deadline = time.monotonic() + timeout_s
+    status: dict[str, dict[str, str]] = {}
+    while time.monotonic() < deadline:
+        if len(statuses) > seen:
+            seen = len(statuses)
+            status = decode_status(statuses[-1])
+            handled = sum(int(v) for robot, values in status.items() if robot != "vo_mrcl/live"
+                          for k, v in values.items()
+                          if k.endswith("_received") and not k.startswith("ground_truth"))
+            if handled >= published and status["vo_mrcl/live"]["queue"] == "0":
+                break
+        time.sleep(0.1)
+    return status
+
+
 def decode_status(sample: Received) -> dict[str, dict[str, str]]:
     name = "diagnostic_msgs/msg/DiagnosticArray"
     message = generate_dynamic(name, schema_text("diagnostic_msgs/DiagnosticArray"))[name](
@@ -140,8 +161,9 @@ def run(args: argparse.Namespace) -> dict:
         player.start()
         player.join()
         cpu1 = os.times()
-        time.sleep(3.0)  # the last estimates and a status after the last message
-        status = decode_status(statuses[-1]) if statuses else {}
+        end = time.monotonic()
+        status = drained(statuses, sum(fleet.published.values()), args.drain_timeout)
+        drain_s = time.monotonic() - end
         latencies = [(arrival - fleet.sent_ns[(r, stamp)]) / 1e6
                      for r, got in estimates.items() for stamp, arrival in got
                      if (r, stamp) in fleet.sent_ns]
@@ -159,6 +181,7 @@ def run(args: argparse.Namespace) -> dict:
         "dropped": {t: n - received[t] for t, n in fleet.published.items()},
         "loop_dropped": int(own.get("dropped_overload", -1)),
         "estimates": sum(len(v) for v in estimates.values()),
+        "backlog_drain_s": drain_s,
         "end_to_end_ms": percentiles(latencies),
         "live_publication_to_handled_ms": {k: float(own[k]) for k in
                                            ("latency_p50_ms", "latency_p99_ms") if k in own},
@@ -182,7 +205,8 @@ def markdown(r: dict) -> str:
              "10 Hz each, loopback", "",
              f"- messages published: {sum(r['published'].values())}, not received by live: "
              f"{sum(r['dropped'].values())}, dropped by live's loop: {r['loop_dropped']}",
-             f"- estimates received: {r['estimates']}"]
+             f"- estimates received: {r['estimates']}; live caught up "
+             f"{r['backlog_drain_s']:.1f} s after the last message"]
     if e2e:
         lines.append(f"- end to end (odometry publication -> estimate received): p50 "
                      f"{e2e['p50']:.2f} ms, p99 {e2e['p99']:.2f} ms, max {e2e['max']:.2f} ms")
@@ -201,6 +225,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/vo_mrcl_bench_live"))
     parser.add_argument("--no-estimator", action="store_true")
+    parser.add_argument("--drain-timeout", type=float, default=120.0,
+                        help="after the play, wait this long for live to catch up")
     args = parser.parse_args()
     if args.robots < 1 or args.seconds <= 0:
         print("error: --robots >= 1 and --seconds > 0", file=sys.stderr)
