@@ -545,6 +545,9 @@ def live(
         help="Stop after this many seconds [default: at SIGINT/SIGTERM].")] = None,
     no_estimator: Annotated[bool, typer.Option(
         "--no-estimator", help="Check, record and report the inputs only.")] = False,
+    foxglove_port: Annotated[int | None, typer.Option(
+        "--foxglove-port", help="Serve a Foxglove live view (WebSocket, loopback) on this "
+        "port: LEDs, robots, covariance ellipses, paths.")] = None,
     domain_id: DomainOpt = 0,
     force: ForceOpt = False,
 ) -> None:
@@ -564,13 +567,22 @@ def live(
         node = open_node("vo_mrcl_live", list(connect or []),
                          _endpoints(listen, DEFAULT_LIVE_LISTEN, zenoh_config), zenoh_config,
                          domain_id, _warn_one)
+        view = None
         try:
+            if foxglove_port is not None:
+                from vo_mrcl.live_view import open_view
+
+                view = open_view(scen, foxglove_port)
+                console.print(f"live: Foxglove view on ws://127.0.0.1:{view.port}",
+                              highlight=False)
             with _stop_on_signals() as stop:
                 console.print("live: listening; Ctrl-C stops", highlight=False)
                 result = live_mod.run_live(scen, node, stop, record=record, overwrite=force,
                                            estimator=estimator, duration_s=duration,
-                                           warn=_warn_one)
+                                           warn=_warn_one, view=view)
         finally:
+            if view is not None:
+                view.close()
             node.close()
         for line in live_mod.summary_lines(result):
             out.print(line, highlight=False)

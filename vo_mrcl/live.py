@@ -172,6 +172,15 @@ def _usable_led(obs: LedObservation) -> bool:
         math.isfinite(v) for v in obs.position_camera_m))
 
 
+class View(Protocol):
+    """A live view (:class:`vo_mrcl.live_view.LiveView`): told of every estimate, and once a
+    second of each robot's recent ones."""
+
+    def on_estimate(self, est: PoseEstimate) -> None: ...
+
+    def on_periodic(self, paths: dict[str, deque[PoseEstimate]], stamp_ns: int) -> None: ...
+
+
 class Live:
     """The receiving side: subscriptions, the one processing loop and the publications.
 
@@ -181,8 +190,8 @@ class Live:
 
     def __init__(self, node: RosNode, robots: list[str], estimator: Estimator | None = None,
                  recorder: LogWriter | None = None, settings: LiveSettings | None = None,
-                 warn: Warn = lambda text: None) -> None:
-        self.node, self.robots, self.estimator = node, robots, estimator
+                 warn: Warn = lambda text: None, view: View | None = None) -> None:
+        self.node, self.robots, self.estimator, self.view = node, robots, estimator, view
         self.recorder, self.settings, self.warn = recorder, settings or LiveSettings(), warn
         self.state = {robot: RobotState() for robot in robots}
         self.queue: queue.Queue[Received] = queue.Queue(self.settings.queue_size)
@@ -348,6 +357,8 @@ class Live:
                                               _covariance6(est.covariance))
         self._put(f"/{robot}/estimate", "geometry_msgs/PoseWithCovarianceStamped", payload,
                   est.stamp_ns)
+        if self.view is not None:
+            self.view.on_estimate(est)
         odom = state.last_odometry
         if odom is not None:
             self._publish_tf(robot, est, odom)
@@ -372,6 +383,8 @@ class Live:
         message = {"header": _header(stamp_ns, ""), "status": statuses}
         self._put(STATUS_TOPIC, "diagnostic_msgs/DiagnosticArray",
                   self._encode_status(message), stamp_ns)
+        if self.view is not None:
+            self.view.on_periodic({r: self.state[r].estimates for r in self.robots}, stamp_ns)
 
     def _publish_path(self, robot: str) -> None:
         poses = self.state[robot].estimates
@@ -445,13 +458,14 @@ def summary_lines(live: Live) -> list[str]:
 def run_live(scenario: Scenario, node: RosNode, stop: threading.Event, *,
              record: Path | None = None, overwrite: bool = False,
              estimator: Estimator | None = None, duration_s: float | None = None,
-             settings: LiveSettings | None = None, warn: Warn = lambda text: None) -> Live:
+             settings: LiveSettings | None = None, warn: Warn = lambda text: None,
+             view: View | None = None) -> Live:
     """Run ``live`` on ``node`` for ``scenario``'s robots until ``stop`` (or ``duration_s``);
     the recording (with the scenario embedded) is complete when this returns."""
     robots = [r.name for r in scenario.robots]
     writer = LogWriter(record, scenario.text, overwrite=overwrite) if record else None
     try:
-        live = Live(node, robots, estimator, writer, settings, warn)
+        live = Live(node, robots, estimator, writer, settings, warn, view)
         live.run(stop, duration_s)
     except BaseException:
         if writer is not None:
