@@ -545,6 +545,9 @@ def live(
         help="Stop after this many seconds [default: at SIGINT/SIGTERM].")] = None,
     no_estimator: Annotated[bool, typer.Option(
         "--no-estimator", help="Check, record and report the inputs only.")] = False,
+    images: Annotated[bool, typer.Option(
+        "--images", help="Also subscribe to /<robot>/camera/image_raw[/compressed] and detect "
+        "their LEDs in one worker process per robot.")] = False,
     foxglove_port: Annotated[int | None, typer.Option(
         "--foxglove-port", help="Serve a Foxglove live view (WebSocket, loopback) on this "
         "port: LEDs, robots, covariance ellipses, paths.")] = None,
@@ -567,8 +570,13 @@ def live(
         node = open_node("vo_mrcl_live", list(connect or []),
                          _endpoints(listen, DEFAULT_LIVE_LISTEN, zenoh_config), zenoh_config,
                          domain_id, _warn_one)
-        view = None
+        view = frontend = None
         try:
+            if images:
+                from vo_mrcl.live_frontend import FrontEnd
+
+                frontend = FrontEnd(scen)
+                frontend.warm_up()
             if foxglove_port is not None:
                 from vo_mrcl.live_view import open_view
 
@@ -579,8 +587,10 @@ def live(
                 console.print("live: listening; Ctrl-C stops", highlight=False)
                 result = live_mod.run_live(scen, node, stop, record=record, overwrite=force,
                                            estimator=estimator, duration_s=duration,
-                                           warn=_warn_one, view=view)
+                                           warn=_warn_one, view=view, frontend=frontend)
         finally:
+            if frontend is not None:
+                frontend.close()
             if view is not None:
                 view.close()
             node.close()

@@ -29,12 +29,14 @@ from vo_mrcl.cdr import (
     decode_led,
     decode_odometry,
     decode_pose_stamped,
+    encode_led,
     encode_path,
     encode_pose_with_covariance,
     encode_transforms,
 )
 from vo_mrcl.errors import VoMrclError
 from vo_mrcl.geometry import yaw_to_quat
+from vo_mrcl.live_frontend import IMAGE_INPUTS, Detections, FrontEnd
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.ros2_keys import full_type_name
@@ -96,6 +98,7 @@ class TopicHealth:
     duplicates: int = 0
     foreign: int = 0  # samples of another type or type hash on the topic
     restarts: int = 0  # publisher GID changes
+    dropped: int = 0  # images the robot's front-end worker was too busy for
     last_arrival_ns: int = 0
     gid: bytes | None = None
     recent: deque[int] = field(default_factory=deque)
@@ -190,11 +193,16 @@ class Live:
 
     def __init__(self, node: RosNode, robots: list[str], estimator: Estimator | None = None,
                  recorder: LogWriter | None = None, settings: LiveSettings | None = None,
-                 warn: Warn = lambda text: None, view: View | None = None) -> None:
+                 warn: Warn = lambda text: None, view: View | None = None,
+                 frontend: FrontEnd | None = None) -> None:
         self.node, self.robots, self.estimator, self.view = node, robots, estimator, view
+        self.frontend = frontend
         self.recorder, self.settings, self.warn = recorder, settings or LiveSettings(), warn
-        self.state = {robot: RobotState() for robot in robots}
-        self.queue: queue.Queue[Received] = queue.Queue(self.settings.queue_size)
+        inputs = {**INPUTS, **(IMAGE_INPUTS if frontend is not None else {})}
+        self.state = {robot: RobotState({name: TopicHealth() for name in inputs})
+                      for robot in robots}
+        self.queue: queue.Queue[Received | Detections] = queue.Queue(self.settings.queue_size)
+        self.frontend_latencies_ns: deque[int] = deque(maxlen=self.settings.latency_window)
         self.overflow = 0
         self.latest_stamp_ns = 0  # the newest header stamp received
         self.latencies_ns: deque[int] = deque(maxlen=self.settings.latency_window)
@@ -202,12 +210,16 @@ class Live:
         self._warned: set[str] = set()
         self._encode_status = _encoder("diagnostic_msgs/DiagnosticArray")
         self._publishers: dict[str, RosPublisher] = {}
+        self._images: dict[int, bytes] = {}  # at the front end, to be recorded, by token
+        self._image_token = 0
         for robot in robots:
-            for name, short in INPUTS.items():
+            for name, short in inputs.items():
                 node.subscribe(f"/{robot}/{name}", full_type_name(short), self._enqueue,
                                self._on_foreign)
             self._publisher(f"/{robot}/estimate", "geometry_msgs/PoseWithCovarianceStamped")
             self._publisher(f"/{robot}/path", "nav_msgs/Path")
+        if frontend is not None:
+            frontend.on_result = self._enqueue
         self._publisher("/tf", "tf2_msgs/TFMessage")
         self._publisher(STATUS_TOPIC, "diagnostic_msgs/DiagnosticArray")
 
@@ -216,7 +228,7 @@ class Live:
 
     # -- Zenoh threads: queue only --
 
-    def _enqueue(self, sample: Received) -> None:
+    def _enqueue(self, sample: Received | Detections) -> None:
         try:
             self.queue.put_nowait(sample)
         except queue.Full:
@@ -253,12 +265,18 @@ class Live:
             self._warned.add(key)
             self.warn(text)
 
-    def handle(self, sample: Received) -> None:
+    def handle(self, sample: Received | Detections) -> None:
         """One received sample: deduplicate, decode, check, record, estimate, publish."""
+        if isinstance(sample, Detections):
+            self._take_detections(sample)
+            return
         robot, name = sample.topic[1:].split("/", 1)
         health = self.state[robot].topics[name]
         health.received += 1
         health.last_arrival_ns = sample.arrival_ns
+        if name in IMAGE_INPUTS:
+            self._take_image(robot, name, sample, health)
+            return
         if health.seen_before(sample.payload, self.settings.recent_payloads):
             health.duplicates += 1
             return
@@ -279,6 +297,40 @@ class Live:
             self._estimate(robot, lambda: self.estimator.add_led(record))
         if sample.attachment is not None:  # publication (robot's clock) to handled (ours)
             self.latencies_ns.append(time.time_ns() - sample.attachment.source_stamp_ns)
+
+    def _take_image(self, robot: str, name: str, sample: Received, health: TopicHealth
+                    ) -> None:
+        """An image goes to the robot's front-end worker (and, as it came, to the recording)."""
+        self._check_publisher(robot, sample, health)
+        published = sample.attachment.source_stamp_ns if sample.attachment else sample.arrival_ns
+        assert self.frontend is not None
+        self._image_token += 1
+        if not self.frontend.submit(robot, sample.topic, sample.payload, published,
+                                    self._image_token):
+            health.dropped += 1
+        elif self.recorder is not None:  # recorded once the worker has read it
+            self._images[self._image_token] = sample.payload
+
+    def _take_detections(self, result: Detections) -> None:
+        """The LEDs a worker found: to the estimator, and to the recording as ``/<robot>/led``
+        (not published: that would come back to this loop as input)."""
+        name = result.topic[1:].split("/", 1)[1]
+        health = self.state[result.robot].topics[name]
+        payload = self._images.pop(result.token, None)
+        if payload is not None and not result.error.startswith("malformed"):
+            self.recorder.write_encoded(result.topic, IMAGE_INPUTS[name], payload,
+                                        result.stamp_ns)
+        if result.error:
+            health.malformed += 1
+            self._warn_once(f"frontend {result.topic}", f"{result.topic}: {result.error}; "
+                            "such images are counted in the status")
+            return
+        self.frontend_latencies_ns.append(time.time_ns() - result.published_ns)
+        for obs in result.observations:
+            if self.recorder is not None:
+                self.recorder.write_encoded(f"/{result.robot}/led", INPUTS["led"],
+                                            encode_led(obs), obs.stamp_ns)
+            self._estimate(result.robot, lambda obs=obs: self.estimator.add_led(obs))
 
     def _decode(self, robot: str, name: str, sample: Received, health: TopicHealth
                 ) -> Odometry | LedObservation | GroundTruth | None:
@@ -412,9 +464,12 @@ class Live:
         a sample's publication (its attachment's source time) to the end of its handling,
         over the last ``latency_window`` samples (meaningful with synchronized clocks)."""
         values = {"queue": str(self.queue.qsize()), "dropped_overload": str(self.overflow)}
-        if self.latencies_ns:
-            ms = np.percentile(np.fromiter(self.latencies_ns, np.int64), [50, 99]) / 1e6
-            values |= {"latency_p50_ms": f"{ms[0]:.3f}", "latency_p99_ms": f"{ms[1]:.3f}"}
+        for prefix, window in (("", self.latencies_ns),
+                               ("frontend_", self.frontend_latencies_ns)):
+            if window:
+                ms = np.percentile(np.fromiter(window, np.int64), [50, 99]) / 1e6
+                values |= {f"{prefix}latency_p50_ms": f"{ms[0]:.3f}",
+                           f"{prefix}latency_p99_ms": f"{ms[1]:.3f}"}
         level = WARN if self.overflow else OK
         return {"level": level, "name": "vo_mrcl/live", "hardware_id": self.node.name,
                 "message": f"{self.overflow} samples dropped: the loop fell behind"
@@ -435,7 +490,8 @@ class Live:
             level = WARN
         values = {"estimate": state.status, "last_message_age_s": f"{age_s:.3f}"}
         for name, health in state.topics.items():
-            for counter in ("received", "malformed", "duplicates", "foreign", "restarts"):
+            counters = ("received", "malformed", "duplicates", "foreign", "restarts")
+            for counter in counters + (("dropped",) if name in IMAGE_INPUTS else ()):
                 values[f"{name}_{counter}"] = str(getattr(health, counter))
         return {"level": level, "name": f"vo_mrcl/{robot}", "hardware_id": robot,
                 "message": "; ".join(problems) or "ok",
@@ -459,13 +515,13 @@ def run_live(scenario: Scenario, node: RosNode, stop: threading.Event, *,
              record: Path | None = None, overwrite: bool = False,
              estimator: Estimator | None = None, duration_s: float | None = None,
              settings: LiveSettings | None = None, warn: Warn = lambda text: None,
-             view: View | None = None) -> Live:
+             view: View | None = None, frontend: FrontEnd | None = None) -> Live:
     """Run ``live`` on ``node`` for ``scenario``'s robots until ``stop`` (or ``duration_s``);
     the recording (with the scenario embedded) is complete when this returns."""
     robots = [r.name for r in scenario.robots]
     writer = LogWriter(record, scenario.text, overwrite=overwrite) if record else None
     try:
-        live = Live(node, robots, estimator, writer, settings, warn, view)
+        live = Live(node, robots, estimator, writer, settings, warn, view, frontend)
         live.run(stop, duration_s)
     except BaseException:
         if writer is not None:
