@@ -2,7 +2,7 @@
 time over Zenoh on loopback, ``live`` in its own process.
 
     python tools/bench_live.py --out bench_out [--robots 10] [--seconds 60] [--cache DIR]
-                               [--no-estimator]
+                               [--no-estimator] [--images]
 
 The fleet is graphs/large_room.toml's room with N robots (tools/bench_graph.py's room_toml),
 simulated once (detection-only, cached). This process plays it as the robots would: one Zenoh
@@ -13,8 +13,10 @@ odometry message's publication (one clock: same machine). Without an estimator
 (``--no-estimator``, or a build without vo_mrcl.streaming) there are no estimates, and the
 figure reported is live's own publication-to-handled latency from its status.
 "Nothing dropped": every message published was handled by live (its status counts, once its
-queue has drained after the play) and the loop dropped nothing. Writes OUT/bench_live.json and
-OUT/bench_live.md.
+queue has drained after the play) and the loop dropped nothing. ``--images``: the cameras'
+images instead of LED observations, detected by live's front-end workers; the latency from an
+image's publication to its LEDs reaching the estimator is reported from live's status.
+Writes OUT/bench_live.json and OUT/bench_live.md.
 """
 
 from __future__ import annotations
@@ -58,14 +60,19 @@ def stamp_of(payload: bytes) -> int:
 class Fleet:
     """The robots: one session each, publishing their topics of the log at log-time pace."""
 
-    def __init__(self, log: Path, robots: list[str], endpoint: str) -> None:
+    def __init__(self, log: Path, robots: list[str], endpoint: str, images: bool) -> None:
         self.log, self.robots = log, robots
         self.nodes = {r: open_node(f"{r}_driver", [endpoint], [], None) for r in robots}
         self.publishers = {}
         for r, node in self.nodes.items():
             self.publishers[f"/{r}/odom"] = node.publisher(f"/{r}/odom", "nav_msgs/msg/Odometry")
-            self.publishers[f"/{r}/led"] = node.publisher(
-                f"/{r}/led", "vo_mrcl_msgs/msg/LedObservation")
+            if images:
+                topic = f"/{r}/camera/image_raw/compressed"
+                self.publishers[topic] = node.publisher(topic,
+                                                        "sensor_msgs/msg/CompressedImage")
+            else:
+                self.publishers[f"/{r}/led"] = node.publisher(
+                    f"/{r}/led", "vo_mrcl_msgs/msg/LedObservation")
         self.sent_ns: dict[tuple[str, int], int] = {}  # (robot, odometry stamp) -> publication
         self.published: dict[str, int] = {}
         self.lateness_s: list[float] = []
@@ -138,23 +145,44 @@ def decode_status(sample: Received) -> dict[str, dict[str, str]]:
     return {s.name: {kv.key: kv.value for kv in s.values} for s in message.status}
 
 
+def image_log(cache: Path, toml: str, robots: int, seconds: float) -> Path:
+    """The room's robots with their cameras' images (PNG, the scenario's 2048 x 1536) at
+    10 Hz and odometry at 30 Hz, no LED observations: the front end has to find them."""
+    import dataclasses
+
+    from vo_mrcl.scenario import parse_scenario
+    from vo_mrcl.simulate import simulate
+
+    path = cache / f"room_{robots}_{seconds:g}s_images.mcap"
+    if not path.exists():
+        sc = parse_scenario(toml, "bench_live")
+        sc = dataclasses.replace(sc, simulation=dataclasses.replace(
+            sc.simulation, **ROAMING, odom_rate_hz=30.0, camera_rate_hz=10.0))
+        simulate(sc, path, protocol="moving", duration_s=seconds, overwrite=True)
+    return path
+
+
 def run(args: argparse.Namespace) -> dict:
     robots = [f"robot{k + 1}" for k in range(args.robots)]
     args.cache.mkdir(parents=True, exist_ok=True)
     toml = room_toml(args.robots)
     scenario = args.cache / f"room_{args.robots}.toml"
     scenario.write_text(toml)
-    log = make_log(args.cache, f"room_{args.robots}_{args.seconds:g}s", toml, "moving",
-                   args.seconds, **ROAMING, odom_rate_hz=30.0, camera_rate_hz=10.0)
+    if args.images:
+        log = image_log(args.cache, toml, args.robots, args.seconds)
+    else:
+        log = make_log(args.cache, f"room_{args.robots}_{args.seconds:g}s", toml, "moving",
+                       args.seconds, **ROAMING, odom_rate_hz=30.0, camera_rate_hz=10.0)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "vo_mrcl.cli", "--quiet", "live", "--scenario", str(scenario),
-           "--listen", endpoint] + (["--no-estimator"] if args.no_estimator else [])
+           "--listen", endpoint] + (["--no-estimator"] if args.no_estimator else []) + (
+           ["--images"] if args.images else [])
     live = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         observer = open_node("bench_observer", [endpoint], [], None)
         estimates, statuses = listen(observer, robots)
-        fleet = Fleet(log, robots, endpoint)
+        fleet = Fleet(log, robots, endpoint, args.images)
         fleet.wait_for_live(60)
         cpu0 = os.times()
         player = threading.Thread(target=fleet.play)
@@ -172,8 +200,9 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         live.terminate()
         _, err = live.communicate(timeout=60)
+    kinds = ("odom", "camera/image_raw/compressed") if args.images else ("odom", "led")
     received = {f"/{r}/{t}": int(status.get(f"vo_mrcl/{r}", {}).get(f"{t}_received", -1))
-                for r in robots for t in ("odom", "led")}
+                for r in robots for t in kinds}
     own = status.get("vo_mrcl/live", {})
     return {
         "robots": args.robots, "seconds": args.seconds, "estimator": not args.no_estimator,
@@ -185,6 +214,12 @@ def run(args: argparse.Namespace) -> dict:
         "end_to_end_ms": percentiles(latencies),
         "live_publication_to_handled_ms": {k: float(own[k]) for k in
                                            ("latency_p50_ms", "latency_p99_ms") if k in own},
+        "image_publication_to_leds_ms": {k: float(own[k]) for k in
+                                         ("frontend_latency_p50_ms", "frontend_latency_p99_ms")
+                                         if k in own},
+        "images_dropped_by_busy_workers": {
+            r: int(status.get(f"vo_mrcl/{r}", {}).get("camera/image_raw/compressed_dropped", 0))
+            for r in robots} if args.images else {},
         "publisher_lateness_ms": percentiles([1000 * x for x in fleet.lateness_s]),
         "bench_process_cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system),
         "live_exit": live.returncode, "live_stderr_tail": err[-2000:],
@@ -213,6 +248,12 @@ def markdown(r: dict) -> str:
     if own:
         lines.append(f"- live's publication -> handled: p50 {own.get('latency_p50_ms')} ms, "
                      f"p99 {own.get('latency_p99_ms')} ms")
+    images = r["image_publication_to_leds_ms"]
+    if images:
+        lines.append(f"- images: publication -> LEDs found and fed: p50 "
+                     f"{images['frontend_latency_p50_ms']:.1f} ms, p99 "
+                     f"{images['frontend_latency_p99_ms']:.1f} ms; dropped by busy workers: "
+                     f"{sum(r['images_dropped_by_busy_workers'].values())}")
     lines.append(f"- publisher behind schedule: p99 {r['publisher_lateness_ms'].get('p99', 0):.2f}"
                  " ms")
     return "\n".join(lines) + "\n"
@@ -225,6 +266,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/vo_mrcl_bench_live"))
     parser.add_argument("--no-estimator", action="store_true")
+    parser.add_argument("--images", action="store_true",
+                        help="publish the cameras' images (2048 x 1536 PNG, 10 Hz) instead of "
+                        "LED observations: live detects them in its front-end workers")
     parser.add_argument("--drain-timeout", type=float, default=120.0,
                         help="after the play, wait this long for live to catch up")
     args = parser.parse_args()
