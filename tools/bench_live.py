@@ -236,8 +236,9 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 def markdown(r: dict) -> str:
     e2e, own = r["end_to_end_ms"], r["live_publication_to_handled_ms"]
-    lines = [f"# bench_live: {r['robots']} robots, {r['seconds']:g} s, odometry 30 Hz + LED "
-             "10 Hz each, loopback", "",
+    inputs = "2048 x 1536 PNG images 10 Hz" if r["image_publication_to_leds_ms"] else "LED 10 Hz"
+    lines = [f"# bench_live: {r['robots']} robots, {r['seconds']:g} s, odometry 30 Hz + "
+             f"{inputs} each, loopback", "",
              f"- messages published: {sum(r['published'].values())}, not received by live: "
              f"{sum(r['dropped'].values())}, dropped by live's loop: {r['loop_dropped']}",
              f"- estimates received: {r['estimates']}; live caught up "
