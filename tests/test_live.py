@@ -16,11 +16,12 @@ import zenoh
 
 from vo_mrcl.cdr import encode_led, encode_odometry
 from vo_mrcl.geometry import se2_compose, yaw_to_quat
-from vo_mrcl.live import STALE, WARN, Live, LiveSettings, PoseEstimate
+from vo_mrcl.live import STALE, WARN, Live, LiveSettings
 from vo_mrcl.logio import LogReader
 from vo_mrcl.records import LedObservation, Odometry
 from vo_mrcl.ros2_keys import Attachment, Node, Qos, topic_key
 from vo_mrcl.ros2_zenoh import LiveError, Received, open_node, session_config
+from vo_mrcl.streaming import PoseEstimate
 
 
 def free_port() -> int:
@@ -127,7 +128,7 @@ class ShiftedOdometry:
             return None
         x, y, yaw = se2_compose(self.T_world_odom, odom.pose)
         return PoseEstimate(robot, odom.stamp_ns, float(x), float(y), float(yaw),
-                            (0.01, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0, 0.03))
+                            np.diag([0.01, 0.02, 0.03]), "ok")
 
 
 def sample(topic: str, payload: bytes, arrival_ns: int, gid: bytes = b"a" * 16,

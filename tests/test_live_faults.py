@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from shared import PAPER_SCENARIO, REPO
 
-from vo_mrcl.live import STALE, Live, PoseEstimate
+from vo_mrcl.live import STALE, Live
 from vo_mrcl.logio import LogReader
 from vo_mrcl.ros2_keys import Attachment
 from vo_mrcl.ros2_zenoh import Received, open_node
 from vo_mrcl.scenario import load_scenario
-from vo_mrcl.streaming import StreamingEstimator
+from vo_mrcl.streaming import PoseEstimate, StreamingEstimator
 
 TOPICS = [f"/{r}/{n}" for r in ("robot1", "robot2") for n in ("odom", "led")]
 

@@ -40,9 +40,10 @@ from vo_mrcl.live_frontend import IMAGE_INPUTS, Detections, FrontEnd
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.ros2_keys import full_type_name
-from vo_mrcl.ros2_zenoh import LiveError, Received, RosNode, RosPublisher
+from vo_mrcl.ros2_zenoh import Received, RosNode, RosPublisher
 from vo_mrcl.scenario import Scenario
 from vo_mrcl.schemas import schema_text
+from vo_mrcl.streaming import PoseEstimate, StreamingEstimator
 
 WORLD = "world"
 STATUS_TOPIC = "/vo_mrcl/status"
@@ -52,20 +53,6 @@ INPUTS = {"odom": "nav_msgs/Odometry", "led": "vo_mrcl_msgs/LedObservation",
           "ground_truth": "geometry_msgs/PoseStamped"}
 OK, WARN, STALE = 0, 1, 3  # diagnostic_msgs/DiagnosticStatus levels
 Warn = Callable[[str], None]
-
-
-@dataclass(frozen=True)
-class PoseEstimate:
-    """An estimator's answer for one robot: T_world_base at ``stamp_ns`` with the 3x3
-    covariance (row-major) of (x, y, yaw), and the robot's state (``ok``, ``degraded``, ...)."""
-
-    robot: str
-    stamp_ns: int
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    covariance: tuple[float, ...]
-    status: str = "ok"
 
 
 class Estimator(Protocol):
@@ -533,10 +520,6 @@ def run_live(scenario: Scenario, node: RosNode, stop: threading.Event, *,
 
 
 def make_estimator(scenario: Scenario) -> Estimator:
-    """The streaming estimator of :mod:`vo_mrcl.streaming` for ``scenario``'s fleet."""
-    try:
-        from vo_mrcl import streaming
-    except ImportError as err:
-        raise LiveError("this build has no streaming estimator (vo_mrcl.streaming); run "
-                        "`vo-mrcl live --no-estimator` to check and record the inputs") from err
-    return streaming.StreamingEstimator(scenario)  # type: ignore[return-value]
+    """The streaming estimator (:mod:`vo_mrcl.streaming`) for ``scenario``'s fleet, with the
+    scenario's fixed lag."""
+    return StreamingEstimator(scenario)

@@ -31,9 +31,10 @@ from foxglove.messages import (
     Vector3,
 )
 
-from vo_mrcl.live import WORLD, PoseEstimate
+from vo_mrcl.live import WORLD
 from vo_mrcl.ros2_zenoh import LiveError
 from vo_mrcl.scenario import Scenario
+from vo_mrcl.streaming import PoseEstimate
 
 SCENE_TOPIC = "/vo_mrcl/scene"
 ELLIPSE_SIGMAS = 2.0  # the covariance ellipse drawn at this many sigmas
