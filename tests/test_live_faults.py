@@ -49,6 +49,10 @@ class Recorder:
         self.estimator = estimator
         self.published: dict[str, list[PoseEstimate]] = {"robot1": [], "robot2": []}
 
+    @property
+    def late(self) -> dict[str, int]:
+        return self.estimator.late
+
     def add_odometry(self, odom) -> None:
         self.estimator.add_odometry(odom)
 
@@ -139,6 +143,14 @@ def test_a_burst_of_duplicated_and_reordered_messages(log_20s: Path, live_of):
     feed(messy_live, shuffled)
     duplicates = sum(h.duplicates for s in messy_live.state.values() for h in s.topics.values())
     assert duplicates == hi - lo
+    values = {kv["key"]: kv["value"] for kv in messy_live._robot_status("robot1", 0)["values"]}
+    assert values["odom_late"] == values["led_late"] == "0"  # reordered within the latency
+    old = next(m for m in items if m[0] == "/robot1/odom")  # 20 s late, long out of the window
+    before = messy_live.state["robot1"].topics["odom"].duplicates
+    feed(messy_live, [old])
+    values = {kv["key"]: kv["value"] for kv in messy_live._robot_status("robot1", 0)["values"]}
+    assert values["odom_late"] == "1"  # the estimator's count, not taken for a duplicate
+    assert messy_live.state["robot1"].topics["odom"].duplicates == before
     for robot in ("robot1", "robot2"):
         a, b = clean.published[robot][-1], messy.published[robot][-1]
         assert a.stamp_ns == b.stamp_ns

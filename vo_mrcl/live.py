@@ -476,7 +476,10 @@ class Live:
         elif problems:
             level = WARN
         values = {"estimate": state.status, "last_message_age_s": f"{age_s:.3f}"}
+        late = getattr(self.estimator, "late", {})  # the streaming estimator's, by topic
         for name, health in state.topics.items():
+            if name in ("odom", "led"):  # later than the estimator's latency: dropped there
+                values[f"{name}_late"] = str(late.get(f"/{robot}/{name}", 0))
             counters = ("received", "malformed", "duplicates", "foreign", "restarts")
             for counter in counters + (("dropped",) if name in IMAGE_INPUTS else ()):
                 values[f"{name}_{counter}"] = str(getattr(health, counter))
