@@ -279,37 +279,37 @@ def estimated_noise(noise: NoiseSettings, variance_scale: FloatArray) -> dict[st
 def huber_width(contamination: float) -> float:
     """Huber's minimax kernel width k (sigmas) for a Gaussian with a share ``contamination``
     of gross errors: 2 phi(k) / k - 2 Phi(-k) = eps / (1 - eps) (Huber 1964; eps = 0.05 gives
-    the usual 1.4). Clipped to ``KERNEL_WIDTH_RANGE``."""
-    from scipy.optimize import brentq
-    from scipy.stats import norm
-
+    the usual 1.4), by bisection (the left side falls with k). Clipped to
+    ``KERNEL_WIDTH_RANGE``."""
     lo, hi = KERNEL_WIDTH_RANGE
     eps = min(max(contamination, 0.0), 0.5)
 
     def excess(k: float) -> float:
-        return 2.0 * norm.pdf(k) / k - 2.0 * norm.sf(k) - eps / (1.0 - eps)
+        pdf = math.exp(-0.5 * k * k) / math.sqrt(2.0 * math.pi)
+        return 2.0 * pdf / k - math.erfc(k / math.sqrt(2.0)) - eps / (1.0 - eps)
 
     if excess(hi) >= 0.0:
         return hi
     if excess(lo) <= 0.0:
         return lo
-    return float(brentq(excess, lo, hi))
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if excess(mid) > 0.0 else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
-def led_contamination(d: FloatArray, dof: int = 2) -> float | None:
-    """Share of gross errors among whitened LED residual norms ``d`` (M,): those beyond
-    ``TAIL_SIGMAS`` times their robust scale, less the share a clean chi-square(dof) has
-    there. None with fewer than ``MIN_FACTORS``."""
-    from scipy.stats import chi2
-
+def led_contamination(d: FloatArray) -> float | None:
+    """Share of gross errors among whitened LED residual norms ``d`` (M,) of 2-dof factors:
+    those beyond ``TAIL_SIGMAS`` times their robust scale, less the share a clean
+    chi-square(2) has there. None with fewer than ``MIN_FACTORS``."""
     d = np.asarray(d, float)
     d = d[np.isfinite(d)]
     if len(d) < MIN_FACTORS:
         return None
-    s = float(np.median(d)) / math.sqrt(chi2_threshold(0.5, dof))
+    s = float(np.median(d)) / math.sqrt(chi2_threshold(0.5, 2))
     if s <= 0.0:
         return None
-    clean = float(chi2.sf(TAIL_SIGMAS**2, dof))
+    clean = math.exp(-0.5 * TAIL_SIGMAS**2)  # chi-square(2) beyond TAIL_SIGMAS^2
     return max(0.0, float(np.mean(d > TAIL_SIGMAS * s)) - clean)
 
 
