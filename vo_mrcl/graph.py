@@ -441,6 +441,7 @@ class Problem:
     installation: Installation = field(default_factory=Installation)
     _led_cache: dict = field(default_factory=dict)
     _odo_models: dict = field(default_factory=dict)
+    _odo_cache: dict = field(default_factory=dict)
 
     @property
     def active(self) -> list[RobotNodes]:
@@ -512,6 +513,14 @@ class Problem:
         rows = corr.tolist()
         return [Between(base | i, base | (i + 1), Pose2(*rows[i]), models[i]) for i in which]
 
+    def cached_odometry_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
+        """:meth:`odometry_factors`, rebuilt only when the calibration or the noise changed."""
+        key = r.calibration.tobytes() + r.odometry_variance_scale.tobytes()
+        hit = self._odo_cache.get(r.name)
+        if hit is None or hit[0] != key:
+            hit = self._odo_cache[r.name] = (key, self.odometry_factors(r))
+        return hit[1]
+
     def cached_led_factors(self, r: RobotNodes) -> list[gtsam.NonlinearFactor]:
         """:meth:`led_factors` of the active rows, rebuilt only when gating changed them."""
         mask = r.leds.active.tobytes() + np.float64(self.kernel_width(r)).tobytes()
@@ -547,7 +556,7 @@ class Problem:
     def graph(self, robust: bool = True) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
         for r in self.active:
-            for f in self.odometry_factors(r):
+            for f in self.cached_odometry_factors(r):
                 g.add(f)
             for f in (self.cached_led_factors(r) if robust else
                       self.led_factors(r, robust=False)):
