@@ -52,7 +52,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from vo_mrcl.errors import FrontEndError
-from vo_mrcl.geometry import FloatArray, quat_to_rotation
+from vo_mrcl.geometry import FloatArray, float3, quat_to_rotation
 from vo_mrcl.logio import LogReader, LogWriter, parse_topic
 from vo_mrcl.records import Image, LedObservation
 from vo_mrcl.scenario import Camera, Led, Scenario
@@ -162,13 +162,13 @@ class Detection:
     def to_observation(self, robot: str, stamp_ns: int, leds: Mapping[int, Led]) -> LedObservation:
         """The contract message (``position_world`` from the map, NaN when not decoded)."""
         led = leds.get(self.led_id) if self.led_id else None
-        world = tuple(float(c) for c in led.position_world_m) if led else (NAN, NAN, NAN)
+        world = float3(led.position_world_m) if led else (NAN, NAN, NAN)
         return LedObservation(
             robot=robot,
             stamp_ns=stamp_ns,
             led_id=self.led_id,
-            position_world_m=world,  # type: ignore[arg-type]
-            position_camera_m=tuple(float(c) for c in self.position_camera_m),  # type: ignore[arg-type]
+            position_world_m=world,
+            position_camera_m=float3(self.position_camera_m),
             u=self.u,
             v=self.v,
             radius_px=self.radius_px,
@@ -255,7 +255,7 @@ def find_candidates(
     # A subsampled pixel is a whole k x k block of the image.
     bg = _background(small)
     thr = bg.level + max(0.5 * settings.min_contrast_dn, settings.threshold_sigma * bg.sigma)
-    mask = (small > thr).astype(np.uint8)
+    mask: np.ndarray = (small > thr).astype(np.uint8)  # uint8; cv2 returns MatLike
     if not mask.any():
         return [], bg
     periods = stripe_periods_rows(camera, leds)

@@ -13,6 +13,21 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+Float3 = tuple[float, float, float]  # the fixed-length tuples that records and scenarios hold
+Float4 = tuple[float, float, float, float]
+
+
+def float3(values: ArrayLike) -> Float3:
+    """Three numbers as a ``Float3`` (a position, a translation); ValueError if not three."""
+    x, y, z = (float(v) for v in np.asarray(values, dtype=float).ravel())
+    return (x, y, z)
+
+
+def float4(values: ArrayLike) -> Float4:
+    """Four numbers as a ``Float4`` (a quat_xyzw, distortion k1 k2 p1 p2); ValueError if not
+    four."""
+    x, y, z, w = (float(v) for v in np.asarray(values, dtype=float).ravel())
+    return (x, y, z, w)
 
 
 def wrap_angle(angle_rad: ArrayLike) -> FloatArray:

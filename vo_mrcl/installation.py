@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vo_mrcl.factors import tilt_rotation
-from vo_mrcl.geometry import FloatArray, rotation_to_quat
+from vo_mrcl.geometry import FloatArray, float4, rotation_to_quat
 from vo_mrcl.scenario import Camera, Scenario
 
 MOUNT_TERMS = ("offset_x_m", "offset_y_m", "roll_rad", "pitch_rad")
@@ -37,7 +37,7 @@ def mounted_camera(camera: Camera, mount: FloatArray) -> Camera:
     R = tilt_rotation(roll, pitch) @ camera.T_base_camera[:3, :3]
     q = rotation_to_quat(R)
     return dataclasses.replace(camera, translation_base_camera_m=(tx + dx, ty + dy, tz),
-                               quat_base_camera_xyzw=tuple(float(v) for v in q))
+                               quat_base_camera_xyzw=float4(q))
 
 
 @dataclass
@@ -331,8 +331,8 @@ def scenario_from_report(scenario: Scenario, report: dict) -> Scenario:
     robots = list(scenario.robots)
     for row in report.get("cameras", []):
         k = next(i for i, r in enumerate(robots) if r.name == row["robot"])
-        sigma = np.sqrt(np.maximum(np.diag(np.array(row["covariance"])), 0.0))
+        mount_sigma = np.sqrt(np.maximum(np.diag(np.array(row["covariance"])), 0.0))
         camera = mounted_camera(robots[k].camera, np.r_[row["offset_m"], row["tilt_rad"]])
         robots[k] = dataclasses.replace(robots[k], camera=dataclasses.replace(
-            camera, extrinsic_sigma=tuple(float(v) for v in sigma)))
+            camera, extrinsic_sigma=float4(mount_sigma)))
     return dataclasses.replace(scenario, leds=leds, robots=tuple(robots))

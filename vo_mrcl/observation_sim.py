@@ -12,12 +12,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from vo_mrcl.errors import ScenarioError
 from vo_mrcl.estimates import Trajectory
-from vo_mrcl.geometry import interpolate_se2, se2_between, se2_compose
+from vo_mrcl.geometry import float3, interpolate_se2, se2_between, se2_compose
 from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations
 from vo_mrcl.records import LedObservation
 from vo_mrcl.scenario import RelativePose, Robot, Scenario, parse_scenario
@@ -48,8 +49,9 @@ def base_toml() -> str:
     return text
 
 
-def scenario(n_robots: int = 2, **solver: float) -> Scenario:
-    """The paper's layout with ``n_robots`` (robot k > 1 referenced to robot1)."""
+def scenario(n_robots: int = 2, **solver: Any) -> Scenario:
+    """The paper's layout with ``n_robots`` (robot k > 1 referenced to robot1); ``solver``:
+    fields of :class:`vo_mrcl.scenario.SolverSettings` to override."""
     sc = parse_scenario(base_toml(), "observation_sim")
     robots = list(sc.robots)
     starts = robot_starts(n_robots)
@@ -206,7 +208,7 @@ def simulate(sc: Scenario, paths: list[tuple[np.ndarray, np.ndarray]], *, seed: 
                 if position_only:
                     leds.append(LedObservation(
                         robot.name, int(frames[i]), obs_id,
-                        position_camera_m=tuple(float(x) for x in pc_noisy[i]),
+                        position_camera_m=float3(pc_noisy[i]),
                         position_covariance=tuple(np.diag(np.square(POSITION_SIGMA)).ravel())))
                     continue
                 leds.append(LedObservation(

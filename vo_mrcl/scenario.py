@@ -27,8 +27,11 @@ import numpy as np
 
 from vo_mrcl.errors import ScenarioError
 from vo_mrcl.geometry import (
+    Float4,
     FloatArray,
     distort_normalized,
+    float3,
+    float4,
     quat_to_rotation,
     quat_to_yaw,
     rigid_matrix,
@@ -442,13 +445,13 @@ class _Parser:
             raise self.fail(key, f"must be > 0, got {value}", "give a positive value")
         return value
 
-    def quaternion(self, data: Mapping[str, Any], key: str, where: str) -> tuple[float, ...]:
+    def quaternion(self, data: Mapping[str, Any], key: str, where: str) -> Float4:
         q = np.array(self.vector(data, key, where, 4))
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
             raise self.fail(_join(where, key), f"quaternion norm is {norm:.6f}, not 1",
                             "give a unit quaternion in x y z w order")
-        return tuple(float(v) for v in q / norm)
+        return float4(q / norm)
 
     def unknown(self, data: Mapping[str, Any], known: set[str], where: str) -> None:
         extra = sorted(set(data) - known)
@@ -471,15 +474,15 @@ class _Parser:
         fx, fy, cx, cy = (self.get(data, k, where, float) for k in ("fx", "fy", "cx", "cy"))
         self.positive(fx, _join(where, "fx"))
         self.positive(fy, _join(where, "fy"))
-        distortion = self.vector(data, "distortion", where, 4)
+        distortion = float4(self.vector(data, "distortion", where, 4))
         row_time = self.positive(self.get(data, "row_time", where, float), _join(where, "row_time"))
         exposure = self.positive(self.get(data, "exposure", where, float), _join(where, "exposure"))
         ext_where = _join(where, "extrinsic")
         extrinsic = self.table(data, "extrinsic", where)
         self.unknown(extrinsic, {"translation", "quaternion", "sigma"}, ext_where)
-        sigma = (0.0, 0.0, 0.0, 0.0)
+        sigma: Float4 = (0.0, 0.0, 0.0, 0.0)
         if "sigma" in extrinsic:
-            sigma = self.vector(extrinsic, "sigma", ext_where, 4)
+            sigma = float4(self.vector(extrinsic, "sigma", ext_where, 4))
             for i, value in enumerate(sigma):
                 if value < 0:
                     raise self.fail(f"{_join(ext_where, 'sigma')}[{i}]", f"must be >= 0, got "
@@ -487,11 +490,11 @@ class _Parser:
                                     "0 = exact")
         return Camera(
             width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
-            distortion=distortion,  # type: ignore[arg-type]
+            distortion=distortion,
             row_time_s=row_time, exposure_s=exposure,
-            translation_base_camera_m=self.vector(extrinsic, "translation", ext_where, 3),  # type: ignore[arg-type]
-            quat_base_camera_xyzw=self.quaternion(extrinsic, "quaternion", ext_where),  # type: ignore[arg-type]
-            extrinsic_sigma=sigma,  # type: ignore[arg-type]
+            translation_base_camera_m=float3(self.vector(extrinsic, "translation", ext_where, 3)),
+            quat_base_camera_xyzw=self.quaternion(extrinsic, "quaternion", ext_where),
+            extrinsic_sigma=sigma,
         )
 
     def led(self, data: Any, where: str) -> Led:
@@ -510,7 +513,7 @@ class _Parser:
                             "number LEDs from 1 (0 means 'not decoded' in logs)")
         return Led(
             id=led_id,
-            position_world_m=self.vector(data, "position", where, 3),  # type: ignore[arg-type]
+            position_world_m=float3(self.vector(data, "position", where, 3)),
             radius_m=self.positive(self.get(data, "radius", where, float), _join(where, "radius")),
             frequency_hz=self.positive(
                 self.get(data, "frequency", where, float), _join(where, "frequency")
@@ -522,16 +525,16 @@ class _Parser:
         if not isinstance(data, dict):
             raise self.fail(where, "must be a table", "write it as [robots.initial_relative_pose]")
         self.unknown(data, {"reference", "translation", "quaternion", "sigma"}, where)
-        sigma = self.vector(data, "sigma", where, 3)
+        sigma = float3(self.vector(data, "sigma", where, 3))
         for i, s in enumerate(sigma):
             if s <= 0:
                 raise self.fail(f"{_join(where, 'sigma')}[{i}]", f"must be > 0, got {s}",
                                 "give positive 1-sigma values for x, y (m) and yaw (rad)")
         return RelativePose(
             reference=self.get(data, "reference", where, str),
-            translation_m=self.vector(data, "translation", where, 3),  # type: ignore[arg-type]
-            quat_xyzw=self.quaternion(data, "quaternion", where),  # type: ignore[arg-type]
-            sigma=sigma,  # type: ignore[arg-type]
+            translation_m=float3(self.vector(data, "translation", where, 3)),
+            quat_xyzw=self.quaternion(data, "quaternion", where),
+            sigma=sigma,
         )
 
     def settings(self, data: Mapping[str, Any], key: str, cls: type) -> Any:

@@ -36,6 +36,7 @@ image and LED stamp from the true capture time (a camera clock that is off).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -45,7 +46,7 @@ import cv2
 import numpy as np
 
 from vo_mrcl.errors import LogWriteError, ScenarioError
-from vo_mrcl.geometry import FloatArray, se2_compose, wrap_angle, yaw_to_quat
+from vo_mrcl.geometry import FloatArray, float3, float4, se2_compose, wrap_angle, yaw_to_quat
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.records import (
     CameraInfo,
@@ -331,7 +332,7 @@ def _start_poses(scenario: Scenario, rng: np.random.Generator
     roots = [r.name for r in scenario.robots if r.initial_relative_pose is None]
     for i, root in enumerate(roots):
         if i == 0:
-            starts[root] = tuple(float(v) for v in sim.start_pose_world)  # type: ignore[assignment]
+            starts[root] = float3(sim.start_pose_world)
         else:
             # An unlinked robot (scenarios normally link all): next to the first LED that no
             # robot placed so far starts under, so that it sees an LED of its own.
@@ -606,6 +607,11 @@ def _in_windows(windows: list[tuple[float, float]], t_s: float) -> bool:
     return any(a <= t_s < b for a, b in windows)
 
 
+def _pose_after(traj: Trajectory, t0_s: float, t_s: float) -> FloatArray:
+    """T_world_base ``t_s`` after ``t0_s``: render_image's poses count from its exposure start."""
+    return traj.pose_at(t0_s + t_s)
+
+
 def _in_dropout(sim: SimulationSettings, t_s: float) -> bool:
     if sim.dropout_fraction <= 0.0:
         return False
@@ -646,7 +652,7 @@ def _detections(scenario: Scenario, robot: Robot, traj: Trajectory, t_img_s: flo
         var_y = (sigma_px * depth / cam.fy) ** 2
         out.append(LedObservation(
             robot=robot.name, stamp_ns=stamp_ns, led_id=led.id,
-            position_world_m=tuple(float(c) for c in map_world_m[led.id]),  # type: ignore[arg-type]
+            position_world_m=float3(map_world_m[led.id]),
             position_camera_m=(float(xn * depth), float(yn * depth), float(depth)),
             u=float(u), v=float(v), radius_px=float(proj.radius_px),
             pixel_covariance=(var_px, 0.0, 0.0, var_px),
@@ -783,8 +789,7 @@ def simulate(
                 log.write(Odometry(name, stamp, x, y, yaw, twists[k][0], twists[k][1]))
                 count(f"/{name}/odom")
                 gx, gy, gyaw = traj.poses[k]
-                log.write(GroundTruth(name, stamp, (gx, gy, 0.0),
-                                      tuple(float(q) for q in yaw_to_quat(gyaw))))  # type: ignore[arg-type]
+                log.write(GroundTruth(name, stamp, (gx, gy, 0.0), float4(yaw_to_quat(gyaw))))
                 count(f"/{name}/ground_truth")
             else:
                 t_s = t_ns * 1e-9
@@ -802,7 +807,7 @@ def simulate(
                     phases = {led.id: float(rng.uniform(0.0, 1.0 / led.frequency_hz))
                               for led in leds}
                     grey = render_image(truth.robots[index].camera, [] if occluded else leds,
-                                        lambda t, traj=traj, t0=t_s: traj.pose_at(t0 + t),
+                                        functools.partial(_pose_after, traj, t_s),
                                         phases, formation, rng)
                     image = _encode(name, stamp, grey, compress, sim.png_compression)
                     log.write(image)

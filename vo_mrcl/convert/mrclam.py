@@ -67,6 +67,7 @@ from vo_mrcl.errors import ConversionError
 from vo_mrcl.geometry import (
     FloatArray,
     compose_increments,
+    float4,
     interpolate_se2,
     quat_to_rotation,
     se2_between,
@@ -557,10 +558,10 @@ def convert(dataset: Dataset, out_path: Path, options: ConversionOptions = Conve
 
     text = scenario_text(dataset, summary, options)
     q = np.asarray(CAMERA_QUAT_XYZW)
-    quat = tuple(float(v) for v in q / np.linalg.norm(q))
+    quat = float4(q / np.linalg.norm(q))
     transforms = [StaticTransform(start_ns, f"{r.name}/base_footprint",
                                   f"{r.name}/camera_optical", CAMERA_TRANSLATION_M,
-                                  quat, robot=r.name)  # type: ignore[arg-type]
+                                  quat, robot=r.name)
                   for r in robots]
     with LogWriter(out_path, scenario_text=text, overwrite=overwrite) as log:
         log.write_static_transforms(transforms)
