@@ -58,11 +58,11 @@ NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) end
 CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
 
 
-def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
-    """Closed-form poses at the graph's node times where the paper's method has them (eqs.
-    9-15), NaN elsewhere; empty if :mod:`vo_mrcl.closed_form` is not available or fails."""
+def closed_form_seeds(observations: Observations) -> dict[str, Trajectory]:
+    """Closed-form trajectories of the robots the paper's method (eqs. 9-15) localizes;
+    empty if :mod:`vo_mrcl.closed_form` is not available or fails."""
     try:
-        from vo_mrcl.closed_form import solve_closed_form  # type: ignore[attr-defined]
+        from vo_mrcl.closed_form import solve_closed_form
     except ImportError:
         return {}
     try:

@@ -410,7 +410,7 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
     t_start = time.perf_counter()
     gate = gating.chi2_threshold(observations.scenario.solver.gate_probability)
     trees = {root: _Tree(rs, gate) for root, rs in _robots(observations, gate).items()}
-    events = []
+    events: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (stamps_ns, owner, index)
     for tree in trees.values():
         for r in tree.robots:
             events.append((r.stamps_ns, np.full(len(r.stamps_ns), len(events)),

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vo_mrcl.geometry import FloatArray, se2_compose
 
@@ -56,7 +57,7 @@ def numerical_jacobian(predict, poses: FloatArray, eps: float = 1e-6) -> FloatAr
 
 def footprint_ambiguous(pose: FloatArray, P: FloatArray, footprint_base: FloatArray,
                         own_led_xy: FloatArray, map_xy: FloatArray, threshold: float
-                        ) -> FloatArray:
+                        ) -> NDArray[np.bool_]:
     """Per observation (M,): does the predicted footprint's uncertainty also cover another map
     LED than its own? ``pose`` (M, 3), ``P`` (M, 3, 3) body covariances, ``footprint_base``
     (M, 2), ``own_led_xy`` (M, 2), ``map_xy`` (L, 2)."""

@@ -51,7 +51,7 @@ from vo_mrcl.geometry import (
 )
 from vo_mrcl.installation import Installation, installation_report, observable_step
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
-from vo_mrcl.scenario import NoiseSettings, SolverSettings, odom_frames_in_root
+from vo_mrcl.scenario import Camera, NoiseSettings, SolverSettings, odom_frames_in_root
 
 Progress = Callable[[float], None]
 
@@ -210,7 +210,8 @@ def led_measurements(ro: RobotObservations, stamps_ns: NDArray[np.int64], scenar
             pcov = np.eye(3) * noise.position_camera_sigma ** 2
         value[j], cov[j] = factors.position_camera_measurement(p, pcov)
         keep[j] = True
-    node, world, kind, value, cov, ids = (a[keep] for a in (node, world, kind, value, cov, ids))
+    columns: tuple[np.ndarray, ...] = (node, world, kind, value, cov, ids)
+    node, world, kind, value, cov, ids = (a[keep] for a in columns)
     foot = footprints_in_base(ro.camera, kind, value, world[:, 2])
     ok = np.all(np.isfinite(foot), axis=1)
     return LedMeasurements(node[ok], world[ok], kind[ok], value[ok], cov[ok], foot[ok], ids[ok])
@@ -432,7 +433,7 @@ class Problem:
     robots: dict[str, RobotNodes]
     noise: NoiseSettings
     solver: SolverSettings
-    cameras: dict[str, object]
+    cameras: dict[str, Camera]
     seeds: dict[str, FloatArray]
     links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)
     info: dict = field(default_factory=dict)
@@ -458,6 +459,7 @@ class Problem:
         if not robust or kernel == "none":
             return base
         width = self.solver.robust_k if k is None else k
+        est: gtsam.noiseModel.mEstimator.Base
         if kernel == "cauchy":
             est = gtsam.noiseModel.mEstimator.Cauchy.Create(width)
         else:
@@ -522,7 +524,7 @@ class Problem:
 
     def link_factors(self) -> list[gtsam.NonlinearFactor]:
         """Initial relative poses (T21/Q21, eq. 9) as between factors of the first poses."""
-        out = []
+        out: list[gtsam.NonlinearFactor] = []
         for ref, child, T21, sigma in self.links:
             a, b = self.robots[ref], self.robots[child]
             if not (a.observable and b.observable):
@@ -597,7 +599,7 @@ class Problem:
         return np.sqrt(np.maximum(np.sum(e * sol, axis=1), 0.0))
 
     def innovation_test(self, r: RobotNodes, poses: FloatArray, covs_body: FloatArray,
-                        rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+                        rows: NDArray[np.int64]) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Chi-square statistic (M,) of LED ``rows`` against their prediction from ``poses``
         (M, 3) with body covariances ``covs_body`` (M, 3, 3), and whether another map LED is
         as plausible (M,) (see :mod:`vo_mrcl.gating`)."""
@@ -838,7 +840,7 @@ class Problem:
         calibration, restricted to what the data observe for the installation's parameters
         (:func:`vo_mrcl.installation.observable_step`)."""
         if len(rhs) == n_odometry:
-            return np.linalg.solve(schur, rhs)
+            return np.asarray(np.linalg.solve(schur, rhs), float)  # numpy's stub says floating
         sigma = self.installation.prior_sigma[self.installation.free]
         return observable_step(schur, rhs, n_odometry, sigma,
                                self.installation.min_information)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -154,6 +155,18 @@ def smoothed_back(jump: Relocalization, stamps_ns: NDArray[np.int64], smoothed_x
     if k == len(before):
         return jump
     return dataclasses.replace(jump, lost_ns=int(stamps_ns[before[k]]))
+
+
+@overload
+def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatArray,
+             covs: FloatArray, relocalizations: Sequence[Relocalization] = ()
+             ) -> tuple[NDArray[np.int64], FloatArray, str]: ...
+
+
+@overload
+def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatArray,
+             covs: None, relocalizations: Sequence[Relocalization] = ()
+             ) -> tuple[NDArray[np.int64], None, str]: ...
 
 
 def degraded(stamps_ns: NDArray[np.int64], leds: LedMeasurements, poses: FloatArray,

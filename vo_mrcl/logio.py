@@ -17,7 +17,7 @@ import zlib
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import lz4.frame
 import zstandard
@@ -194,6 +194,7 @@ class LogReader:
     def _list_topics(self) -> list[TopicInfo]:
         if not self.has_index:
             return self._scan_topics()
+        assert self._summary is not None
         counts = self._summary.statistics.channel_message_counts if (
             self._summary.statistics) else {}
         out = []
@@ -210,7 +211,7 @@ class LogReader:
         counts: dict[str, int] = {}
         try:
             for schema, channel, _ in NonSeekingReader(
-                    _Bounded(self._file, self.size_bytes)).iter_messages(
+                    _bounded(self._file, self.size_bytes)).iter_messages(
                     log_time_order=False):
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
                 if channel.topic not in seen:
@@ -248,7 +249,7 @@ class LogReader:
             reader: Any = self._reader
         else:
             self._file.seek(0)
-            reader = NonSeekingReader(_Bounded(self._file, self.size_bytes))
+            reader = NonSeekingReader(_bounded(self._file, self.size_bytes))
         try:
             for attachment in reader.iter_attachments():
                 if attachment.name == name:
@@ -345,7 +346,7 @@ class LogReader:
         count = 0
         last_ns = None
         good_bytes = 0
-        stream = NonSeekingReader(_Bounded(self._file, self.size_bytes),
+        stream = NonSeekingReader(_bounded(self._file, self.size_bytes),
                                   validate_crcs=True).iter_messages(
             topics=list(wanted) if wanted is not None else None, log_time_order=False)
         try:
@@ -465,6 +466,12 @@ class _Bounded:
 
     def seekable(self) -> bool:
         return False
+
+
+def _bounded(handle: IO[bytes], size: int) -> IO[bytes]:
+    """A ``_Bounded`` view typed as mcap's NonSeekingReader asks (IO[bytes]); that reader only
+    calls read() on it."""
+    return cast(IO[bytes], _Bounded(handle, size))
 
 
 def _open_log(path: Path) -> IO[bytes]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -143,9 +144,9 @@ class ErrorStats:
 
     @staticmethod
     def from_dict(data: dict[str, float | int | None]) -> ErrorStats:
-        values = {k: (float("nan") if v is None else v) for k, v in data.items()}
+        values: dict[str, Any] = {k: (float("nan") if v is None else v) for k, v in data.items()}
         values["n"] = int(values.get("n", 0))
-        return ErrorStats(**values)  # type: ignore[arg-type]
+        return ErrorStats(**values)
 
 
 def error_stats(horizontal_m: np.ndarray, yaw_rad: np.ndarray | None = None,
@@ -351,7 +352,7 @@ def rest_points(estimate: Trajectory, truth: Trajectory, *, merge_radius_m: floa
         else:
             centres.append(c)
             members.append([k])
-    points = []
+    points: list[RestPoint] = []
     first, last = (errors.stamps_ns[0], errors.stamps_ns[-1]) if len(errors.stamps_ns) else (0, 0)
     for ks in members:
         spans = intervals[ks]

@@ -16,7 +16,7 @@ import math
 from array import array
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import overload
+from typing import Any, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -109,7 +109,7 @@ class LedTable(Sequence[LedObservation]):
                  frame_ids: tuple[str, ...] = ("",)) -> None:
         n = len(stamps_ns)
         # Read-only views: the caller's arrays stay writable, the table's are not.
-        arrays = tuple(np.asarray(a, t).view() for a, t in (
+        arrays: tuple[np.ndarray, ...] = tuple(np.asarray(a, t).view() for a, t in (
             (stamps_ns, np.int64), (led_ids, np.int64), (values, np.float64),
             (frame_index, np.int32)))
         if arrays[1].shape != (n,) or arrays[2].shape != (n, _N_VALUES) \
@@ -525,15 +525,15 @@ def _add_led(a: _Collector, obs: LedObservation, scenario: Scenario) -> None:
     if led is None:
         a.unknown_ids += 1
         return
-    obs = _sanitized(obs, scenario.robot(obs.robot).camera, a)
-    if obs is None:
+    clean = _sanitized(obs, scenario.robot(obs.robot).camera, a)
+    if clean is None:
         a.non_finite += 1
         return
-    world = np.asarray(obs.position_world_m, dtype=float)
+    world = np.asarray(clean.position_world_m, dtype=float)
     if np.all(np.isfinite(world)) and np.linalg.norm(world - led.position_world_m) > \
             MAP_TOLERANCE_M:
         a.map_mismatch += 1
-    a.leds.append(obs)
+    a.leds.append(clean)
 
 
 def _valid_covariance(values: tuple[float, ...], n: int) -> bool:
@@ -576,7 +576,7 @@ def _sanitized(obs: LedObservation, camera: Camera, a: _Collector) -> LedObserva
     message can give a singular system or, through the rolling-shutter time of row ``v``, a
     node span of years.
     """
-    changes: dict[str, object] = {}
+    changes: dict[str, Any] = {}
     u, v = obs.u, obs.v
     pixels_ok = bool(np.isfinite(u) and np.isfinite(v)
                      and -camera.width <= u <= 2 * camera.width

@@ -200,7 +200,7 @@ def _marginal_priors(gone: gtsam.NonlinearFactorGraph, estimate: gtsam.Values,
     # A direction the past leaves free gets a vanishing information, not an infinite one.
     cov = np.linalg.inv(A.T @ A + 1e-9 * np.eye(A.shape[1]))
     delta = cov @ (A.T @ b)
-    priors = []
+    priors: list[gtsam.NonlinearFactor] = []
     for j, k in enumerate(boundary):
         s = slice(3 * j, 3 * j + 3)
         mean = estimate.atPose2(k).retract(delta[s])

@@ -26,6 +26,7 @@ equals the horizontal error.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import heapq
 import json
 import os
@@ -214,7 +215,7 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
     for est, folder in zip(everything, folders, strict=True):
         d = tmp / "methods" / folder
         d.mkdir(parents=True)
-        covs = {}
+        covs: dict[str, Any] = {}  # Any: savez_compressed(**covs) also has allow_pickle: bool
         for name, result in est.robots.items():
             write_tum(d / f"{name}.tum", result.trajectory)
             if result.trajectory.covariances is not None:
@@ -422,7 +423,7 @@ def write_estimates_mcap(
             if len(traj):
                 streams.append(one(traj.stamps_ns[-1], f"{prefix}/{robot}/path{suffix}",
                                    "nav_msgs/Path",
-                                   lambda traj=traj: path_payload(traj)))
+                                   functools.partial(path_payload, traj)))
 
     add_method(methods[0], "", "")
     for est, name in zip(methods[1:], names[1:], strict=False):
@@ -435,7 +436,8 @@ def write_estimates_mcap(
         if len(tr):
             firsts.append(int(tr.stamps_ns[-1]))
             streams.append(one(tr.stamps_ns[-1], f"/{robot}/truth_path", "nav_msgs/Path",
-                               lambda tr=tr: path_payload(tr, max_poses=MAX_TRUTH_PATH_POSES)))
+                               functools.partial(path_payload, tr,
+                                                 max_poses=MAX_TRUTH_PATH_POSES)))
     if scenario is not None:
         start = min(firsts, default=0)
         streams.insert(0, one(start, "/led_map", "visualization_msgs/MarkerArray",
@@ -473,7 +475,7 @@ def load_output_dir(path: str | Path) -> OutputDir:
         raise LogError(f"{meta_path}: unknown version {meta.get('version')!r} "
                        f"(expected {OUTPUT_VERSION}); rerun with this vo-mrcl")
     estimates = [_load_method(d, entry) for entry in meta.get("methods", [])]
-    primary = meta.get("primary", "")
+    primary: str = meta.get("primary", "")
     online = meta.get("online")
     by_folder = {e["folder"]: e["method"] for e in meta.get("methods", [])}
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -196,7 +196,7 @@ class RunResult:
 
 
 def _write(out_dir: Path, results: list[Estimates], observations: Observations,
-           scenario: Scenario, log_path: Path, settings: dict[str, object], overwrite: bool,
+           scenario: Scenario, log_path: Path, settings: Mapping[str, object], overwrite: bool,
            figures: bool, online: Estimates | None = None) -> OutputSummary:
     from vo_mrcl.outputs import write_output_dir
 

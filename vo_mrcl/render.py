@@ -127,7 +127,7 @@ def project_led(camera: Camera, led: Led, T_world_base: np.ndarray) -> LedProjec
 # --- photometry --------------------------------------------------------------------------------
 
 
-def square_wave_duty(t_start_s: FloatArray, exposure_s: float, frequency_hz: float) -> FloatArray:
+def square_wave_duty(t_start_s: np.ndarray, exposure_s: float, frequency_hz: float) -> FloatArray:
     """Fraction of ``[t, t + exposure]`` during which a 50 % square wave (on at t = 0) is on."""
 
     def on_time(t: FloatArray) -> FloatArray:

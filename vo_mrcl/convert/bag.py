@@ -245,7 +245,8 @@ def convert_bag(inputs: Sequence[Path], out_path: Path, mapping: dict[str, str] 
                                    "not match its definition") from err
                 if kind is StaticTransform:
                     if records:
-                        log.write_static_transforms(records)  # type: ignore[arg-type]
+                        log.write_static_transforms(
+                            [r for r in records if isinstance(r, StaticTransform)])
                 else:
                     for record in records:
                         log.write(record, topic=topic)
