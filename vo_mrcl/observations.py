@@ -462,7 +462,7 @@ def _check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
     names = scenario.names
     if isinstance(record, CameraInfo):
         if record.robot not in names:
-            return
+            return None
         cam = scenario.robot(record.robot).camera
         topic = f"/{record.robot}/camera/camera_info"
         if (record.width, record.height) != (cam.width, cam.height):
