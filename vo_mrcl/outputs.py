@@ -41,7 +41,16 @@ import numpy as np
 
 from vo_mrcl.cdr import encode_path, encode_poses_with_covariance
 from vo_mrcl.errors import LogError, LogWriteError
-from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, read_tum, write_tum
+from vo_mrcl.estimates import (
+    Estimates,
+    RobotResult,
+    Trajectory,
+    format_tum,
+    read_tum,
+    write_text_atomic,
+    write_tum,
+)
+from vo_mrcl.figure_worker import FigureWorker
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.metrics import pose_errors, spread_sample
@@ -128,6 +137,7 @@ def write_output_dir(
     inputs: Sequence[str | Path] = (),
     overwrite: bool = False,
     figures: bool = True,
+    figure_worker: FigureWorker | None = None,
 ) -> OutputSummary:
     """Write the output folder ``out_dir`` atomically (layout in the module docstring).
 
@@ -135,7 +145,9 @@ def write_output_dir(
     filtered estimate (written as ``/<robot>/estimate_online`` and scored as a method);
     ``report``: built with :func:`vo_mrcl.report.build_report` when None; ``inputs``: the input
     log(s), never overwritten. Refuses an existing ``out_dir`` unless ``overwrite``, which
-    replaces it only once the new folder is complete. Raises :class:`LogWriteError`.
+    replaces it only once the new folder is complete. ``figure_worker``: draws the figures
+    while the other files are written (:mod:`vo_mrcl.figure_worker`). Raises
+    :class:`LogWriteError`.
     """
     out = Path(out_dir).resolve()  # "." or "x/" have no name to derive the partial from
     methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
@@ -152,8 +164,14 @@ def write_output_dir(
         shutil.rmtree(tmp)
     try:
         tmp.mkdir()
-        _write_contents(tmp, methods, online, folders, truth, scenario, settings, report,
-                        figures)
+        if figures and figure_worker is not None:
+            figure_worker.submit(report, tmp)
+        try:
+            _write_contents(tmp, methods, online, folders, truth, scenario, settings, report,
+                            figures, figure_worker)
+        finally:
+            if figure_worker is not None:
+                figure_worker.close()  # before the partial folder may be removed
         files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file())
         _commit(tmp, out, overwrite)
     except OSError as err:
@@ -206,32 +224,33 @@ def _commit(tmp: Path, out: Path, overwrite: bool) -> None:
 def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | None,
                     folders: list[str], truth: Mapping[str, Trajectory] | None,
                     scenario: Scenario | None, settings: Mapping[str, Any] | None,
-                    report: Report, figures: bool) -> None:
+                    report: Report, figures: bool, figure_worker: FigureWorker | None
+                    ) -> None:
     everything = methods + ([online] if online is not None else [])
     primary = methods[0]
-    # TUM files
-    for name, result in primary.robots.items():
-        write_tum(tmp / f"{name}.tum", result.trajectory)
+    if truth:
+        (tmp / "ground_truth" / "full").mkdir(parents=True)
+        for name, tr in truth.items():
+            write_tum(tmp / "ground_truth" / "full" / f"{name}.tum", tr)
     for est, folder in zip(everything, folders, strict=True):
         d = tmp / "methods" / folder
         d.mkdir(parents=True)
         covs: dict[str, Any] = {}  # Any: savez_compressed(**covs) also has allow_pickle: bool
         for name, result in est.robots.items():
-            write_tum(d / f"{name}.tum", result.trajectory)
+            # The primary's files at the top are the same texts: formatted once.
+            text = format_tum(result.trajectory)
+            write_text_atomic(d / f"{name}.tum", text)
+            if est is primary:
+                write_text_atomic(tmp / f"{name}.tum", text)
             if result.trajectory.covariances is not None:
                 covs[name] = result.trajectory.covariances
             if truth and name in truth:
-                write_tum(d / f"{name}.truth.tum", truth_at_estimates(result.trajectory,
-                                                                      truth[name]))
+                text = format_tum(truth_at_estimates(result.trajectory, truth[name]))
+                write_text_atomic(d / f"{name}.truth.tum", text)
+                if est is primary:
+                    write_text_atomic(tmp / "ground_truth" / f"{name}.tum", text)
         if covs:
             np.savez_compressed(d / "covariances.npz", **covs)
-    if truth:
-        (tmp / "ground_truth" / "full").mkdir(parents=True)
-        for name, tr in truth.items():
-            write_tum(tmp / "ground_truth" / "full" / f"{name}.tum", tr)
-            if name in primary.robots:
-                write_tum(tmp / "ground_truth" / f"{name}.tum",
-                          truth_at_estimates(primary.robots[name].trajectory, tr))
     # metadata
     meta = {
         "version": OUTPUT_VERSION,
@@ -241,15 +260,17 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
                     zip(everything, folders, strict=True)],
     }
     _write_json(tmp / ESTIMATES_JSON, meta)
-    report_data = report_to_json(report)
-    if figures:
-        report_data["figures"] = [p.name for p in write_figures(report, tmp)]
-    _write_json(tmp / REPORT_JSON, report_data)
     if scenario is not None and scenario.text:
         (tmp / "scenario.toml").write_text(scenario.text, encoding="utf-8")
     _write_json(tmp / "settings.json", _settings_json(scenario, settings))
     write_estimates_mcap(tmp / ESTIMATES_MCAP, methods, online=online, truth=truth,
                          scenario=scenario, method_topics=folders)
+    report_data = report_to_json(report)
+    if figures:
+        drawn = figure_worker.result() if figure_worker is not None else \
+            write_figures(report, tmp)
+        report_data["figures"] = [p.name for p in drawn]
+    _write_json(tmp / REPORT_JSON, report_data)
 
 
 def truth_at_estimates(estimate: Trajectory, truth: Trajectory) -> Trajectory:
