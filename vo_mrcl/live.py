@@ -138,7 +138,7 @@ def _world_from_odom(T_world_base: tuple[float, float, float],
     return x, y, math.atan2(math.sin(yaw), math.cos(yaw))
 
 
-def _covariance6(covariance3: object) -> tuple[float, ...]:
+def _covariance6(covariance3: np.ndarray) -> tuple[float, ...]:
     """The row-major 6x6 (x, y, z, roll, pitch, yaw) covariance of a planar one; an unknown
     (NaN) one is written as ROS does: -1 in the first element."""
     cov3 = [float(v) for v in np.ravel(covariance3)]
@@ -321,6 +321,7 @@ class Live:
 
     def _decode(self, robot: str, name: str, sample: Received, health: TopicHealth
                 ) -> Odometry | LedObservation | GroundTruth | None:
+        record: Odometry | LedObservation | GroundTruth
         try:
             if name == "odom":
                 record = decode_odometry(robot, sample.payload)

@@ -10,7 +10,7 @@ The server listens on loopback unless another host is given.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 import foxglove
 import numpy as np
@@ -108,7 +108,7 @@ class LiveView:
                                      "w": math.cos(half)}}},
             log_time=est.stamp_ns)
 
-    def on_periodic(self, paths: dict[str, Iterable[PoseEstimate]], stamp_ns: int) -> None:
+    def on_periodic(self, paths: Mapping[str, Iterable[PoseEstimate]], stamp_ns: int) -> None:
         """The whole scene: LEDs, and each robot's latest pose, ellipse and path."""
         entities = [self._leds(stamp_ns)]
         for robot, estimates in paths.items():

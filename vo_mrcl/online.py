@@ -26,7 +26,7 @@ iSAM2 and re-solves it at the end with the final calibration (with smoothed cova
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Container
 from dataclasses import dataclass, field
 
 import gtsam
@@ -414,7 +414,7 @@ class _Batch:
 
 
 def _join(started: set[str], joined: set[str], ref_of: dict[str, str],
-          link_factors: dict[str, gtsam.NonlinearFactor]) -> list[str]:
+          link_factors: Container[str]) -> list[str]:
     """Robots that can now join their tree, in order: a root once it has started, a linked
     robot once it and its reference have started and the reference has joined."""
     out: list[str] = []

@@ -18,6 +18,7 @@ import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from vo_mrcl.schemas import DEFINITIONS
 
@@ -104,9 +105,9 @@ def type_description(short: str, definitions: Mapping[str, str] = DEFINITIONS
     contains, directly or not, sorted by type name."""
     own = _description(short, definitions)
     seen: dict[str, dict[str, object]] = {}
-    pending = [own]
+    pending: list[dict[str, Any]] = [own]
     while pending:
-        for field in pending.pop()["fields"]:  # type: ignore[union-attr]
+        for field in pending.pop()["fields"]:
             nested = field["type"]["nested_type_name"]
             if nested and nested not in seen:
                 seen[nested] = _description(short_type_name(nested), definitions)

@@ -99,7 +99,8 @@ class RosPublisher:
         self.publisher.put(payload, attachment=attachment)
 
     def has_subscribers(self) -> bool:
-        return bool(self.publisher.matching_status.matching)
+        # zenoh's stub says matching_status is a bool; it is a MatchingStatus.
+        return bool(self.publisher.matching_status.matching)  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)

@@ -81,7 +81,7 @@ from vo_mrcl.online import (
     fit_calibration,
 )
 from vo_mrcl.records import Image, LedObservation, Odometry
-from vo_mrcl.scenario import Scenario, odom_frames_in_root
+from vo_mrcl.scenario import Camera, Scenario, odom_frames_in_root
 
 DEFAULT_MAX_LATENCY_S = 0.5  # messages later than this behind the newest stamp are dropped
 SILENCE_S = 1.0  # no odometry for longer than this: no fill nodes in between
@@ -136,7 +136,7 @@ class _Robot:
     odometry to pass them, its recent nodes and its place in the tree."""
 
     shell: RobotNodes  # name, index, root, calibration, counters; leds = the node being gated
-    camera: object
+    camera: Camera
     ref: str | None
     T21: FloatArray | None
     sigma21: FloatArray | None
