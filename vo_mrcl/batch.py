@@ -65,11 +65,11 @@ LINEAR_SOLVER = "SEQUENTIAL_CHOLESKY"
 FORK_MIN_POSES = 2000
 
 
-def closed_form_seeds(observations: Observations) -> dict[str, FloatArray]:
-    """Closed-form poses at the graph's node times where the paper's method has them (eqs.
-    9-15), NaN elsewhere; empty if :mod:`vo_mrcl.closed_form` is not available or fails."""
+def closed_form_seeds(observations: Observations) -> dict[str, Trajectory]:
+    """Closed-form trajectories of the robots the paper's method (eqs. 9-15) localizes;
+    empty if :mod:`vo_mrcl.closed_form` is not available or fails."""
     try:
-        from vo_mrcl.closed_form import solve_closed_form  # type: ignore[attr-defined]
+        from vo_mrcl.closed_form import solve_closed_form
     except ImportError:
         return {}
     try:

@@ -16,7 +16,7 @@ import math
 from array import array
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import overload
+from typing import Any, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +31,7 @@ from vo_mrcl.records import (
     Image,
     LedObservation,
     Odometry,
+    Record,
     StaticTransform,
 )
 from vo_mrcl.scenario import Camera, Scenario
@@ -109,7 +110,7 @@ class LedTable(Sequence[LedObservation]):
                  frame_ids: tuple[str, ...] = ("",)) -> None:
         n = len(stamps_ns)
         # Read-only views: the caller's arrays stay writable, the table's are not.
-        arrays = tuple(np.asarray(a, t).view() for a, t in (
+        arrays: tuple[np.ndarray, ...] = tuple(np.asarray(a, t).view() for a, t in (
             (stamps_ns, np.int64), (led_ids, np.int64), (values, np.float64),
             (frame_index, np.int32)))
         if arrays[1].shape != (n,) or arrays[2].shape != (n, _N_VALUES) \
@@ -390,7 +391,7 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         if a is None:
             continue
         _check_clock(a, record, reader.path)
-        if kind is Odometry:
+        if type(record) is Odometry:  # not kind: mypy narrows only this spelling
             x, y, yaw = record.x_m, record.y_m, record.yaw_rad
             if not (isfinite(x) and isfinite(y) and isfinite(yaw)):
                 raise LogError(f"{reader.path}: /{record.robot}/odom at {record.stamp_ns} ns: "
@@ -464,7 +465,7 @@ def check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
     names = scenario.names
     if isinstance(record, CameraInfo):
         if record.robot not in names:
-            return
+            return None
         cam = scenario.robot(record.robot).camera
         topic = f"/{record.robot}/camera/camera_info"
         if (record.width, record.height) != (cam.width, cam.height):
@@ -499,8 +500,7 @@ def check_calibration(record: CameraInfo | StaticTransform, scenario: Scenario,
     raise LogError(f"{where}; fix [camera.extrinsic] or the log")
 
 
-def _check_clock(a: _Collector, record: Odometry | LedObservation | Image | GroundTruth,
-                 path: object) -> None:
+def _check_clock(a: _Collector, record: Record, path: object) -> None:
     """A LogError if ``record``'s stamp is a clock reset on its topic (see :func:`collect`)."""
     newest = a.newest.get(type(record))
     if newest is None or record.stamp_ns > newest:
@@ -609,7 +609,7 @@ def _sanitized(obs: LedObservation, camera: Camera, a: _Collector | LedCounts
     message can give a singular system or, through the rolling-shutter time of row ``v``, a
     node span of years.
     """
-    changes: dict[str, object] = {}
+    changes: dict[str, Any] = {}
     u, v = obs.u, obs.v
     pixels_ok = bool(np.isfinite(u) and np.isfinite(v)
                      and -camera.width <= u <= 2 * camera.width

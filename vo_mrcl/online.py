@@ -26,7 +26,7 @@ iSAM2 and re-solves it at the end with the final calibration (with smoothed cova
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Container
 from dataclasses import dataclass, field
 
 import gtsam
@@ -200,7 +200,7 @@ def _marginal_priors(gone: gtsam.NonlinearFactorGraph, estimate: gtsam.Values,
     # A direction the past leaves free gets a vanishing information, not an infinite one.
     cov = np.linalg.inv(A.T @ A + 1e-9 * np.eye(A.shape[1]))
     delta = cov @ (A.T @ b)
-    priors = []
+    priors: list[gtsam.NonlinearFactor] = []
     for j, k in enumerate(boundary):
         s = slice(3 * j, 3 * j + 3)
         mean = estimate.atPose2(k).retract(delta[s])
@@ -414,7 +414,7 @@ class _Batch:
 
 
 def _join(started: set[str], joined: set[str], ref_of: dict[str, str],
-          link_factors: dict[str, gtsam.NonlinearFactor]) -> list[str]:
+          link_factors: Container[str]) -> list[str]:
     """Robots that can now join their tree, in order: a root once it has started, a linked
     robot once it and its reference have started and the reference has joined."""
     out: list[str] = []
