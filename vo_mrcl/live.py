@@ -12,6 +12,7 @@ goes stale) and their publishers may restart (a new GID in the attachment; the s
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import threading
@@ -278,10 +279,10 @@ class Live:
                                         record.stamp_ns)
         if isinstance(record, Odometry):
             self.state[robot].last_odometry = record
-            self._estimate(robot, lambda: self.estimator.add_odometry(record))
+            self._estimate(robot, lambda est: est.add_odometry(record))
             self._publish_estimate(robot)
         elif isinstance(record, LedObservation):
-            self._estimate(robot, lambda: self.estimator.add_led(record))
+            self._estimate(robot, lambda est: est.add_led(record))
         if sample.attachment is not None:  # publication (robot's clock) to handled (ours)
             self.latencies_ns.append(time.time_ns() - sample.attachment.source_stamp_ns)
 
@@ -304,7 +305,8 @@ class Live:
         name = result.topic[1:].split("/", 1)[1]
         health = self.state[result.robot].topics[name]
         payload = self._images.pop(result.token, None)
-        if payload is not None and not result.error.startswith("malformed"):
+        if payload is not None and self.recorder is not None \
+                and not result.error.startswith("malformed"):
             self.recorder.write_encoded(result.topic, IMAGE_INPUTS[name], payload,
                                         result.stamp_ns)
         if result.error:
@@ -317,7 +319,7 @@ class Live:
             if self.recorder is not None:
                 self.recorder.write_encoded(f"/{result.robot}/led", INPUTS["led"],
                                             encode_led(obs), obs.stamp_ns)
-            self._estimate(result.robot, lambda obs=obs: self.estimator.add_led(obs))
+            self._estimate(result.robot, functools.partial(_add_led, obs=obs))
 
     def _decode(self, robot: str, name: str, sample: Received, health: TopicHealth
                 ) -> Odometry | LedObservation | GroundTruth | None:
@@ -362,11 +364,11 @@ class Live:
                       "off, the network is slow, or a replayed log kept its recorded stamps; "
                       "estimates use header.stamp")
 
-    def _estimate(self, robot: str, feed: Callable[[], None]) -> None:
+    def _estimate(self, robot: str, feed: Callable[[Estimator], None]) -> None:
         if self.estimator is None:
             return
         try:
-            feed()
+            feed(self.estimator)
         except VoMrclError as err:
             self._warn_once(f"estimator {robot}", f"/{robot}: the estimator refused a "
                             f"message ({err}); later refusals are not reported")
@@ -527,3 +529,7 @@ def make_estimator(scenario: Scenario) -> Estimator:
     """The streaming estimator (:mod:`vo_mrcl.streaming`) for ``scenario``'s fleet, with the
     scenario's fixed lag."""
     return StreamingEstimator(scenario)
+
+
+def _add_led(estimator: Estimator, obs: LedObservation) -> None:
+    estimator.add_led(obs)

@@ -433,6 +433,7 @@ class StreamingEstimator:
         graph = gtsam.NonlinearFactorGraph()
         for r in members:
             if r.ref is not None:
+                assert r.T21 is not None and r.sigma21 is not None  # set with ref
                 a = self.robots[r.ref]
                 Z, cov = link_measurement(a.nodes[0].odom, r.nodes[0].odom, r.T21, r.sigma21,
                                           np.zeros((3, 3)))
@@ -486,6 +487,7 @@ class StreamingEstimator:
         self.latencies_s.append(time.perf_counter() - t0)
         self.update_stamps_ns.append(now_ns)
         for r, node in items:
+            assert node.pose is not None  # read from the engine above
             self._outputs.append(NodeEstimate(r.name, node.index, node.stamp_ns,
                                               _triple(node.pose), False))
         self._collect_retired()
