@@ -437,20 +437,8 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         if a.gt_ns:
             gt_stamps, gt_poses = _strictly_increasing(a.gt_ns, a.gt)
             truth[name] = Trajectory(name, gt_stamps, gt_poses)
-        if a.unknown_ids:
-            warnings.append(f"{reader.path}: /{name}/led: {a.unknown_ids} observations have an "
-                            "led_id not in the scenario's map; they are ignored")
-        if a.non_finite:
-            warnings.append(f"{reader.path}: /{name}/led: {a.non_finite} observations have "
-                            "neither finite pixels in the image nor a finite position_camera "
-                            "in front of the camera; they are ignored")
-        if a.bad_covariance:
-            warnings.append(f"{reader.path}: /{name}/led: {a.bad_covariance} covariances are "
-                            "not finite and positive definite; the scenario's [noise] "
-                            "defaults are used")
-        if a.map_mismatch:
-            warnings.append(f"{reader.path}: /{name}/led: {a.map_mismatch} observations give a "
-                            "position_world that disagrees with the map; the map is used")
+        warnings += led_count_warnings(str(reader.path), name, LedCounts(
+            a.undecoded, a.unknown_ids, a.map_mismatch, a.non_finite, a.bad_covariance))
     if progress is not None:
         progress(1.0)
     return Observations(scenario, robots, truth, warnings, str(reader.path))
@@ -566,6 +554,27 @@ class LedCounts:
     map_mismatch: int = 0
     non_finite: int = 0
     bad_covariance: int = 0
+
+
+def led_count_warnings(source: str, robot: str, counts: LedCounts) -> list[str]:
+    """The warnings that say how many of ``robot``'s LED observations were dropped or
+    repaired, and why (undecoded ones are normal and not warned about)."""
+    topic = f"{source}: /{robot}/led"
+    out = []
+    if counts.unknown_ids:
+        out.append(f"{topic}: {counts.unknown_ids} observations have an led_id not in the "
+                   "scenario's map; they are ignored")
+    if counts.non_finite:
+        out.append(f"{topic}: {counts.non_finite} observations have neither finite pixels in "
+                   "the image nor a finite position_camera in front of the camera; they are "
+                   "ignored")
+    if counts.bad_covariance:
+        out.append(f"{topic}: {counts.bad_covariance} covariances are not finite and positive "
+                   "definite; the scenario's [noise] defaults are used")
+    if counts.map_mismatch:
+        out.append(f"{topic}: {counts.map_mismatch} observations give a position_world that "
+                   "disagrees with the map; the map is used")
+    return out
 
 
 def _valid_covariance(values: tuple[float, ...], n: int) -> bool:

@@ -67,6 +67,7 @@ from vo_mrcl.observations import (
     Observations,
     OdometryTrack,
     RobotObservations,
+    led_count_warnings,
     screen_led,
 )
 from vo_mrcl.online import (
@@ -606,16 +607,7 @@ class StreamingEstimator:
             out.append(f"{source}: {self.duplicates} odometry messages repeated or went back "
                        "in time on their robot's clock; they were dropped")
         for name, r in self.robots.items():
-            c = r.led_counts
-            if c.unknown_ids:
-                out.append(f"{source}: /{name}/led: {c.unknown_ids} observations have an "
-                           "led_id not in the scenario's map; they are ignored")
-            if c.non_finite:
-                out.append(f"{source}: /{name}/led: {c.non_finite} observations have neither "
-                           "finite pixels nor a usable position_camera; they are ignored")
-            if c.map_mismatch:
-                out.append(f"{source}: /{name}/led: {c.map_mismatch} observations give a "
-                           "position_world that disagrees with the map; the map is used")
+            out += led_count_warnings(source, name, r.led_counts)
         return out
 
     def unlocalized_reason(self, robot: str) -> str:
