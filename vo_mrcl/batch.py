@@ -145,8 +145,9 @@ def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> No
 
 def _fit_kernel_widths(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> bool:
     """Set each robot's robust kernel width from its residuals at ``values`` where the scenario
-    asks for it (``robust_k_from_data``); True if any width was set."""
-    if not sub.solver.robust_k_from_data:
+    asks for it (``robust_k_from_data``, with the Huber kernel: the width is Huber's); True if
+    any width was set."""
+    if not sub.solver.robust_k_from_data or sub.solver.robust_kernel.lower() != "huber":
         return False
     widths = kernel_widths(sub, tree, {r.name: sub.poses_from(values, r) for r in tree})
     for r in tree:

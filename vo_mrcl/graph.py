@@ -120,7 +120,8 @@ class RobotNodes:
     reason: str = ""
     rejected: int = 0
     # Width of the robust kernel on this robot's LED factors, in sigmas (None: [solver]
-    # robust_k); the batch sets it from the contamination of its residuals (noise_scale).
+    # robust_k, as online and the streaming estimator always use); the batch sets it from the
+    # contamination of its residuals (noise_scale).
     robust_k: float | None = None
 
     def key(self, node: int) -> int:

@@ -186,8 +186,8 @@ class Live:
         self.node, self.robots, self.estimator, self.view = node, robots, estimator, view
         self.frontend = frontend
         self.recorder, self.settings, self.warn = recorder, settings or LiveSettings(), warn
-        inputs = {**INPUTS, **(IMAGE_INPUTS if frontend is not None else {})}
-        self.state = {robot: RobotState({name: TopicHealth() for name in inputs})
+        self.inputs = {**INPUTS, **(IMAGE_INPUTS if frontend is not None else {})}
+        self.state = {robot: RobotState({name: TopicHealth() for name in self.inputs})
                       for robot in robots}
         self.queue: queue.Queue[Received | Detections] = queue.Queue(self.settings.queue_size)
         self.frontend_latencies_ns: deque[int] = deque(maxlen=self.settings.latency_window)
@@ -201,7 +201,7 @@ class Live:
         self._images: dict[int, bytes] = {}  # at the front end, to be recorded, by token
         self._image_token = 0
         for robot in robots:
-            for name, short in inputs.items():
+            for name, short in self.inputs.items():
                 node.subscribe(f"/{robot}/{name}", full_type_name(short), self._enqueue,
                                self._on_foreign)
             self._publisher(f"/{robot}/estimate", "geometry_msgs/PoseWithCovarianceStamped")
@@ -221,6 +221,8 @@ class Live:
             self.queue.put_nowait(sample)
         except queue.Full:
             self.overflow += 1
+            if isinstance(sample, Detections):  # its image waits for it: not any more
+                self._images.pop(sample.token, None)
 
     def _on_foreign(self, topic: str, key: str) -> None:
         self._foreign.append((topic, key))
@@ -446,7 +448,7 @@ class Live:
             self.state[robot].topics[name].foreign += 1
             self._warn_once(f"foreign {topic}", (
                 f"{topic}: a publisher uses key {key}, not vo_mrcl's type or type hash "
-                f"({INPUTS[name]}); its message definition differs, so its samples are "
+                f"({self.inputs[name]}); its message definition differs, so its samples are "
                 "ignored: publish the contract's definition"))
 
     def _own_status(self) -> dict:

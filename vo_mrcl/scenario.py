@@ -150,7 +150,7 @@ class SolverSettings:
 
     robust_kernel: str = "huber"  # huber | cauchy | none
     robust_k: float = 1.345  # kernel width in sigmas
-    robust_k_from_data: bool = True  # graph: each robot's width from its residuals' outliers
+    robust_k_from_data: bool = True  # graph, huber: each robot's width from its outliers' share
     gate_sigma: float = 5.0  # graph: reject LED residuals above this many sigmas at the solution
     gate_probability: float = 0.999  # chi-square gate of innovations against their prediction
     node_rate_hz: float = 10.0  # node rate for logs without camera frames
