@@ -119,3 +119,20 @@ def test_a_busy_worker_drops_images_and_counts_them(image_log: Path):
         frontend.close()
         node.close()
     assert dropped == 3 and frontend.dropped["robot1"] == 3
+
+
+def test_a_foreign_image_publisher_is_reported_not_fatal() -> None:
+    scenario = load_scenario(PAPER_SCENARIO)
+    node = open_node("vo_mrcl_live", [], [], None)
+    frontend = FrontEnd(scenario, max_pending=1)
+    warnings: list[str] = []
+    live = Live(node, ["robot1", "robot2"], Keeper(), warn=warnings.append, frontend=frontend)
+    try:
+        topic = "/robot1/camera/image_raw/compressed"
+        live._on_foreign(topic, "0/robot1/camera/image_raw/compressed/other_msgs::Image_/RIHS01_0")
+        live._report_foreign()
+    finally:
+        frontend.close()
+        node.close()
+    assert live.state["robot1"].topics["camera/image_raw/compressed"].foreign == 1
+    assert [w for w in warnings if topic in w and "CompressedImage" in w]
