@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import synth_estimates as synth
+from shared import process_gone
 
 from vo_mrcl.figure_worker import FigureWorker
 from vo_mrcl.report import FIGURES, Report, build_report, write_figures
@@ -24,12 +25,6 @@ def report() -> Report:
     return build_report(est, truth, synth.scenario())
 
 
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 def test_worker_draws_the_same_files(report: Report, tmp_path: Path) -> None:
@@ -46,7 +41,7 @@ def test_worker_draws_the_same_files(report: Report, tmp_path: Path) -> None:
     for a, b in zip(expected, paths, strict=True):
         assert b.parent == forked
         assert a.read_bytes() == b.read_bytes()
-    assert _gone(pid)
+    assert process_gone(pid)
 
 
 def test_worker_error_is_raised_in_the_caller(report: Report, tmp_path: Path) -> None:
@@ -72,7 +67,7 @@ def test_close_ends_an_unused_worker() -> None:
     pid = worker._pid
     assert pid is not None
     worker.close()
-    assert _gone(pid)
+    assert process_gone(pid)
     worker.close()  # twice is harmless
     with pytest.raises(RuntimeError, match="before submit"):
         worker.result()

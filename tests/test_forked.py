@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from shared import process_gone
 
 from vo_mrcl.errors import EstimationError
 from vo_mrcl.forked import Forked
@@ -29,12 +30,6 @@ def _fails(message: str) -> None:
     raise EstimationError(message)
 
 
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 def test_result_comes_from_the_child() -> None:
@@ -44,7 +39,7 @@ def test_result_comes_from_the_child() -> None:
     pid, total = job.result()
     assert pid == child != os.getpid()
     np.testing.assert_array_equal(total, [18.0, 22.0, 26.0])
-    assert _gone(child)
+    assert process_gone(child)
 
 
 def test_error_of_the_child_is_raised_here() -> None:
@@ -67,6 +62,6 @@ def test_close_ends_a_running_child() -> None:
     pid = job._pid
     t = time.perf_counter()
     job.close()
-    assert _gone(pid)
+    assert process_gone(pid)
     assert time.perf_counter() - t < 5.0
     job.close()

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from shared import free_port, wait_until
 
 from vo_mrcl.cdr import encode_led, encode_odometry
 from vo_mrcl.geometry import se2_compose, yaw_to_quat
@@ -22,21 +22,6 @@ from vo_mrcl.records import LedObservation, Odometry
 from vo_mrcl.ros2_keys import Attachment, Node, Qos, topic_key
 from vo_mrcl.ros2_zenoh import LiveError, Received, open_node, session_config
 from vo_mrcl.streaming import PoseEstimate
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(condition, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 def odom_payload(robot: str, stamp_ns: int, pose: tuple[float, float, float]) -> bytes:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from mcap_ros2._dynamic import generate_dynamic
-from shared import PAPER_SCENARIO, REPO
+from shared import PAPER_SCENARIO, REPO, free_port, wait_until
 
 from vo_mrcl.logio import LogReader
 from vo_mrcl.ros2_zenoh import Received, open_node
@@ -26,19 +25,8 @@ INPUT_TOPICS = [f"/{robot}/{name}" for robot in ("robot1", "robot2")
                 for name in ("odom", "led", "ground_truth")]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def wait_until(condition, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
 
 
 def cli(*args: str) -> list[str]:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from shared import PAPER_SCENARIO, REPO
+from shared import PAPER_SCENARIO, REPO, free_port
 
 from vo_mrcl.live import STALE, Live
 from vo_mrcl.logio import LogReader
@@ -157,10 +156,6 @@ def test_a_burst_of_duplicated_and_reordered_messages(log_20s: Path, live_of):
         assert np.hypot(a.x_m - b.x_m, a.y_m - b.y_m) < 0.01
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_live_restarted_mid_run(tmp_path: Path, log_20s: Path):

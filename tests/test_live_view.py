@@ -4,11 +4,11 @@ subscribes, decodes the estimates live publishes, and gets the scene."""
 from __future__ import annotations
 
 import json
-import socket
 import struct
 import time
 
 import numpy as np
+from shared import free_port
 from test_live import ShiftedOdometry, odom_payload, sample
 from websockets.sync.client import connect
 
@@ -19,10 +19,6 @@ from vo_mrcl.ros2_zenoh import open_node
 SUBPROTOCOL = "foxglove.sdk.v1"  # the SDK server's name for the Foxglove WebSocket protocol
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def advertised(ws, topics: set[str], timeout_s: float = 10.0) -> dict[str, dict]:
