@@ -15,9 +15,8 @@ import contextlib
 import os
 import threading
 from pathlib import Path
-from typing import Any
 
-from vo_mrcl.forked import end_child, exit_child, receive, send, sendable, start_child
+from vo_mrcl.forked import end_child, exit_child, receive, reply_of, send, start_child
 from vo_mrcl.report import Report, write_figures
 
 
@@ -44,6 +43,10 @@ def _draw_a_small_figure() -> None:
     fig.savefig(io.BytesIO(), format="png")
 
 
+def _draw(report: Report, out_dir: Path) -> list[str]:
+    return [str(p) for p in write_figures(report, out_dir)]
+
+
 def _serve(jobs: int, replies: int) -> None:
     """The worker: warm up while the job arrives, draw it, reply, exit (never returns)."""
     code = 0
@@ -54,12 +57,7 @@ def _serve(jobs: int, replies: int) -> None:
         job = receive(jobs)
         warm.join()
         if job is not None:
-            report, out_dir = job
-            try:
-                reply: tuple[str, Any] = ("ok", [str(p) for p in write_figures(report, out_dir)])
-            except BaseException as err:
-                reply = ("error", sendable(err))
-            send(replies, reply)
+            send(replies, reply_of(_draw, *job))
     except BaseException:
         code = 1
     finally:

@@ -49,6 +49,15 @@ def sendable(err: BaseException) -> BaseException:
         return RuntimeError(f"{type(err).__name__}: {err}")
 
 
+def reply_of(fn: Callable[..., Any], *args: Any) -> tuple[str, Any]:
+    """What a child sends back: ("ok", ``fn(*args)``), or ("error", the exception it raised,
+    made :func:`sendable`)."""
+    try:
+        return ("ok", fn(*args))
+    except BaseException as err:
+        return ("error", sendable(err))
+
+
 def start_child() -> None:
     """What a forked child does first: fresh standard streams, Ctrl-C left to the parent
     (which ends the child)."""
@@ -121,11 +130,7 @@ def _serve(replies: int, fn: Callable[..., Any], args: tuple) -> None:
     code = 0
     try:
         start_child()
-        try:
-            reply: tuple[str, Any] = ("ok", fn(*args))
-        except BaseException as err:
-            reply = ("error", sendable(err))
-        send(replies, reply)
+        send(replies, reply_of(fn, *args))
     except BaseException:
         code = 1
     finally:

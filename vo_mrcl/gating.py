@@ -93,3 +93,9 @@ class GateCounts:
     def as_dict(self) -> dict[str, int]:
         return {"accepted": self.accepted, "accepted_by_id": self.by_id,
                 "rejected": self.rejected}
+
+
+def median_scale(d: FloatArray) -> float:
+    """The scale s of whitened 2-dof residual norms ``d`` (M,), robustly: their median
+    against a clean chi-square(2)'s (1 for residuals as large as their model says)."""
+    return float(np.median(d)) / math.sqrt(chi2_threshold(0.5, 2))

@@ -368,8 +368,7 @@ def residual_spread(res: FloatArray) -> float:
     observations contradict it (e.g. every ID wrong), and the gate must not widen to them."""
     if len(res) < SPREAD_MIN_ROWS:
         return 1.0
-    spread = float(np.median(res)) / math.sqrt(gating.chi2_threshold(0.5, 2))
-    return min(max(1.0, spread), SPREAD_MAX)
+    return min(max(1.0, gating.median_scale(res)), SPREAD_MAX)
 
 
 def footprint_misses(m: LedMeasurements, poses: FloatArray, rows: NDArray[np.int64]

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
-from vo_mrcl.gating import chi2_threshold
+from vo_mrcl.gating import chi2_threshold, median_scale
 from vo_mrcl.geometry import FloatArray, compose_increments, se2_adjoint, se2_between
 from vo_mrcl.graph import Problem, RobotNodes
 from vo_mrcl.metrics import spread_sample
@@ -306,7 +306,7 @@ def led_contamination(d: FloatArray) -> float | None:
     d = d[np.isfinite(d)]
     if len(d) < MIN_FACTORS:
         return None
-    s = float(np.median(d)) / math.sqrt(chi2_threshold(0.5, 2))
+    s = median_scale(d)
     if s <= 0.0:
         return None
     clean = math.exp(-0.5 * TAIL_SIGMAS**2)  # chi-square(2) beyond TAIL_SIGMAS^2
