@@ -19,7 +19,7 @@ from vo_mrcl.cli import app
 from vo_mrcl.graph import build_problem
 from vo_mrcl.installation import Directions, mount_of, observable_step, without_priors
 from vo_mrcl.pipeline import read_observations, resolve_scenario
-from vo_mrcl.scenario import load_scenario
+from vo_mrcl.scenario import load_scenario, with_settings
 from vo_mrcl.simulate import InstallationFaults, read_true_scenario, simulate
 
 FAULTS = InstallationFaults(tilt_deg=1.0, offset_error_m=0.02, map_error_m=0.03)
@@ -38,7 +38,8 @@ def _with_priors(sc, led_sigma: float, mount_sigma: tuple[float, float, float, f
 def test_calibration_columns_are_the_derivative_of_the_linearized_graph() -> None:
     """Without a robust kernel the whitened error b of the C++ graph moves by -B delta when the
     installation moves by delta; with it, the LED rows' whitening equals what GTSAM used."""
-    sc = _with_priors(gs.scenario(2, robust_kernel="none"), 0.03, (0.02, 0.02, 0.02, 0.02))
+    sc = _with_priors(gs.scenario(2, graph={"robust_kernel": "none"}), 0.03,
+                      (0.02, 0.02, 0.02, 0.02))
     obs = gs.simulate(sc, gs.moving_paths(2, 20.0, seed=2), seed=2)
     p = build_problem(obs)
     tree = p.active
@@ -134,8 +135,7 @@ def test_the_installation_is_reported_without_odometry_calibration(faulty_three)
     # share of the covariances.
     obs, _, est, _ = faulty_three
     sc = obs.scenario
-    off = dataclasses.replace(obs, scenario=dataclasses.replace(
-        sc, solver=dataclasses.replace(sc.solver, calibration_rounds=0)))
+    off = dataclasses.replace(obs, scenario=with_settings(sc, graph={"calibration_rounds": 0}))
     report = smooth_graph(off, covariances=False).info["installation"]
     assert [c["robot"] for c in report["cameras"]] == [r.name for r in sc.robots]
     assert [row["id"] for row in report["leds"]] == \

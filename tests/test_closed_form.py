@@ -34,7 +34,7 @@ from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations, collect
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
-from vo_mrcl.scenario import Camera, Scenario, parse_scenario
+from vo_mrcl.scenario import Camera, Scenario, parse_scenario, with_settings
 
 DEG = math.pi / 180.0
 
@@ -345,9 +345,7 @@ def test_exact_in_memory_is_exact_to_micrometres() -> None:
     world = World(paper_scenario(), PAPER_MOTIONS, PAPER_SEES, offsets_ms={"robot2": 40})
     observations = world.observations()
     for depth in ("radius", "height"):
-        settings = dataclasses.replace(observations.scenario.solver, closed_form_depth=depth)
-        obs = dataclasses.replace(observations, scenario=dataclasses.replace(
-            observations.scenario, solver=settings))
+        obs = with_closed_form(observations, depth=depth)
         for name, (pos, yaw, _) in max_errors(solve_closed_form(obs), obs).items():
             assert pos < 1e-6 and yaw < 1e-8, (depth, name, pos, yaw)
 
@@ -361,11 +359,9 @@ def test_position_camera_is_used_without_pixels() -> None:
         assert pos < 1e-6 and yaw < 1e-8, (name, pos, yaw)
 
 
-def with_solver(observations: Observations, **changes) -> Observations:
-    scenario = observations.scenario
-    solver = dataclasses.replace(scenario.solver, **changes)
-    return dataclasses.replace(observations,
-                               scenario=dataclasses.replace(scenario, solver=solver))
+def with_closed_form(observations: Observations, **changes) -> Observations:
+    return dataclasses.replace(observations, scenario=with_settings(observations.scenario,
+                                                                    closed_form=changes))
 
 
 def test_pixel_timing_compensates_the_rolling_shutter() -> None:
@@ -374,7 +370,7 @@ def test_pixel_timing_compensates_the_rolling_shutter() -> None:
                   pixel_time=True)
     observations = world.observations()
     paper = max_errors(solve_closed_form(observations), observations)
-    pixel = max_errors(solve_closed_form(with_solver(observations, closed_form_timing="pixel")),
+    pixel = max_errors(solve_closed_form(with_closed_form(observations, timing="pixel")),
                        observations)
     # What remains with pixel timing is the linear interpolation of the 100 Hz odometry and
     # truth on curved motion (tens of micrometres); the image-stamp timing errs by millimetres.
@@ -504,10 +500,10 @@ def test_camera_not_upward_is_unlocalized() -> None:
 def test_bad_settings_are_one_line_errors() -> None:
     observations = World(paper_scenario(), PAPER_MOTIONS, PAPER_SEES,
                          duration_s=0.5).observations()
-    with pytest.raises(EstimationError, match="closed_form_timing"):
-        solve_closed_form(with_solver(observations, closed_form_timing="row"))
-    with pytest.raises(EstimationError, match="closed_form_depth"):
-        solve_closed_form(with_solver(observations, closed_form_depth="stereo"))
+    with pytest.raises(EstimationError, match=r"\[closed_form\] timing = .row. is unknown"):
+        solve_closed_form(with_closed_form(observations, timing="row"))
+    with pytest.raises(EstimationError, match=r"\[closed_form\] depth = .stereo. is unknown"):
+        solve_closed_form(with_closed_form(observations, depth="stereo"))
     with pytest.raises(EstimationError, match="pairing_tolerance_s"):
         solve_closed_form(observations, tolerance_s=-1.0)
 
@@ -520,7 +516,7 @@ def test_depth_modes_use_radius_or_height() -> None:
     for robot in observations.robots.values():
         robot.leds = [dataclasses.replace(o, radius_px=o.radius_px * 1.02) for o in robot.leds]
     radius = max_errors(solve_closed_form(observations), observations)
-    height = max_errors(solve_closed_form(with_solver(observations, closed_form_depth="height")),
+    height = max_errors(solve_closed_form(with_closed_form(observations, depth="height")),
                         observations)
     for name in radius:
         assert radius[name][0] > 2e-3, (name, radius[name])
@@ -538,8 +534,8 @@ def test_noiseless_simulated_log(tmp_path: Path, protocol: str, duration_s: floa
     scenario = paper_scenario()
     sim = dataclasses.replace(scenario.simulation, pixel_noise_px=0.0,
                               relative_pose_perturbation=False)
-    solver = dataclasses.replace(scenario.solver, closed_form_timing=timing)
-    scenario = dataclasses.replace(scenario, simulation=sim, solver=solver)
+    scenario = with_settings(dataclasses.replace(scenario, simulation=sim),
+                             closed_form={"timing": timing})
     path = tmp_path / "noiseless.mcap"
     simulate(scenario, path, protocol=protocol, seed=3, detections_only=True,
              duration_s=duration_s)

@@ -4,6 +4,7 @@ unobservable robots, nodes for every frame."""
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from vo_mrcl.graph import (
 )
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import Observations
-from vo_mrcl.scenario import Robot, SolverSettings
+from vo_mrcl.scenario import Robot, with_settings
 
 
 def _mean_mm(est, obs, name: str) -> float:
@@ -101,8 +102,7 @@ def test_covariances_are_positive_definite_and_shrink_near_leds(biased) -> None:
 
 def test_without_calibration_the_biased_robot_is_worse(biased) -> None:
     obs, est = biased
-    sc = dataclasses.replace(obs.scenario, solver=dataclasses.replace(
-        obs.scenario.solver, calibration_rounds=0))
+    sc = with_settings(obs.scenario, graph={"calibration_rounds": 0})
     raw = smooth_graph(dataclasses.replace(obs, scenario=sc), covariances=False)
     assert _mean_mm(raw, obs, "robot2") > _mean_mm(est, obs, "robot2")
 
@@ -126,8 +126,8 @@ def test_unobservable_robot_is_unlocalized_not_a_crash() -> None:
     assert est.robots["robot3"].status == "unlocalized"
 
 
-def _with_solver(obs: Observations, solver: SolverSettings) -> Observations:
-    return dataclasses.replace(obs, scenario=dataclasses.replace(obs.scenario, solver=solver))
+def _with_graph(obs: Observations, **changes: Any) -> Observations:
+    return dataclasses.replace(obs, scenario=with_settings(obs.scenario, graph=changes))
 
 
 def test_wrong_id_outliers_cost_little_accuracy() -> None:
@@ -150,9 +150,8 @@ def test_wrong_id_outliers_cost_little_accuracy() -> None:
     e_dirty = smooth_graph(dirty, covariances=False)
     # With one kernel width for both (the data-driven one differs: 8 % of gross errors call
     # for a narrower kernel than none), removing exactly the wrong IDs is what the oracle does.
-    fixed = dataclasses.replace(sc.solver, robust_k_from_data=False)
-    e_fixed = smooth_graph(_with_solver(dirty, fixed), covariances=False)
-    e_oracle = smooth_graph(_with_solver(oracle, fixed), covariances=False)
+    e_fixed = smooth_graph(_with_graph(dirty, robust_k_from_data=False), covariances=False)
+    e_oracle = smooth_graph(_with_graph(oracle, robust_k_from_data=False), covariances=False)
     for name in ("robot1", "robot2"):
         wrong = sum(o.led_id != c.led_id for o, c in zip(dirty.robots[name].leds,
                                                          clean.robots[name].leds, strict=True))

@@ -25,7 +25,7 @@ from vo_mrcl.noise_scale import (
     robust_scale,
 )
 from vo_mrcl.observations import Observations
-from vo_mrcl.scenario import NoiseSettings
+from vo_mrcl.scenario import NoiseSettings, with_settings
 
 
 def test_robust_scale_by_hand() -> None:
@@ -153,8 +153,8 @@ def test_estimated_odometry_noise_improves_the_estimate() -> None:
                                           for f in ODOMETRY_COMPONENTS})
         pair = []
         for rounds in (0, 2):
-            solver = dataclasses.replace(sc.solver, odometry_noise_rounds=rounds)
-            s2 = dataclasses.replace(sc, noise=wrong, solver=solver)
+            s2 = with_settings(dataclasses.replace(sc, noise=wrong),
+                               graph={"odometry_noise_rounds": rounds})
             est = smooth_graph(dataclasses.replace(obs, scenario=s2), covariances=False)
             pair.append(np.mean([pose_errors(r.trajectory, obs.ground_truth[k])
                                  .horizontal_m.mean() for k, r in est.robots.items()]))

@@ -14,14 +14,14 @@ from vo_mrcl.geometry import se2_between
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import OdometryTrack
 from vo_mrcl.online import MARGINALIZE_EVERY, run_online
-from vo_mrcl.scenario import Robot
+from vo_mrcl.scenario import Robot, with_settings
 
 
 @pytest.fixture(scope="module")
 def run():
     # The same graph in both: neither calibration nor noise estimated.
-    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0,
-                     odometry_noise_rounds=0)
+    sc = gs.scenario(2, graph={"calibration_rounds": 0, "odometry_noise_rounds": 0},
+                     online={"calibration_period_s": 0.0})
     obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=2), seed=2, wheel_noise=0.001)
     return obs, smooth_graph(obs, covariances=False), run_online(obs, fixed_lag_s=0.0)
 
@@ -59,7 +59,7 @@ def test_smoothed_covariances(run) -> None:
 
 
 def test_fixed_lag_variant_gives_every_pose() -> None:
-    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0)
+    sc = gs.scenario(2, graph={"calibration_rounds": 0}, online={"calibration_period_s": 0.0})
     obs = gs.simulate(sc, gs.moving_paths(2, 20.0, seed=4), seed=4)
     res = run_online(obs, fixed_lag_s=3.0, covariances=False)
     for name in ("robot1", "robot2"):
@@ -73,7 +73,7 @@ def test_fixed_lag_smooths_the_gaps_and_is_never_worse_than_the_filter() -> None
     # through each gap; a lag longer than the gap corrects it once the LEDs are back, a short
     # lag less so. Per robot the smoothed estimate is never worse (to 1 %), over all robots it
     # is better. The window stays bounded.
-    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=0.0)
+    sc = gs.scenario(2, graph={"calibration_rounds": 0}, online={"calibration_period_s": 0.0})
     total = {"long": 0.0, "filtered": 0.0}
     for seed in (1, 2, 3):
         obs = gs.simulate(sc, gs.moving_paths(2, 120.0, seed=seed), seed=seed,
@@ -111,7 +111,7 @@ def test_the_batch_graph_is_never_worse_than_the_filter(n_robots: int, seed: int
 
 
 def test_online_unobservable_robot() -> None:
-    sc = gs.scenario(3, calibration_rounds=0)
+    sc = gs.scenario(3, graph={"calibration_rounds": 0})
     robots = list(sc.robots)
     robots[2] = Robot("robot3", robots[2].camera, None)
     sc = dataclasses.replace(sc, robots=tuple(robots))
@@ -123,7 +123,7 @@ def test_online_unobservable_robot() -> None:
 
 
 def test_online_odometry_calibration_is_estimated_causally() -> None:
-    sc = gs.scenario(2, calibration_rounds=0, online_calibration_period_s=10.0)
+    sc = gs.scenario(2, graph={"calibration_rounds": 0}, online={"calibration_period_s": 10.0})
     obs = gs.simulate(sc, gs.moving_paths(2, 60.0, seed=6), seed=6,
                       wheel_errors=[(0.02, 0.02), (0.02, 0.02)])
     res = run_online(obs, covariances=False)
@@ -131,8 +131,8 @@ def test_online_odometry_calibration_is_estimated_causally() -> None:
     for name in ("robot1", "robot2"):
         s_d = res.smoothed.info["calibration"][name][0]
         assert s_d == pytest.approx(1 / 1.02, abs=0.004)
-    off = dataclasses.replace(obs, scenario=dataclasses.replace(sc, solver=dataclasses.replace(
-        sc.solver, online_calibration_period_s=0.0)))
+    off = dataclasses.replace(obs, scenario=with_settings(
+        sc, online={"calibration_period_s": 0.0}))
     raw = run_online(off, covariances=False)
     err = {k: pose_errors(e.smoothed.robots["robot1"].trajectory,
                           obs.ground_truth["robot1"]).horizontal_m.mean()
@@ -144,7 +144,7 @@ def test_online_waits_for_a_chained_robots_reference_to_start() -> None:
     # robot3 is referenced to robot2, whose log starts 0.5 s after robot3's: robot3's first
     # poses carry one LED each and no relative pose yet, so they must wait for robot2 (fed
     # alone they make the system indeterminate).
-    sc = gs.scenario(3, calibration_rounds=0, online_calibration_period_s=0.0)
+    sc = gs.scenario(3, graph={"calibration_rounds": 0}, online={"calibration_period_s": 0.0})
     r1, r2, r3 = sc.robots
     T12, T13 = r2.initial_relative_pose.T_ref_odom, r3.initial_relative_pose.T_ref_odom
     T23 = se2_between(T12, T13)

@@ -59,7 +59,8 @@ def test_layout(written: Path, run: dict) -> None:
     assert (written / "scenario.toml").read_text() == run["scenario"].text
     settings = json.loads((written / "settings.json").read_text())
     assert settings["settings"] == {"mode": "smooth", "seed": 3}
-    assert settings["solver"]["gate_sigma"] == run["scenario"].solver.gate_sigma
+    assert settings["graph"]["gate_sigma"] == run["scenario"].graph.gate_sigma
+    assert settings["frontend"]["lit_level"] == run["scenario"].frontend.lit_level
     report = json.loads((written / "report.json").read_text())
     assert [m["method"] for m in report["methods"]] == ["graph-batch", "closed-form",
                                                         "graph-online"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,16 +13,13 @@ from shared import GRAPHS, PAPER_SCENARIO
 
 from vo_mrcl.errors import ScenarioError
 from vo_mrcl.scenario import (
-    BOUNDS,
-    CHOICES,
-    NoiseSettings,
     Scenario,
-    SimulationSettings,
-    SolverSettings,
     load_scenario,
     odom_frames_in_root,
     parse_scenario,
+    scenario_toml,
 )
+from vo_mrcl.settings import BOUNDS, CHOICES, ORDERED, SECTIONS, SOLVER_KEYS, STRICT
 
 MINIMAL = """
 [camera]
@@ -122,13 +120,14 @@ def test_per_robot_camera_merges_key_by_key() -> None:
 def test_optional_sections_have_defaults_and_accept_overrides() -> None:
     s = parse_scenario(MINIMAL + "\n[noise]\npixel_sigma = 2\n")
     assert s.noise.pixel_sigma == 2.0
-    assert s.solver.robust_kernel == "huber"
+    assert s.graph.robust_kernel == "huber"
 
 
 def test_unknown_keys_warn_with_their_names() -> None:
-    s = parse_scenario(MINIMAL + "\n[noise]\npixel_sigm = 2\n", source="x.toml")
+    s = parse_scenario(MINIMAL + "\n[simulation]\nduraton_s = 2\n", source="x.toml")
     assert len(s.warnings) == 1
-    assert "pixel_sigm" in s.warnings[0] and "x.toml" in s.warnings[0]
+    assert "duraton_s" in s.warnings[0] and "x.toml" in s.warnings[0]
+    assert s.warnings[0].endswith("(duraton_s: did you mean duration_s?)")
 
 
 def _error(text: str) -> str:
@@ -276,13 +275,12 @@ def test_wrong_types_name_the_key(old: str, new: str, expected: str) -> None:
 @pytest.mark.parametrize(("section", "where"), [
     ("\n[simulation]\nduraton_s = 5\n", "[simulation]"),
     ("\n[solver]\ngate_sigmaa = 3\n", "[solver]"),
-    ("\n[noise]\npixel_sigm = 2\n", "[noise]"),
 ])
-def test_unknown_keys_in_optional_sections_warn_by_name(section: str, where: str) -> None:
+def test_unknown_keys_in_lenient_sections_warn_by_name(section: str, where: str) -> None:
     s = parse_scenario(MINIMAL + section, source="x.toml")
     key = section.split("\n")[2].split(" = ")[0]
-    assert len(s.warnings) == 1
     assert f"x.toml: {where}: unknown key(s) {key} ignored" in s.warnings[0]
+    assert len(s.warnings) == (2 if where == "[solver]" else 1)  # [solver]: + deprecation
 
 
 def test_unknown_keys_elsewhere_warn_by_name() -> None:
@@ -303,20 +301,24 @@ def _setting(section: str, key: str, value: str) -> str:
 
 
 def test_misspelt_kernel_is_an_error_naming_file_key_and_choices() -> None:
+    message = _error(_setting("graph", "robust_kernel", '"cauchyy"'))
+    assert message == ("bad.toml: graph.robust_kernel: unknown value 'cauchyy'; use one of "
+                       "huber, cauchy, none")
+    # In a flat [solver] table the message names the key as it is written there.
     message = _error(_setting("solver", "robust_kernel", '"cauchyy"'))
     assert message == ("bad.toml: solver.robust_kernel: unknown value 'cauchyy'; use one of "
                        "huber, cauchy, none")
 
 
 def test_kernel_is_read_without_case_as_the_graph_does() -> None:
-    assert parse_scenario(_setting("solver", "robust_kernel", '"Cauchy"')).solver.robust_kernel \
+    assert parse_scenario(_setting("graph", "robust_kernel", '"Cauchy"')).graph.robust_kernel \
         == "Cauchy"
 
 
 @pytest.mark.parametrize(("section", "key", "good", "bad"), [
-    ("solver", "robust_kernel", ["huber", "cauchy", "none"], "tukey"),
-    ("solver", "closed_form_timing", ["image", "pixel"], "row"),
-    ("solver", "closed_form_depth", ["radius", "height"], "stereo"),
+    ("graph", "robust_kernel", ["huber", "cauchy", "none"], "tukey"),
+    ("closed_form", "timing", ["image", "pixel"], "row"),
+    ("closed_form", "depth", ["radius", "height"], "stereo"),
     ("simulation", "protocol", ["static", "moving"], "Static"),
     ("simulation", "heading_source", ["wheels", "gyro"], "compass"),
     ("simulation", "moving_region", ["led", "arena"], "room"),
@@ -332,28 +334,30 @@ def test_every_string_choice_is_checked(section: str, key: str, good: list[str],
 
 
 def test_every_string_setting_has_its_choices() -> None:
-    for section, cls in (("noise", NoiseSettings), ("solver", SolverSettings),
-                         ("simulation", SimulationSettings)):
+    for section, cls in SECTIONS.items():
         for f in dataclasses.fields(cls):
             if isinstance(getattr(cls(), f.name), str):
                 assert f"{section}.{f.name}" in CHOICES, f.name
-    fields = {f"{section}.{f.name}" for section, cls in (
-        ("noise", NoiseSettings), ("solver", SolverSettings), ("simulation", SimulationSettings))
-        for f in dataclasses.fields(cls)}
-    assert set(CHOICES) <= fields and set(BOUNDS) <= fields
+    fields = {f"{section}.{f.name}" for section, cls in SECTIONS.items()
+              for f in dataclasses.fields(cls)}
+    assert set(CHOICES) <= fields and set(BOUNDS) <= fields and set(ORDERED) <= fields
 
 
 @pytest.mark.parametrize(("section", "key", "value", "needs"), [
     ("noise", "pixel_sigma", "0.0", "> 0"),
     ("noise", "odom_sigma_xy_floor", "-1e-4", "> 0"),
     ("noise", "odom_sigma_yaw_per_sqrt_m", "-0.01", ">= 0"),
-    ("solver", "robust_k", "0", "> 0"),
+    ("graph", "robust_k", "0", "> 0"),
+    ("graph", "gate_probability", "1.0", "in (0, 1)"),
+    ("graph", "gate_probability", "0", "in (0, 1)"),
+    ("graph", "node_rate_hz", "-10.0", "> 0"),
+    ("online", "fixed_lag_s", "-3", ">= 0"),
+    ("graph", "lm_max_iterations", "0", ">= 1"),
+    ("graph", "calibration_rounds", "-1", ">= 0"),
+    ("closed_form", "pairing_tolerance_s", "-0.1", ">= 0"),
+    ("frontend", "lit_level", "0.5", "in (0.5, 1)"),
+    ("frontend", "row_time_min_leds", "0", ">= 1"),
     ("solver", "gate_probability", "1.0", "in (0, 1)"),
-    ("solver", "gate_probability", "0", "in (0, 1)"),
-    ("solver", "node_rate_hz", "-10.0", "> 0"),
-    ("solver", "fixed_lag_s", "-3", ">= 0"),
-    ("solver", "lm_max_iterations", "0", ">= 1"),
-    ("solver", "calibration_rounds", "-1", ">= 0"),
     ("simulation", "camera_rate_hz", "0", "> 0"),
     ("simulation", "dropout_fraction", "1.0", "in [0, 1)"),
     ("simulation", "png_compression", "10", "in [0, 9]"),
@@ -372,9 +376,10 @@ def test_out_of_range_numbers_name_key_and_range(section: str, key: str, value: 
 
 @pytest.mark.parametrize(("section", "key", "value"), [
     ("noise", "pixel_sigma_floor", "0.0"),
-    ("solver", "fixed_lag_s", "0.0"),
-    ("solver", "calibration_rounds", "0"),
-    ("solver", "gate_probability", "0.5"),
+    ("online", "fixed_lag_s", "0.0"),
+    ("graph", "calibration_rounds", "0"),
+    ("graph", "gate_probability", "0.5"),
+    ("frontend", "min_fill", "1.0"),
     ("simulation", "dropout_fraction", "0.0"),
     ("simulation", "png_compression", "9"),
     ("simulation", "png_compression", "0"),
@@ -402,3 +407,140 @@ def test_ordered_lists_are_checked() -> None:
         _setting("simulation", "arena_m", "[6.0, 0.0, -1.0, 3.0]"))
     s = parse_scenario(_setting("simulation", "excursion_s", "[20.0, 20.0]"))
     assert s.simulation.excursion_s == (20.0, 20.0)
+
+
+# --- settings by stage -------------------------------------------------------------------------
+
+
+def _other_value(rule: str, default: Any) -> Any:
+    """A value of setting ``rule`` ("table.key") other than ``default`` that the rules allow."""
+    if isinstance(default, bool):
+        return not default
+    if isinstance(default, str):
+        return next(c for c in CHOICES[rule] if c != default)
+    if isinstance(default, tuple):
+        return tuple(v + 0.5 for v in default)
+    bound = BOUNDS.get(rule)
+    step = 1 if isinstance(default, int) else 0.01
+    return next(v for v in (default + step, default - step, default / 2)
+                if v != default and (bound is None or bound.holds(v)))
+
+
+def _changed(table: str) -> dict[str, Any]:
+    """Every key of settings table ``table`` with a value other than its default."""
+    defaults = SECTIONS[table]()
+    return {f.name: _other_value(f"{table}.{f.name}", getattr(defaults, f.name))
+            for f in dataclasses.fields(defaults)}
+
+
+def _toml(values: dict[str, Any]) -> str:
+    def show(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, tuple):
+            return "[" + ", ".join(map(repr, v)) + "]"
+        return f'"{v}"' if isinstance(v, str) else repr(v)
+
+    return "".join(f"{key} = {show(v)}\n" for key, v in values.items())
+
+
+@pytest.mark.parametrize("table", sorted(SECTIONS))
+def test_each_stage_reads_every_key_and_writes_it_back(table: str) -> None:
+    values = _changed(table)
+    s = parse_scenario(MINIMAL + f"\n[{table}]\n" + _toml(values), source="x.toml")
+    assert dataclasses.asdict(getattr(s, table)) == values
+    assert s.warnings == ()
+    back = parse_scenario(scenario_toml(s), source="back.toml")
+    assert getattr(back, table) == getattr(s, table) and back.warnings == ()
+    for other in set(SECTIONS) - {table}:  # the other tables keep their defaults
+        assert getattr(back, other) == SECTIONS[other]()
+
+
+def test_the_frontend_table_reaches_the_front_end_settings() -> None:
+    from vo_mrcl.frontend import FrontEndSettings
+
+    s = parse_scenario(MINIMAL + "\n[frontend]\nmin_radius_px = 5.0\n")
+    assert isinstance(s.frontend, FrontEndSettings) and s.frontend.min_radius_px == 5.0
+
+
+@pytest.mark.parametrize(("table", "key", "fix"), [
+    ("graph", "robust_kk", "did you mean robust_k?"),
+    ("noise", "pixel_sigm", "did you mean pixel_sigma?"),
+    ("online", "fixed_lag", "did you mean fixed_lag_s?"),
+    ("closed_form", "timming", "did you mean timing?"),
+    ("frontend", "min_radius", "did you mean min_radius_px?"),
+    ("online", "robust_k", "it is a [graph] setting: move it there"),
+    ("ekf", "gate_probability", "it is a [graph] setting: move it there"),
+    ("closed_form", "closed_form_depth", "write it as depth under [closed_form]"),
+    ("ekf", "colour", "[ekf] takes no keys"),
+    ("online", "colour", "[online] takes fixed_lag_s, calibration_period_s"),
+])
+def test_an_unknown_key_in_a_stage_is_an_error_naming_it(table: str, key: str, fix: str) -> None:
+    assert table in STRICT
+    assert _error(_setting(table, key, "1.0")) == f"bad.toml: {table}.{key}: unknown key; {fix}"
+
+
+@pytest.mark.parametrize(("table", "key", "value", "problem"), [
+    ("graph", "robust_kernel", '"cauchyy"', "unknown value 'cauchyy'; use one of huber"),
+    ("closed_form", "depth", '"stereo"', "unknown value 'stereo'; use one of radius, height"),
+    ("online", "calibration_period_s", "-1.0", "must be >= 0, got -1.0; give a value >= 0"),
+    ("noise", "pixel_sigma", "-1.0", "must be > 0, got -1.0; give a value > 0"),
+    ("frontend", "min_id_confidence", "1.5", "must be in [0, 1], got 1.5; give a value in"),
+    ("graph", "estimate_time_offset", "1", "must be true or false, got 1; write true or false"),
+])
+def test_a_bad_stage_value_is_one_line_naming_file_and_key(table: str, key: str, value: str,
+                                                           problem: str) -> None:
+    assert _error(_setting(table, key, value)).startswith(f"bad.toml: {table}.{key}: {problem}")
+
+
+# Every key the flat [solver] table has ever had (the scenario text embedded in older logs).
+OLD_SOLVER_KEYS = (
+    "robust_kernel", "robust_k", "robust_k_from_data", "gate_sigma", "gate_probability",
+    "node_rate_hz", "pairing_tolerance_s", "closed_form_timing", "closed_form_depth",
+    "fixed_lag_s", "gate_distance_m", "calibration_rounds", "lm_max_iterations",
+    "online_calibration_period_s", "estimate_time_offset", "odometry_noise_rounds",
+    "installation_min_information")
+
+
+def test_a_flat_solver_table_gives_the_staged_settings_and_one_warning() -> None:
+    assert set(SOLVER_KEYS) == set(OLD_SOLVER_KEYS)
+    staged: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for old in OLD_SOLVER_KEYS:
+        table, key = SOLVER_KEYS[old]
+        value = _other_value(f"{table}.{key}", getattr(SECTIONS[table](), key))
+        staged.setdefault(table, {})[key] = value
+        flat[old] = value
+    new = parse_scenario(MINIMAL + "".join(f"\n[{table}]\n" + _toml(values)
+                                           for table, values in staged.items()), "new.toml")
+    old = parse_scenario(MINIMAL + "\n[solver]\n" + _toml(flat), "old.toml")
+    assert new.warnings == ()
+    for table in SECTIONS:
+        assert getattr(old, table) == getattr(new, table), table
+    assert len(old.warnings) == 1
+    warning = old.warnings[0]
+    assert warning.startswith("old.toml: [solver] is deprecated: write ") and "\n" not in warning
+    assert "online_calibration_period_s as calibration_period_s under [online]" in warning
+    assert "closed_form_timing as timing" in warning and "gate_sigma" in warning
+
+
+def test_a_setting_given_in_solver_and_in_its_stage_is_an_error() -> None:
+    text = MINIMAL + "\n[graph]\ngate_sigma = 4.0\n[solver]\ngate_sigma = 3.0\n"
+    assert _error(text) == ("bad.toml: solver.gate_sigma: is also given as graph.gate_sigma; "
+                            "keep only the [graph] one")
+
+
+def test_a_log_with_a_solver_table_embedded_still_reads(tmp_path: Path) -> None:
+    from shared import write_log
+
+    from vo_mrcl.pipeline import resolve_scenario
+
+    text = PAPER_SCENARIO.read_text(encoding="utf-8") + "\n[solver]\nfixed_lag_s = 20.0\n"
+    path = write_log(tmp_path / "old.mcap", [], scenario_text=text)
+    sc = resolve_scenario(path, None)
+    assert sc.online.fixed_lag_s == 20.0 and len(sc.warnings) == 1
+
+
+def test_shipped_scenarios_load_without_warnings() -> None:
+    for path in sorted(GRAPHS.glob("*.toml")):
+        assert load_scenario(path).warnings == (), path

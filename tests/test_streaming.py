@@ -18,6 +18,7 @@ from vo_mrcl.metrics import pose_errors
 from vo_mrcl.online import run_online
 from vo_mrcl.pipeline import stream_log
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
+from vo_mrcl.scenario import with_settings
 from vo_mrcl.streaming import OnlineRecorder, StreamingEstimator, replay_records, run_streaming
 
 LAG_S = 5.0
@@ -98,8 +99,7 @@ def test_one_message_at_a_time_from_a_log_is_the_replay(sim, tmp_path: Path) -> 
     with LogReader(path) as log:
         from_log, _, est = _run(sc, log.records(kinds={Odometry, LedObservation}))
     replay, _ = run_streaming(dataclasses.replace(
-        obs, scenario=dataclasses.replace(sc, solver=dataclasses.replace(
-            sc.solver, fixed_lag_s=LAG_S))))
+        obs, scenario=with_settings(sc, online={"fixed_lag_s": LAG_S})))
     old = run_online(obs, fixed_lag_s=LAG_S, covariances=False).smoothed
     for name in ("robot1", "robot2"):
         a, b = _traj(from_log, name), _traj(replay, name)
@@ -208,7 +208,7 @@ def test_a_robot_joins_late_falls_silent_and_comes_back() -> None:
 
 def test_window_and_memory_stay_bounded_on_a_long_log(monkeypatch) -> None:
     monkeypatch.setattr(streaming, "ONLINE_CALIB_WINDOW_S", 10.0)
-    sc = gs.scenario(2, online_calibration_period_s=5.0)
+    sc = gs.scenario(2, online={"calibration_period_s": 5.0})
     obs = gs.simulate(sc, gs.moving_paths(2, 150.0, seed=4), seed=4, wheel_noise=0.001)
     lag_s = 2.0
     est = StreamingEstimator(sc, fixed_lag_s=lag_s)

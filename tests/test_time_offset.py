@@ -17,7 +17,7 @@ from vo_mrcl.batch import smooth_graph
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import LedTable, Observations, OdometryTrack, collect
-from vo_mrcl.scenario import load_scenario, parse_scenario
+from vo_mrcl.scenario import load_scenario, parse_scenario, with_settings
 from vo_mrcl.simulate import simulate
 from vo_mrcl.time_offset import (
     UnwrappedOdometry,
@@ -110,8 +110,8 @@ def test_graph_reports_and_removes_the_offset(logs: dict[float, Observations]) -
 
 
 def _setting(obs: Observations, on: bool) -> Observations:
-    solver = dataclasses.replace(obs.scenario.solver, estimate_time_offset=on)
-    return dataclasses.replace(obs, scenario=dataclasses.replace(obs.scenario, solver=solver))
+    sc = with_settings(obs.scenario, graph={"estimate_time_offset": on})
+    return dataclasses.replace(obs, scenario=sc)
 
 
 def test_a_robot_that_does_not_move_is_unobservable() -> None:
@@ -175,6 +175,6 @@ def test_inputs_are_not_modified_and_stamps_move_by_the_offset() -> None:
 
 def test_the_setting_is_parsed_and_defaults_to_on() -> None:
     text = PAPER_SCENARIO.read_text(encoding="utf-8")
-    assert load_scenario(PAPER_SCENARIO).solver.estimate_time_offset is True
-    sc = parse_scenario(text + "\n[solver]\nestimate_time_offset = false\n")
-    assert sc.solver.estimate_time_offset is False and not sc.warnings
+    assert load_scenario(PAPER_SCENARIO).graph.estimate_time_offset is True
+    sc = parse_scenario(text + "\n[graph]\nestimate_time_offset = false\n")
+    assert sc.graph.estimate_time_offset is False and not sc.warnings

@@ -14,7 +14,7 @@ its true geometry is the log's true_scenario.toml.
 Runs of method `graph`, per scenario:
 - faulty log: `uncalibrated` (the nominal scenario without priors: today's graph),
   `calibrated` (with the priors: LED positions and camera mountings estimated),
-  `calibrated_info9` (the same with `[solver] installation_min_information = 9` instead of 99:
+  `calibrated_info9` (the same with `[graph] installation_min_information = 9` instead of 99:
   every direction the log informs nine times the prior), `exact` (the true geometry given);
 - exact log: `exact`, `calibration_on` and `calibration_on_info9` (the same priors, nothing
   wrong). ``--speed RUNS``: calibration on against off on the exact log, interleaved,
@@ -45,7 +45,7 @@ from vo_mrcl.installation import mount_of, without_priors
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import Observations
 from vo_mrcl.pipeline import estimate, read_observations, resolve_scenario
-from vo_mrcl.scenario import Scenario, load_scenario
+from vo_mrcl.scenario import Scenario, load_scenario, with_settings
 from vo_mrcl.simulate import InstallationFaults, read_true_scenario, simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -154,8 +154,7 @@ def run(obs: Observations, given: Scenario, true: Scenario) -> tuple[Estimates, 
 
 def looser(sc: Scenario) -> Scenario:
     """``sc`` estimating every direction the log informs nine times as much as the prior."""
-    return dataclasses.replace(sc, solver=dataclasses.replace(
-        sc.solver, installation_min_information=9.0))
+    return with_settings(sc, graph={"installation_min_information": 9.0})
 
 
 def speed(obs_on: Observations, obs_off: Observations, runs: int) -> dict:

@@ -87,7 +87,7 @@ def run(scenario_text: str, protocol: str, seed: int, workdir: Path, duration_s:
     from vo_mrcl.logio import LogReader
     from vo_mrcl.metrics import pose_errors
     from vo_mrcl.observations import collect
-    from vo_mrcl.scenario import parse_scenario
+    from vo_mrcl.scenario import parse_scenario, with_settings
     from vo_mrcl.simulate import simulate
 
     scenario = parse_scenario(scenario_text, str(SCENARIO) + " + bench noise")
@@ -97,9 +97,7 @@ def run(scenario_text: str, protocol: str, seed: int, workdir: Path, duration_s:
                  duration_s=duration_s, overwrite=True)
     observations = collect(LogReader(path), scenario)
     if timing != "image":
-        import dataclasses
-        solver = dataclasses.replace(scenario.solver, closed_form_timing=timing)
-        observations.scenario = dataclasses.replace(scenario, solver=solver)
+        observations.scenario = with_settings(scenario, closed_form={"timing": timing})
     t0 = time.perf_counter()
     estimates = solve_closed_form(observations)
     solve_s = time.perf_counter() - t0
@@ -170,7 +168,7 @@ def noiseless(workdir: Path, moving_s: float) -> dict:
     from vo_mrcl.logio import LogReader
     from vo_mrcl.metrics import pose_errors
     from vo_mrcl.observations import collect
-    from vo_mrcl.scenario import load_scenario
+    from vo_mrcl.scenario import load_scenario, with_settings
     from vo_mrcl.simulate import simulate
 
     base = load_scenario(SCENARIO)
@@ -182,8 +180,8 @@ def noiseless(workdir: Path, moving_s: float) -> dict:
         simulate(dataclasses.replace(base, simulation=sim), path, protocol=protocol, seed=0,
                  detections_only=True, duration_s=duration, overwrite=True)
         for timing in ("image", "pixel"):
-            solver = dataclasses.replace(base.solver, closed_form_timing=timing)
-            scenario = dataclasses.replace(base, simulation=sim, solver=solver)
+            scenario = with_settings(dataclasses.replace(base, simulation=sim),
+                                     closed_form={"timing": timing})
             observations = collect(LogReader(path), scenario)
             estimates = solve_closed_form(observations)
             for name, result in estimates.robots.items():

@@ -145,7 +145,7 @@ def gnc_graph(problem: Problem) -> tuple[gtsam.NonlinearFactorGraph, list[int],
 def lm_params(problem: Problem) -> gtsam.LevenbergMarquardtParams:
     """The batch's final LM settings (tolerances of vo_mrcl.batch)."""
     p = gtsam.LevenbergMarquardtParams()
-    p.setMaxIterations(problem.solver.lm_max_iterations)
+    p.setMaxIterations(problem.settings.lm_max_iterations)
     p.setRelativeErrorTol(FINAL_TOL)
     p.setAbsoluteErrorTol(1e-9)
     return p
@@ -181,7 +181,7 @@ def solve_gnc(problem: Problem, loss: gtsam.GncLossType, settings: GncSettings =
     params.setKnownInliers(known)
     opt = gtsam.GncLMOptimizer(graph, problem.values(problem.seeds), params)
     # GTSAM's factor error is 0.5 |r|^2 (whitened): half the chi-square quantile of 2 dof.
-    opt.setInlierCostThresholds(0.5 * gating.chi2_threshold(problem.solver.gate_probability))
+    opt.setInlierCostThresholds(0.5 * gating.chi2_threshold(problem.settings.gate_probability))
     values = opt.optimize()
     weights = np.asarray(opt.getWeights())[len(known):]
     set_inliers(problem, slots, weights)
@@ -198,13 +198,13 @@ def refine(problem: Problem, values: gtsam.Values) -> gtsam.Values:
     the graph's odometry calibration rounds before it (the gates' place in
     :func:`vo_mrcl.batch.solve_tree` taken by GNC's weights)."""
     tree = problem.active
-    for _ in range(max(0, problem.solver.calibration_rounds)):
+    for _ in range(max(0, problem.settings.calibration_rounds)):
         step = problem.calibration_step(problem.graph(robust=False), values, tree)
         for r, d in zip(tree, step, strict=True):
             r.calibration = r.calibration + d
         values = gtsam.LevenbergMarquardtOptimizer(problem.graph(robust=False), values,
                                                    lm_params(problem)).optimize()
-    if problem.solver.calibration_rounds <= 0:
+    if problem.settings.calibration_rounds <= 0:
         values = gtsam.LevenbergMarquardtOptimizer(problem.graph(robust=False), values,
                                                    lm_params(problem)).optimize()
     return values

@@ -35,7 +35,7 @@ from vo_mrcl.logio import LogReader  # noqa: E402
 from vo_mrcl.metrics import pose_errors  # noqa: E402
 from vo_mrcl.observations import Observations, OdometryTrack, collect  # noqa: E402
 from vo_mrcl.online import run_online  # noqa: E402
-from vo_mrcl.scenario import parse_scenario  # noqa: E402
+from vo_mrcl.scenario import parse_scenario, with_settings  # noqa: E402
 from vo_mrcl.simulate import simulate  # noqa: E402
 
 PAPER = ROOT / "graphs" / "paper_two_robot.toml"
@@ -71,15 +71,10 @@ SMALL_NOISE = dict(odom_sigma_xy_floor=1e-5, odom_sigma_yaw_floor=1e-5,
                     odom_sigma_yaw_per_sqrt_rad=0.002, odom_sigma_lateral_per_sqrt_m=0.0005)
 
 
-def with_noise(obs: Observations, noise: dict[str, float] | None = None, **solver: float
-               ) -> Observations:
-    """``obs`` with the [noise] odometry terms (default: matched to the roaming logs' wheels)
-    and [solver] overrides."""
-    sc = obs.scenario
+def with_noise(obs: Observations, noise: dict[str, float] | None = None) -> Observations:
+    """``obs`` with the [noise] odometry terms (default: matched to the roaming logs' wheels)."""
     noise = matched_noise(WHEEL_NOISE) if noise is None else noise
-    sc = dataclasses.replace(sc, noise=dataclasses.replace(sc.noise, **noise),
-                             solver=dataclasses.replace(sc.solver, **solver))
-    return dataclasses.replace(obs, scenario=sc)
+    return dataclasses.replace(obs, scenario=with_settings(obs.scenario, noise=noise))
 
 
 def single_robot_toml() -> str:

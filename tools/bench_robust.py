@@ -77,7 +77,7 @@ def run_methods(obs: Observations, methods: list[str]) -> dict[str, dict]:
         t = time.perf_counter()
         extra: dict = {}
         if method == "online":
-            res = run_online(obs, covariances=False)  # the default window ([solver] fixed_lag_s)
+            res = run_online(obs, covariances=False)  # the default window ([online] fixed_lag_s)
             est = res.smoothed
             extra["filtered"] = score(res.filtered, obs)
             extra.update(latency_p50_ms=float(np.median(res.latencies_s) * 1e3),

@@ -6,7 +6,7 @@
 Two detection-only logs of the scenario (default: 2 robots roaming a 6 x 4 m room with drifting
 odometry, dropouts and excursions), the same seed and so the same motion and noise: one with
 ``[simulation] camera_time_offset_s = 0`` and one with ``--offset``. The graph (``smooth_graph``,
-no marginals) runs on each with ``[solver] estimate_time_offset`` off and on. Per robot: the
+no marginals) runs on each with ``[graph] estimate_time_offset`` off and on. Per robot: the
 recovered offset and its sigma (vo_mrcl.time_offset, on both logs), and the mean horizontal
 error vs ground truth for the zero-offset log without estimation (the reference), the zero-offset
 log with it, the offset log without and with it, and the ratio (offset log with estimation) /
@@ -27,7 +27,7 @@ from vo_mrcl.batch import smooth_graph
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import Observations
 from vo_mrcl.pipeline import read_observations, resolve_scenario
-from vo_mrcl.scenario import Scenario, load_scenario
+from vo_mrcl.scenario import Scenario, load_scenario, with_settings
 from vo_mrcl.simulate import simulate
 from vo_mrcl.time_offset import estimate_time_offsets
 
@@ -51,10 +51,9 @@ def make_log(cache: Path, scenario: Scenario, minutes: float, seed: int, offset_
 
 
 def with_estimation(obs: Observations, on: bool) -> Observations:
-    """``obs`` with ``[solver] estimate_time_offset`` set to ``on``."""
-    sc = obs.scenario
-    solver = dataclasses.replace(sc.solver, estimate_time_offset=on)
-    return dataclasses.replace(obs, scenario=dataclasses.replace(sc, solver=solver))
+    """``obs`` with ``[graph] estimate_time_offset`` set to ``on``."""
+    sc = with_settings(obs.scenario, graph={"estimate_time_offset": on})
+    return dataclasses.replace(obs, scenario=sc)
 
 
 def mean_errors(obs: Observations, on: bool) -> dict[str, float | None]:

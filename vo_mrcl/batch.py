@@ -1,6 +1,6 @@
 """Batch smoothing (method ``graph``): the full factor graph solved by Levenberg-Marquardt.
 
-With ``[solver] estimate_time_offset`` each camera's clock offset to its odometry is estimated
+With ``[graph] estimate_time_offset`` each camera's clock offset to its odometry is estimated
 first and removed from the LED and frame stamps where significant (:mod:`vo_mrcl.time_offset`;
 reported in ``info['time_offsets']``), so the trajectories are on the odometry's clock.
 
@@ -147,7 +147,7 @@ def _fit_kernel_widths(sub: Problem, tree: list[RobotNodes], values: gtsam.Value
     """Set each robot's robust kernel width from its residuals at ``values`` where the scenario
     asks for it (``robust_k_from_data``, with the Huber kernel: the width is Huber's); True if
     any width was set."""
-    if not sub.solver.robust_k_from_data or sub.solver.robust_kernel.lower() != "huber":
+    if not sub.settings.robust_k_from_data or sub.settings.robust_kernel.lower() != "huber":
         return False
     widths = kernel_widths(sub, tree, {r.name: sub.poses_from(values, r) for r in tree})
     for r in tree:
@@ -191,15 +191,15 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     re-solve; then re-estimate the odometry noise from the solution, solve with every LED
     measurement and gate again, a few rounds; poses and world covariances."""
     names = {r.name for r in tree}
-    sub = Problem({r.name: r for r in tree}, problem.noise, problem.solver, problem.cameras,
+    sub = Problem({r.name: r for r in tree}, problem.noise, problem.settings, problem.cameras,
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info,
                   installation=problem.installation)
     values = sub.values({r.name: problem.seeds[r.name] for r in tree})
     if sub.installation.enabled:
         values = calibrate_installation(sub, tree, values, lambda g, v: _lm(
-            g, v, problem.solver.lm_max_iterations, INTERMEDIATE_TOL)[0])
-    rounds = max(0, problem.solver.calibration_rounds)
-    max_iterations = problem.solver.lm_max_iterations
+            g, v, problem.settings.lm_max_iterations, INTERMEDIATE_TOL)[0])
+    rounds = max(0, problem.settings.calibration_rounds)
+    max_iterations = problem.settings.lm_max_iterations
     # Solves that feed a calibration step or a noise round need only a loose tolerance; the
     # last solution is then polished to the final one.
     for k in range(rounds + 1):
@@ -211,7 +211,7 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
             break
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
         _calibrate(sub, tree, values)
-    for _ in range(max(0, problem.solver.odometry_noise_rounds)):
+    for _ in range(max(0, problem.settings.odometry_noise_rounds)):
         t = time.perf_counter()
         changed = _noise_round(sub, tree, graph, values)
         problem.info["noise_s"] = problem.info.get("noise_s", 0.0) + time.perf_counter() - t
@@ -237,7 +237,7 @@ def _finish(problem: Problem, sub: Problem, tree: list[RobotNodes],
     """After the last solve: the installation's report and, with ``covariances``, each
     robot's world covariances (the marginals plus the calibration's part) and LED noise
     scales. The marginals go to the second core while the calibration system is made here."""
-    with_calibration = covariances and problem.solver.calibration_rounds > 0
+    with_calibration = covariances and problem.settings.calibration_rounds > 0
     marginals = Forked(marginal_covariances, graph, values, tree,
                        in_child=sum(len(r.keys) for r in tree) >= FORK_MIN_POSES) \
         if covariances else None
@@ -295,7 +295,7 @@ def _solve_from_alignment(observations: Observations, problem: Problem, tree: li
     names = {r.name for r in tree}
     fallback = build_problem(observations)
     tree = [r for r in fallback.robots.values() if r.name in names and r.observable]
-    footprint_gate(fallback, tree, observations.scenario.solver.gate_distance_m)
+    footprint_gate(fallback, tree, observations.scenario.graph.gate_distance_m)
     problem.robots.update({r.name: r for r in tree})
     try:
         return _solve(fallback, tree, covariances)
@@ -405,7 +405,7 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     """
     t0 = time.perf_counter()
     offsets: dict[str, OffsetEstimate] = {}
-    if observations.scenario.solver.estimate_time_offset:
+    if observations.scenario.graph.estimate_time_offset:
         observations, offsets = align_clocks(observations)
     problem = seeded_problem(observations)
     t_build = time.perf_counter()

@@ -312,7 +312,7 @@ def online(
     log: LogArg,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
     fixed_lag: Annotated[float | None, typer.Option(
-        "--fixed-lag", help="Smoothing window in seconds (default: the scenario's [solver] "
+        "--fixed-lag", help="Smoothing window in seconds (default: the scenario's [online] "
         "fixed_lag_s, 60); 0 keeps the whole history.")
     ] = None,
     max_latency: Annotated[float | None, typer.Option(

@@ -17,11 +17,11 @@ the levelled frame is ``Rz(alpha)`` in base_footprint. For the paper's upward ca
 ``R_tilt`` is the identity and alpha = -90 deg, so the levelled frame *is* the optical frame and
 the robot's yaw is the camera yaw minus alpha.
 
-Choices (see :func:`solve_closed_form`): pairing by image stamp within
-``[solver] pairing_tolerance_s`` (0.05 s), nothing beyond it; among several partners the longest
-LED baseline; odometry read at the image stamp (``closed_form_timing = "image"``, as the paper)
+Choices (see :func:`solve_closed_form`; the keys are ``[closed_form]`` settings): pairing by image
+stamp within ``pairing_tolerance_s`` (0.05 s), nothing beyond it; among several partners the
+longest LED baseline; odometry read at the image stamp (``timing = "image"``, as the paper)
 or at each LED's pixel time (``"pixel"``, contract rule 5); LED depth from its image radius
-(``closed_form_depth = "radius"``, eq. 3) or from the camera height of the extrinsic on a flat
+(``depth = "radius"``, eq. 3) or from the camera height of the extrinsic on a flat
 floor (``"height"``).
 """
 
@@ -55,8 +55,8 @@ from vo_mrcl.scenario import (
 )
 
 METHOD = "closed-form"
-TIMINGS = CHOICES["solver.closed_form_timing"]
-DEPTHS = CHOICES["solver.closed_form_depth"]
+TIMINGS = CHOICES["closed_form.timing"]
+DEPTHS = CHOICES["closed_form.depth"]
 MIN_CAMERA_BASELINE_M = 1e-6  # two LED centres closer than this in the camera give no yaw
 
 
@@ -301,19 +301,18 @@ def _prepare(robot: RobotObservations, scenario: Scenario, timing: str, depth: s
 
 
 def _settings(observations: Observations, tolerance_s: float | None) -> tuple[float, str, str]:
-    solver = observations.scenario.solver
+    settings = observations.scenario.closed_form
     source = observations.scenario.source
-    tol = solver.pairing_tolerance_s if tolerance_s is None else float(tolerance_s)
+    tol = settings.pairing_tolerance_s if tolerance_s is None else float(tolerance_s)
     if not math.isfinite(tol) or tol < 0:
-        raise EstimationError(f"{source}: [solver] pairing_tolerance_s = {tol} is invalid; "
+        raise EstimationError(f"{source}: [closed_form] pairing_tolerance_s = {tol} is invalid; "
                               "give a time >= 0 in seconds")
-    timing = getattr(solver, "closed_form_timing", "image")
-    depth = getattr(solver, "closed_form_depth", "radius")
+    timing, depth = settings.timing, settings.depth
     if timing not in TIMINGS:
-        raise EstimationError(f"{source}: [solver] closed_form_timing = {timing!r} is unknown; "
+        raise EstimationError(f"{source}: [closed_form] timing = {timing!r} is unknown; "
                               f"use one of {', '.join(TIMINGS)}")
     if depth not in DEPTHS:
-        raise EstimationError(f"{source}: [solver] closed_form_depth = {depth!r} is unknown; "
+        raise EstimationError(f"{source}: [closed_form] depth = {depth!r} is unknown; "
                               f"use one of {', '.join(DEPTHS)}")
     return tol, timing, depth
 
@@ -342,7 +341,7 @@ def solve_closed_form(observations: Observations, tolerance_s: float | None = No
       baseline is used directly (no relative pose needed; also for robots with no link).
     * A saw one LED: candidates are the observations of a *different* LED by any robot linked to
       A (same root of the ``initial_relative_pose`` chain), whose image stamp is within
-      ``tolerance_s`` of f (default ``[solver] pairing_tolerance_s``, 0.05 s). The one with the
+      ``tolerance_s`` of f (default ``[closed_form] pairing_tolerance_s``, 0.05 s). The one with the
       longest LED baseline wins (yaw error from a given error of the shared LED falls as
       1/baseline); ties go to the smallest time offset, then the scenario's robot order. Beyond
       the tolerance there is no solution for f: the paper pairs synchronized messages, and the
@@ -350,7 +349,7 @@ def solve_closed_form(observations: Observations, tolerance_s: float | None = No
     * A saw no LED, or had no candidate: f has no estimate and is counted in ``unsolved_times``.
 
     The partner's observation is moved into A's camera by eq. 9 with each robot's odometry read
-    at its own observation time: the image stamp (``closed_form_timing = "image"``, the paper's
+    at its own observation time: the image stamp (``[closed_form] timing = "image"``, the paper's
     choice and the default) or the LED's pixel exposure time (``"pixel"``); in the latter case
     the pose solved at the own LED's pixel time is moved back to f along A's odometry.
     Estimates are at the frame stamps, in world; robots with no estimate at all are

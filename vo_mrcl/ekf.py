@@ -19,7 +19,7 @@ tree and get their own filter.
   pixels, eqs. 1-5, or ``position_camera`` as normalized coordinates), its analytic Jacobian
   moved from GTSAM's body-frame tangent to the filter's world-frame (x, y, yaw) error.
   Innovations whose squared Mahalanobis norm exceeds the chi-square quantile of
-  ``[solver] gate_probability`` (2 dof) are rejected and counted. A robot whose LEDs fail the
+  ``[graph] gate_probability`` (2 dof) are rejected and counted. A robot whose LEDs fail the
   gate ``gating.LOST_AFTER_REJECTIONS`` times in a row after some passed is considered lost:
   its pose uncertainty is widened by ``gating.RELOCALIZE_SIGMA`` and its correlations dropped
   (counted in ``info['resets']``). A robot none of whose LEDs ever passed is not: its LEDs
@@ -384,7 +384,7 @@ def _robots(observations: Observations, gate_chi2: float) -> dict[str, list[_Rob
         ro = observations.robots.get(robot.name)
         if ro is None:
             continue
-        stamps = node_stamps(ro, sc.solver.node_rate_hz)
+        stamps = node_stamps(ro, sc.graph.node_rate_hz)
         odom = ro.odometry.pose_at(stamps)
         leds = led_measurements(ro, stamps, sc, sc.noise)
         rows: dict[int, list[int]] = {}
@@ -406,7 +406,7 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
     ``health_check``: robots whose LEDs disagree with the estimate over a window are
     ``degraded``, with their covariance widened there (:mod:`vo_mrcl.health`)."""
     t_start = time.perf_counter()
-    gate = gating.chi2_threshold(observations.scenario.solver.gate_probability)
+    gate = gating.chi2_threshold(observations.scenario.graph.gate_probability)
     trees = {root: _Tree(rs, gate) for root, rs in _robots(observations, gate).items()}
     events: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (stamps_ns, owner, index)
     for tree in trees.values():

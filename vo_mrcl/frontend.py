@@ -56,58 +56,12 @@ from vo_mrcl.geometry import FloatArray, float3, quat_to_rotation
 from vo_mrcl.logio import LogReader, LogWriter, parse_topic
 from vo_mrcl.records import Image, LedObservation
 from vo_mrcl.scenario import Camera, Led, Scenario
+from vo_mrcl.settings import FrontEndSettings
 
 NAN = float("nan")
 
 
 # --- settings and results ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FrontEndSettings:
-    """Tuning of the LED front end; the defaults are what the benchmark measures."""
-
-    subsample: int = 0  # ROI search subsampling factor; 0 = from the smallest expected LED
-    max_subsample: int = 8
-    min_contrast_dn: float = 20.0  # LED plateau above background, grey levels
-    threshold_sigma: float = 8.0  # binarization threshold in background noise sigmas
-    min_radius_px: float = 3.0  # smaller blobs are not LEDs
-    min_fill: float = 0.35  # closed blob area / area of its bounding ellipse (disk template)
-    border_margin_px: float = 0.0  # fitted rim this far inside the outer pixel centres (rule 8)
-    lit_level: float = 0.75  # rows at least this lit (of the envelope) give chords
-    stripe_floor: float = 0.03  # lit/dark split of the row profile, fraction of the contrast
-    period_tolerance: float = 0.06  # relative period error accepted for an ID
-    period_sigma_floor: float = 0.01  # relative period sigma never believed below this
-    min_id_confidence: float = 0.9  # below this the LED is reported with led_id = 0
-    min_period_chi2: float = 16.0  # cost of the runner-up LED's period fit, residual variances
-    radius_height_tolerance: float = 0.15  # eq. (3) vs map height, relative
-    pixel_sigma_floor_px: float = 0.005  # added to the fit sigma (calibrated on simulated images)
-    saturated_dn: float = 250.0  # a band mean at least this is clipped (uint8 images)
-    row_time_min_leds: int = 3  # decoded LEDs before a measured row time replaces the camera's
-
-    def __post_init__(self) -> None:
-        checks = {
-            "subsample": self.subsample >= 0,
-            "max_subsample": self.max_subsample >= 1,
-            "min_contrast_dn": self.min_contrast_dn > 0,
-            "threshold_sigma": self.threshold_sigma > 0,
-            "min_radius_px": self.min_radius_px > 0,
-            "min_fill": 0 < self.min_fill <= 1,
-            "border_margin_px": self.border_margin_px >= 0,
-            "lit_level": 0.5 < self.lit_level < 1,
-            "stripe_floor": 0 < self.stripe_floor < 0.5,
-            "period_tolerance": 0 < self.period_tolerance < 0.5,
-            "period_sigma_floor": self.period_sigma_floor > 0,
-            "min_id_confidence": 0 <= self.min_id_confidence <= 1,
-            "min_period_chi2": self.min_period_chi2 >= 0,
-            "row_time_min_leds": self.row_time_min_leds >= 1,
-            "radius_height_tolerance": self.radius_height_tolerance > 0,
-            "pixel_sigma_floor_px": self.pixel_sigma_floor_px >= 0,
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise FrontEndError(f"FrontEndSettings.{name} = {getattr(self, name)!r} is out "
-                                    "of range; see the field's comment for valid values")
 
 
 @dataclass(frozen=True)
@@ -1298,17 +1252,19 @@ def corrected_camera(camera: Camera, estimate: RowTimeEstimate | None,
 class RowTimedDetector:
     """:func:`detect_leds` on each robot's images in time order, with the robot's row time
     measured from its stripes as they come (:class:`RowTimeTracker`) and used once it
-    replaces the scenario's (:meth:`RowTimeEstimate.replaces_nominal`)."""
+    replaces the scenario's (:meth:`RowTimeEstimate.replaces_nominal`). ``settings`` None
+    takes the scenario's ``[frontend]``."""
 
     scenario: Scenario
-    settings: FrontEndSettings = field(default_factory=FrontEndSettings)
+    settings: FrontEndSettings | None = None
     trackers: dict[str, RowTimeTracker] = field(default_factory=dict)
 
     def detect(self, robot: str, grey: np.ndarray) -> list[Detection]:
         nominal = self.scenario.robot(robot).camera
         tracker = self.trackers.setdefault(robot, RowTimeTracker(nominal.row_time_s))
-        camera = corrected_camera(nominal, tracker.estimate(), self.settings)
-        found = detect_leds(grey, camera, self.scenario.leds, self.settings)
+        settings = self.settings or self.scenario.frontend
+        camera = corrected_camera(nominal, tracker.estimate(), settings)
+        found = detect_leds(grey, camera, self.scenario.leds, settings)
         tracker.add(found, self.scenario.leds)
         return found
 
@@ -1377,9 +1333,10 @@ def detect_log(
     scenario is carried over (else ``scenario`` is embedded). ``progress(done, total)`` is
     called per message (total is 0 for an unindexed log). Each robot's row time is measured
     from the stripes as the log goes (:class:`RowTimeTracker`), used once it differs
-    significantly from the scenario's, and reported in the summary.
+    significantly from the scenario's, and reported in the summary. ``settings`` None takes
+    the scenario's ``[frontend]``.
     """
-    settings = settings or FrontEndSettings()
+    settings = settings or scenario.frontend
     in_path, out_path = Path(in_path), Path(out_path)
     if in_path.resolve() == out_path.resolve():
         raise FrontEndError(f"{out_path}: is the input log; give another output path")

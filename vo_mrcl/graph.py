@@ -51,7 +51,8 @@ from vo_mrcl.geometry import (
 )
 from vo_mrcl.installation import Installation, installation_report, observable_step
 from vo_mrcl.observations import LedTable, Observations, RobotObservations
-from vo_mrcl.scenario import Camera, NoiseSettings, SolverSettings, odom_frames_in_root
+from vo_mrcl.scenario import Camera, NoiseSettings, odom_frames_in_root
+from vo_mrcl.settings import GraphSettings
 
 Progress = Callable[[float], None]
 
@@ -119,7 +120,7 @@ class RobotNodes:
     observable: bool = True
     reason: str = ""
     rejected: int = 0
-    # Width of the robust kernel on this robot's LED factors, in sigmas (None: [solver]
+    # Width of the robust kernel on this robot's LED factors, in sigmas (None: [graph]
     # robust_k, as online and the streaming estimator always use); the batch sets it from the
     # contamination of its residuals (noise_scale).
     robust_k: float | None = None
@@ -432,7 +433,7 @@ class Problem:
 
     robots: dict[str, RobotNodes]
     noise: NoiseSettings
-    solver: SolverSettings
+    settings: GraphSettings
     cameras: dict[str, Camera]
     seeds: dict[str, FloatArray]
     links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)
@@ -451,15 +452,15 @@ class Problem:
     # -- factors --
 
     def kernel_width(self, r: RobotNodes) -> float:
-        return self.solver.robust_k if r.robust_k is None else r.robust_k
+        return self.settings.robust_k if r.robust_k is None else r.robust_k
 
     def led_noise(self, cov: FloatArray, robust: bool = True, k: float | None = None
                   ) -> gtsam.noiseModel.Base:
         base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
-        kernel = self.solver.robust_kernel.lower()
+        kernel = self.settings.robust_kernel.lower()
         if not robust or kernel == "none":
             return base
-        width = self.solver.robust_k if k is None else k
+        width = self.settings.robust_k if k is None else k
         est: gtsam.noiseModel.mEstimator.Base
         if kernel == "cauchy":
             est = gtsam.noiseModel.mEstimator.Cauchy.Create(width)
@@ -627,7 +628,7 @@ class Problem:
 
     @property
     def gate_threshold(self) -> float:
-        return gating.chi2_threshold(self.solver.gate_probability)
+        return gating.chi2_threshold(self.settings.gate_probability)
 
     def seed_gate(self, r: RobotNodes, covs_body: FloatArray) -> gating.GateCounts:
         """Initial LED activity of ``r``: the chi-square test at the seed, whose body
@@ -661,7 +662,7 @@ class Problem:
             if not len(r.leds):
                 continue
             res = self.whitened_residuals(r, poses[r.name])
-            new = res <= self.solver.gate_sigma * residual_spread(res)
+            new = res <= self.settings.gate_sigma * residual_spread(res)
             changed += int(np.sum(new != r.leds.active))
             r.leds.active = new
             r.rejected = int(np.sum(~new))
@@ -759,7 +760,7 @@ class Problem:
         e = self.led_predictions(r, poses[m.node[rows]], rows) - m.value[rows]
         d = np.linalg.norm(np.einsum("mij,mj->mi", R, e), axis=1)
         k = self.kernel_width(r)
-        kernel = self.solver.robust_kernel.lower()
+        kernel = self.settings.robust_kernel.lower()
         if kernel == "huber":
             w = np.where(d <= k, 1.0, k / np.maximum(d, 1e-300))
         elif kernel == "cauchy":
@@ -952,7 +953,7 @@ def build_problem(observations: Observations,
     cameras = {}
     for index, robot in enumerate(sc.robots):
         ro = observations.robots[robot.name]
-        stamps = node_stamps(ro, sc.solver.node_rate_hz)
+        stamps = node_stamps(ro, sc.graph.node_rate_hz)
         odom = ro.odometry.pose_at(stamps)
         leds = led_measurements(ro, stamps, sc, sc.noise)
         root, T_root_odom, _ = roots[robot.name]
@@ -991,7 +992,7 @@ def build_problem(observations: Observations,
     map_xy = np.array([led.position_world_m[:2] for led in sc.leds.values()], float)
     installation = Installation.from_scenario(sc)
     installation.map_cameras = dict(cameras)
-    problem = Problem(robots, sc.noise, sc.solver, cameras, all_seeds, links, map_xy=map_xy,
+    problem = Problem(robots, sc.noise, sc.graph, cameras, all_seeds, links, map_xy=map_xy,
                       installation=installation)
     counts = gating.GateCounts()
     for name, C in covs.items():

@@ -61,7 +61,7 @@ class Installation:
     map_world_m: dict[int, FloatArray] = field(default_factory=dict)
     map_cameras: dict[str, Camera] = field(default_factory=dict)
     # Directions with less data information than this many times the prior's are not
-    # estimated ([solver] installation_min_information).
+    # estimated ([graph] installation_min_information).
     min_information: float = 99.0
 
     @classmethod
@@ -81,7 +81,7 @@ class Installation:
                    map_world_m={i: np.array(led.position_world_m, float)
                                 for i, led in scenario.leds.items()},
                    map_cameras={r.name: r.camera for r in scenario.robots},
-                   min_information=scenario.solver.installation_min_information)
+                   min_information=scenario.graph.installation_min_information)
 
     @property
     def enabled(self) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ from vo_mrcl.estimates import Trajectory
 from vo_mrcl.geometry import float3, interpolate_se2, se2_between, se2_compose
 from vo_mrcl.observations import Observations, OdometryTrack, RobotObservations
 from vo_mrcl.records import LedObservation
-from vo_mrcl.scenario import RelativePose, Robot, Scenario, parse_scenario
+from vo_mrcl.scenario import RelativePose, Robot, Scenario, parse_scenario, with_settings
 
 DT = 0.005
 POSITION_SIGMA = np.array([0.001, 0.001, 0.01])
@@ -49,9 +50,9 @@ def base_toml() -> str:
     return text
 
 
-def scenario(n_robots: int = 2, **solver: Any) -> Scenario:
-    """The paper's layout with ``n_robots`` (robot k > 1 referenced to robot1); ``solver``:
-    fields of :class:`vo_mrcl.scenario.SolverSettings` to override."""
+def scenario(n_robots: int = 2, **settings: Mapping[str, Any]) -> Scenario:
+    """The paper's layout with ``n_robots`` (robot k > 1 referenced to robot1); ``settings``:
+    values to override by table, as :func:`vo_mrcl.scenario.with_settings` takes them."""
     sc = parse_scenario(base_toml(), "observation_sim")
     robots = list(sc.robots)
     starts = robot_starts(n_robots)
@@ -63,10 +64,7 @@ def scenario(n_robots: int = 2, **solver: Any) -> Scenario:
                            (0.0, 0.0, float(np.sin(d[2] / 2)), float(np.cos(d[2] / 2))),
                            (0.01, 0.01, 0.0175))
         out.append(Robot(f"robot{k + 1}", cam, rel))
-    sc = dataclasses.replace(sc, robots=tuple(out))
-    if solver:
-        sc = dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, **solver))
-    return sc
+    return with_settings(dataclasses.replace(sc, robots=tuple(out)), **settings)
 
 
 LED_XY = {1: np.array([5.0, 0.8]), 2: np.array([3.0, 0.8]), 3: np.array([0.0, 1.75])}

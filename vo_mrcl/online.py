@@ -213,7 +213,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                progress: Progress | None = None, covariances: bool = True) -> OnlineResult:
     """Incremental estimate of every robot (see the module docstring)."""
     if fixed_lag_s is None:
-        fixed_lag_s = observations.scenario.solver.fixed_lag_s
+        fixed_lag_s = observations.scenario.online.fixed_lag_s
     problem = build_problem(observations)
     robots = problem.active
     # Online gating is against the odometry prediction, not the seed: re-activate all.
@@ -247,7 +247,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     fitted: set[str] = set()  # robots whose odometry calibration has been fitted once
     calib_info: dict[str, FloatArray] = {}  # information of each robot's calibration so far
     calib_s: list[float] = []  # wall time of each periodic calibration refit
-    calib_period_ns = int(problem.solver.online_calibration_period_s * 1e9)
+    calib_period_ns = int(observations.scenario.online.calibration_period_s * 1e9)
     next_calib = (min(int(r.stamps_ns[0]) for r in robots) + calib_period_ns) if robots else 0
     t_ref = float(min(r.stamps_ns[0] for r in robots)) if robots else 0.0
     for e, (stamp, group) in enumerate(events):
@@ -337,10 +337,10 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             # (edges made before the calibration converged would otherwise twist the yaw) and
             # the online gating decisions; a few iterations, warm-started.
             params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(problem.solver.lm_max_iterations)
+            params.setMaxIterations(problem.settings.lm_max_iterations)
             params.setRelativeErrorTol(1e-7)
             live_tree = Problem({r.name: r for r in robots if tree_of[r.name] in live},
-                                problem.noise, problem.solver, problem.cameras, {},
+                                problem.noise, problem.settings, problem.cameras, {},
                                 [lk for lk in problem.links if tree_of.get(lk[1]) in live])
             graph = live_tree.graph()
             smoothed_values = gtsam.LevenbergMarquardtOptimizer(
@@ -486,7 +486,7 @@ def fit_calibration(problem: Problem, wins: list[tuple[RobotNodes, RobotNodes, F
     :func:`_refit_calibration`); returns the robots refitted."""
     if not wins:
         return []
-    sub = Problem({w.name: w for _, w, _ in wins}, problem.noise, problem.solver,
+    sub = Problem({w.name: w for _, w, _ in wins}, problem.noise, problem.settings,
                   problem.cameras, {}, [])
     graph = sub.graph()
     values = sub.values({w.name: P for _, w, P in wins})
@@ -575,7 +575,7 @@ class _Gates:
         P = self.cov.get(r.name)
         if P is None:
             miss = footprint_misses(r.leds, np.tile(pred, (len(idx), 1)), idx)
-            near = np.hypot(*miss.T) <= self.problem.solver.gate_distance_m
+            near = np.hypot(*miss.T) <= self.problem.settings.gate_distance_m
             return near, np.zeros(len(idx), bool)
         n = len(idx)
         d2, both = self.problem.innovation_test(r, np.tile(pred, (n, 1)), np.tile(P, (n, 1, 1)),

@@ -56,6 +56,7 @@ from vo_mrcl.logio import LogWriter
 from vo_mrcl.metrics import pose_errors, spread_sample
 from vo_mrcl.report import Report, build_report, report_to_json, write_figures
 from vo_mrcl.scenario import Scenario, parse_scenario
+from vo_mrcl.settings import SECTIONS
 
 OUTPUT_VERSION = 1
 ESTIMATES_JSON = "estimates.json"
@@ -300,9 +301,8 @@ def _settings_json(scenario: Scenario | None, settings: Mapping[str, Any] | None
     data: dict[str, Any] = {"settings": _jsonable(dict(settings or {}))}
     if scenario is not None:
         data["scenario_source"] = scenario.source
-        data["noise"] = _jsonable(dataclasses.asdict(scenario.noise))
-        data["solver"] = _jsonable(dataclasses.asdict(scenario.solver))
-        data["simulation"] = _jsonable(dataclasses.asdict(scenario.simulation))
+        for table in SECTIONS:
+            data[table] = _jsonable(dataclasses.asdict(getattr(scenario, table)))
     return data
 
 

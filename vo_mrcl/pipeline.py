@@ -119,7 +119,7 @@ def image_detector(scenario: Scenario, source: str | Path = "") -> Detector:
 
 def detect(log_path: Path, out_path: Path, *, scenario_path: Path | None, overwrite: bool,
            progress: ProgressFn | None) -> JobSummary:
-    from vo_mrcl.frontend import FrontEndSettings, detect_log
+    from vo_mrcl.frontend import detect_log
 
     scenario = resolve_scenario(log_path, scenario_path)
 
@@ -139,7 +139,7 @@ def detect(log_path: Path, out_path: Path, *, scenario_path: Path | None, overwr
         warnings.append(f"{s.inconsistent} decoded LEDs have an image radius (eq. 3) that "
                         "disagrees with the map height: wrong IDs or reflections?")
     for robot, rt in s.row_time.items():
-        if rt.replaces_nominal(FrontEndSettings()):
+        if rt.replaces_nominal(scenario.frontend):
             warnings.append(f"{robot}: the stripes of {rt.leds_used} LEDs give a row time of "
                             f"{rt.row_time_s:.5e} s (+-{rt.sigma_s:.1e}), the scenario's is "
                             f"{rt.nominal_s:.5e} s ({100 * rt.relative_error:+.2f} %); the "

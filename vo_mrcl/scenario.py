@@ -1,24 +1,26 @@
-"""The scenario: LED map, robots, cameras, initial relative poses, noise and solver settings.
+"""The scenario: LED map, robots, cameras, initial relative poses, noise and settings by stage.
 
 A scenario is a TOML file (format in docs/log-format.md, contract in the project's spec). Loading
 validates every key and returns frozen, typed objects; any problem raises
 :class:`~vo_mrcl.errors.ScenarioError` with the file, the key and the fix in one line. Unknown keys
-are not an error: they are listed in :attr:`Scenario.warnings` for the caller to show.
+are not an error outside the settings tables: they are listed in :attr:`Scenario.warnings` for
+the caller to show, as is the one deprecation warning of a flat ``[solver]`` table.
 
-Optional sections (``[noise]``, ``[solver]``, ``[simulation]``) are flat tables whose keys and
-defaults are the fields of :class:`NoiseSettings`, :class:`SolverSettings` and
-:class:`SimulationSettings`: adding a field there is all it takes to add a setting. String
-settings must be one of :data:`CHOICES` and bounded numbers inside :data:`BOUNDS`, so a typo
-fails at load time instead of silently meaning a default.
+The optional settings tables (``[noise]``, ``[graph]``, ``[online]``, ``[ekf]``,
+``[closed_form]``, ``[frontend]``, ``[simulation]``) are flat tables whose keys, defaults and
+allowed values are in :mod:`vo_mrcl.settings`. An unknown key there is an error naming its close
+match (only a warning in ``[simulation]``, which estimators never read). The keys of an older
+``[solver]`` table are read into their stage's table (:data:`vo_mrcl.settings.SOLVER_KEYS`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
 import math
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -36,6 +38,22 @@ from vo_mrcl.geometry import (
     quat_to_yaw,
     rigid_matrix,
     undistort_normalized,
+)
+from vo_mrcl.settings import (
+    BOUNDS,
+    CASE_INSENSITIVE,
+    CHOICES,
+    ORDERED,
+    SECTIONS,
+    SOLVER_KEYS,
+    STRICT,
+    ClosedFormSettings,
+    EkfSettings,
+    FrontEndSettings,
+    GraphSettings,
+    NoiseSettings,
+    OnlineSettings,
+    SimulationSettings,
 )
 
 QUAT_NORM_TOLERANCE = 1e-3  # contract rule 11
@@ -130,103 +148,6 @@ class Robot:
 
 
 @dataclass(frozen=True)
-class NoiseSettings:
-    """Measurement noise the estimators assume (all optional, ``[noise]``)."""
-
-    pixel_sigma: float = 1.0  # px, used when a message's pixel_covariance is all zero
-    pixel_sigma_floor: float = 0.05  # px, added in quadrature to every message's pixel sigma
-    position_camera_sigma: float = 0.02  # m, used when position_covariance is all zero
-    odom_sigma_xy_floor: float = 1e-4  # m, per odometry factor
-    odom_sigma_xy_per_sqrt_m: float = 0.01  # m per sqrt(m travelled)
-    odom_sigma_yaw_floor: float = 1e-4  # rad, per odometry factor
-    odom_sigma_yaw_per_sqrt_m: float = 0.01  # rad per sqrt(m travelled)
-    odom_sigma_yaw_per_sqrt_rad: float = 0.01  # rad per sqrt(rad turned)
-    odom_sigma_lateral_per_sqrt_m: float = 0.001  # m per sqrt(m) sideways: wheels barely slip
-
-
-@dataclass(frozen=True)
-class SolverSettings:
-    """Estimator settings (all optional, ``[solver]``)."""
-
-    robust_kernel: str = "huber"  # huber | cauchy | none
-    robust_k: float = 1.345  # kernel width in sigmas
-    robust_k_from_data: bool = True  # graph, huber: each robot's width from its outliers' share
-    gate_sigma: float = 5.0  # graph: reject LED residuals above this many sigmas at the solution
-    gate_probability: float = 0.999  # chi-square gate of innovations against their prediction
-    node_rate_hz: float = 10.0  # node rate for logs without camera frames
-    pairing_tolerance_s: float = 0.05  # closed form: max time between paired observations
-    closed_form_timing: str = "image"  # closed form: odometry at the image stamp (paper) | pixel
-    closed_form_depth: str = "radius"  # closed form: LED depth from its radius, eq. 3 | height
-    fixed_lag_s: float = 60.0  # online: the smoothing window (s); 0 = full iSAM2, no window
-    gate_distance_m: float = 0.5  # online, graph fallback: footprint this far from its LED: reject
-    calibration_rounds: int = 1  # graph: solve/refit rounds of the odometry calibration (0 = off)
-    lm_max_iterations: int = 50  # graph: Levenberg-Marquardt iterations per round
-    online_calibration_period_s: float = 30.0  # online: refit odometry calibration (0 = off)
-    estimate_time_offset: bool = True  # graph: estimate and remove camera clock offsets
-    # graph: rounds re-estimating each robot's odometry noise from the data (0: [noise] as given)
-    odometry_noise_rounds: int = 2
-    # graph: LED positions and camera mountings with priors are estimated along the directions
-    # where the log carries at least this many times the prior's information (lower, e.g. 9,
-    # where only the initial relative poses tie the LEDs together, as in the paper's setup)
-    installation_min_information: float = 99.0
-
-
-@dataclass(frozen=True)
-class SimulationSettings:
-    """Ground-truth settings the simulator uses (``[simulation]``); estimators never read them."""
-
-    protocol: str = "static"  # static | moving
-    duration_s: float = 60.0  # moving protocol length
-    camera_rate_hz: float = 10.0
-    odom_rate_hz: float = 30.0
-    static_points: int = 35
-    static_captures: int = 6
-    # Start pose of the first robot in world; the others follow from the relative poses.
-    start_pose_world: tuple[float, float, float] = (0.3, 1.6, 0.0)
-    # Region (x_min, y_min, x_max, y_max) the moving protocol keeps the robots in.
-    arena_m: tuple[float, float, float, float] = (-1.0, 0.0, 6.0, 3.0)
-    # Wheel odometry errors: systematic (relative radius error per wheel, separation error)
-    # and random (std of the relative error per metre travelled, per wheel).
-    wheel_radius_error_left: float = 0.0
-    wheel_radius_error_right: float = 0.0
-    wheel_separation_error: float = 0.0
-    wheel_noise_per_sqrt_m: float = 0.0
-    heading_source: str = "wheels"  # wheels | gyro
-    gyro_bias_rad_s: float = 0.0
-    gyro_noise_rad_s: float = 0.0
-    # LED observations in detection-only mode.
-    pixel_noise_px: float = 0.5
-    # Image formation.
-    led_gain: float = 230.0  # DN for a fully exposed row
-    ambient_dn: float = 2.0
-    read_noise_dn: float = 0.6
-    blur_sigma_px: float = 0.7
-    # LED dropout: seconds of each ``dropout_period_s`` with no LED visible (0 = none).
-    dropout_fraction: float = 0.0
-    dropout_period_s: float = 10.0
-    # Excursions: each robot now and then spends excursion_s (min, max) seconds where its camera
-    # sees no LED (away from every LED), on average every excursion_interval_s (0 = none).
-    excursion_interval_s: float = 0.0
-    excursion_s: tuple[float, float] = (30.0, 60.0)
-    # Camera clock offset: LED/image stamps are the true capture time plus this (s); the
-    # odometry is on the true time. vo_mrcl.time_offset estimates it with the same sign.
-    camera_time_offset_s: float = 0.0
-    # More image formation (vo_mrcl.render.ImageFormation).
-    electrons_per_dn: float = 4.0  # LED shot noise variance = led_dn / electrons_per_dn; 0 = off
-    supersampling: int = 4  # sub-samples per pixel and axis for the LED disk's coverage
-    pose_block_rows: int = 1  # image rows sharing one pose (1 = rolling shutter per row)
-    png_compression: int = 1  # cv2 PNG level 0-9 of simulated compressed images
-    # Simulated robots, trajectories and timing (vo_mrcl.simulate).
-    relative_pose_perturbation: bool = True  # true relative pose = nominal + N(0, sigma)
-    encoder_ticks_per_rev: int = 0  # wheel encoder quantization (TurtleBot3: 4096); 0 = none
-    waypoint_radius_m: float = 0.6  # waypoints/static points within this of the robot's LED
-    moving_region: str = "led"  # led (near the LED seen at start) | arena (anywhere in arena_m)
-    start_rest_s: float = 1.0  # robots stand still this long at the start (contract rule 12)
-    settle_s: float = 0.5  # static protocol: wait after stopping before the first capture
-    start_time_s: float = 1.7e9  # stamp of the first message (s since the epoch)
-
-
-@dataclass(frozen=True)
 class Scenario:
     """A validated scenario. ``robots`` keep the file's order; ``leds`` are keyed by id."""
 
@@ -234,7 +155,11 @@ class Scenario:
     robots: tuple[Robot, ...]
     leds: Mapping[int, Led]
     noise: NoiseSettings = field(default_factory=NoiseSettings)
-    solver: SolverSettings = field(default_factory=SolverSettings)
+    graph: GraphSettings = field(default_factory=GraphSettings)
+    online: OnlineSettings = field(default_factory=OnlineSettings)
+    ekf: EkfSettings = field(default_factory=EkfSettings)
+    closed_form: ClosedFormSettings = field(default_factory=ClosedFormSettings)
+    frontend: FrontEndSettings = field(default_factory=FrontEndSettings)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     text: str = ""
     warnings: tuple[str, ...] = ()
@@ -250,110 +175,12 @@ class Scenario:
         return [robot.name for robot in self.robots]
 
 
-# --- allowed values of the settings ------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Bound:
-    """An interval a number setting must lie in; ``None`` leaves that side open-ended."""
-
-    low: float | None = None
-    high: float | None = None
-    low_inclusive: bool = True
-    high_inclusive: bool = True
-
-    def holds(self, value: float) -> bool:
-        if self.low is not None and (value < self.low or
-                                     (value == self.low and not self.low_inclusive)):
-            return False
-        return self.high is None or not (value > self.high or
-                                         (value == self.high and not self.high_inclusive))
-
-    def describe(self) -> str:
-        if self.high is None:
-            return f"{'>=' if self.low_inclusive else '>'} {self.low:g}"
-        if self.low is None:
-            return f"{'<=' if self.high_inclusive else '<'} {self.high:g}"
-        return (f"in {'[' if self.low_inclusive else '('}{self.low:g}, "
-                f"{self.high:g}{']' if self.high_inclusive else ')'}")
-
-
-POSITIVE = Bound(0.0, low_inclusive=False)
-NON_NEGATIVE = Bound(0.0)
-AT_LEAST_ONE = Bound(1.0)
-FRACTION = Bound(0.0, 1.0, high_inclusive=False)  # [0, 1)
-RELATIVE_ERROR = Bound(-1.0, low_inclusive=False)  # a radius or length scale stays positive
-
-# String settings ("section.key") and their allowed values. robust_kernel is compared without
-# case, as the graph reads it; the others exactly.
-CHOICES: dict[str, tuple[str, ...]] = {
-    "solver.robust_kernel": ("huber", "cauchy", "none"),
-    "solver.closed_form_timing": ("image", "pixel"),
-    "solver.closed_form_depth": ("radius", "height"),
-    "simulation.protocol": ("static", "moving"),
-    "simulation.heading_source": ("wheels", "gyro"),
-    "simulation.moving_region": ("led", "arena"),
-}
-CASE_INSENSITIVE = frozenset({"solver.robust_kernel"})
-
-# Number settings ("section.key") with a range outside which they mean nothing.
-BOUNDS: dict[str, Bound] = {
-    "noise.pixel_sigma": POSITIVE,
-    "noise.pixel_sigma_floor": NON_NEGATIVE,
-    "noise.position_camera_sigma": POSITIVE,
-    "noise.odom_sigma_xy_floor": POSITIVE,
-    "noise.odom_sigma_xy_per_sqrt_m": NON_NEGATIVE,
-    "noise.odom_sigma_yaw_floor": POSITIVE,
-    "noise.odom_sigma_yaw_per_sqrt_m": NON_NEGATIVE,
-    "noise.odom_sigma_yaw_per_sqrt_rad": NON_NEGATIVE,
-    "noise.odom_sigma_lateral_per_sqrt_m": NON_NEGATIVE,
-    "solver.robust_k": POSITIVE,
-    "solver.gate_sigma": POSITIVE,
-    "solver.gate_probability": Bound(0.0, 1.0, low_inclusive=False, high_inclusive=False),
-    "solver.node_rate_hz": POSITIVE,
-    "solver.pairing_tolerance_s": NON_NEGATIVE,
-    "solver.fixed_lag_s": NON_NEGATIVE,
-    "solver.gate_distance_m": POSITIVE,
-    "solver.calibration_rounds": NON_NEGATIVE,
-    "solver.odometry_noise_rounds": NON_NEGATIVE,
-    "solver.lm_max_iterations": AT_LEAST_ONE,
-    "solver.installation_min_information": NON_NEGATIVE,
-    "solver.online_calibration_period_s": NON_NEGATIVE,
-    "simulation.duration_s": POSITIVE,
-    "simulation.camera_rate_hz": POSITIVE,
-    "simulation.odom_rate_hz": POSITIVE,
-    "simulation.static_points": AT_LEAST_ONE,
-    "simulation.static_captures": AT_LEAST_ONE,
-    "simulation.wheel_radius_error_left": RELATIVE_ERROR,
-    "simulation.wheel_radius_error_right": RELATIVE_ERROR,
-    "simulation.wheel_separation_error": RELATIVE_ERROR,
-    "simulation.wheel_noise_per_sqrt_m": NON_NEGATIVE,
-    "simulation.gyro_noise_rad_s": NON_NEGATIVE,
-    "simulation.pixel_noise_px": NON_NEGATIVE,
-    "simulation.led_gain": NON_NEGATIVE,
-    "simulation.ambient_dn": NON_NEGATIVE,
-    "simulation.read_noise_dn": NON_NEGATIVE,
-    "simulation.blur_sigma_px": NON_NEGATIVE,
-    "simulation.dropout_fraction": FRACTION,
-    "simulation.dropout_period_s": POSITIVE,
-    "simulation.excursion_interval_s": NON_NEGATIVE,
-    "simulation.electrons_per_dn": NON_NEGATIVE,
-    "simulation.supersampling": AT_LEAST_ONE,
-    "simulation.pose_block_rows": AT_LEAST_ONE,
-    "simulation.png_compression": Bound(0.0, 9.0),
-    "simulation.encoder_ticks_per_rev": NON_NEGATIVE,
-    "simulation.waypoint_radius_m": POSITIVE,
-    "simulation.start_rest_s": NON_NEGATIVE,
-    "simulation.settle_s": NON_NEGATIVE,
-    "simulation.start_time_s": NON_NEGATIVE,
-}
-
-# List settings ("section.key") whose entries must be ordered: (test, what it needs).
-ORDERED: dict[str, tuple[Callable[[tuple[float, ...]], bool], str]] = {
-    "simulation.excursion_s": (lambda v: 0.0 <= v[0] <= v[1], "0 <= min <= max"),
-    "simulation.arena_m": (lambda v: v[0] < v[2] and v[1] < v[3],
-                           "x_min < x_max and y_min < y_max"),
-}
+def with_settings(scenario: Scenario, **changes: Mapping[str, Any]) -> Scenario:
+    """``scenario`` with some settings replaced, by table: ``with_settings(sc, graph={
+    "robust_k": 2.0}, online={"fixed_lag_s": 0.0})``."""
+    return dataclasses.replace(scenario, **{
+        table: dataclasses.replace(getattr(scenario, table), **values)
+        for table, values in changes.items()})
 
 
 # --- loading -----------------------------------------------------------------------------------
@@ -457,9 +284,11 @@ class _Parser:
         extra = sorted(set(data) - known)
         if extra:
             label = f"[{where}]" if where else "top level"
+            matches = {key: difflib.get_close_matches(key, sorted(known), n=1) for key in extra}
+            hints = "".join(f" ({key}: did you mean {m[0]}?)" for key, m in matches.items() if m)
             self.warnings.append(
                 f"{self.source}: {label}: unknown key(s) {', '.join(extra)} ignored; "
-                "check their spelling"
+                f"check their spelling{hints}"
             )
 
     # -- sections --
@@ -537,47 +366,74 @@ class _Parser:
             sigma=sigma,
         )
 
-    def settings(self, data: Mapping[str, Any], key: str, cls: type) -> Any:
-        """A flat optional section whose keys are the fields of dataclass ``cls``."""
-        if key not in data:
-            return cls()
-        table = self.table(data, key, "")
+    def all_settings(self, data: Mapping[str, Any]) -> dict[str, Any]:
+        """Every settings table as its dataclass (:data:`SECTIONS`), keyed by table name, with
+        the keys of a flat ``[solver]`` table read into their stage's table."""
+        tables = {name: dict(self.table(data, name, "")) if name in data else {}
+                  for name in SECTIONS}
+        paths: dict[str, dict[str, str]] = {name: {} for name in SECTIONS}
+        if "solver" in data:
+            solver = self.table(data, "solver", "")
+            self.unknown(solver, set(SOLVER_KEYS), "solver")
+            moves: dict[str, list[str]] = {}
+            for key in (k for k in solver if k in SOLVER_KEYS):
+                table, name = SOLVER_KEYS[key]
+                if name in tables[table]:
+                    raise self.fail(f"solver.{key}", f"is also given as {table}.{name}",
+                                    f"keep only the [{table}] one")
+                tables[table][name] = solver[key]
+                paths[table][name] = f"solver.{key}"
+                moves.setdefault(table, []).append(key if key == name else f"{key} as {name}")
+            where = "; ".join(f"{', '.join(keys)} under [{table}]"
+                              for table, keys in moves.items())
+            self.warnings.append(f"{self.source}: [solver] is deprecated: "
+                                 + (f"write {where}" if where else "remove it"))
+        return {name: self.settings(tables[name], paths[name], name) for name in SECTIONS}
+
+    def settings(self, table: Mapping[str, Any], paths: Mapping[str, str], name: str) -> Any:
+        """Settings table ``name`` as its dataclass; ``paths`` gives the key path a message
+        names where it differs from ``name.key`` (keys read from ``[solver]``)."""
+        cls = SECTIONS[name]
         hints = get_type_hints(cls)
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        self.unknown(table, set(fields), key)
+        unknown = sorted(set(table) - set(hints))
+        if unknown and name in STRICT:
+            raise self.fail(f"{name}.{unknown[0]}", "unknown key",
+                            _unknown_key_fix(name, unknown[0]))
+        if unknown:
+            self.unknown(table, set(hints), name)
         values: dict[str, Any] = {}
-        for name in fields:
-            if name not in table:
+        for key in hints:
+            if key not in table:
                 continue
-            kind = hints[name]
-            full = _join(key, name)
-            if kind in (int, float, str, bool):
-                values[name] = self.allowed(self.check(table[name], full, kind), full)
+            rule = f"{name}.{key}"
+            shown = paths.get(key, rule)
+            if hints[key] in (int, float, str, bool):
+                values[key] = self.allowed(self.check(table[key], shown, hints[key]), rule, shown)
             else:  # fixed-length tuple of floats
-                n = len(getattr(cls(), name))
-                values[name] = self.vector(table, name, key, n)
-                test, needs = ORDERED.get(full, (None, ""))
-                if test is not None and not test(values[name]):
-                    raise self.fail(full, f"needs {needs}, got {list(values[name])}",
+                values[key] = self.vector(table, key, name, len(getattr(cls(), key)))
+                test, needs = ORDERED.get(rule, (None, ""))
+                if test is not None and not test(values[key]):
+                    raise self.fail(rule, f"needs {needs}, got {list(values[key])}",
                                     "fix the order of the values")
         return cls(**values)
 
-    def allowed(self, value: Any, key: str) -> Any:
-        """``value`` of setting ``key`` if :data:`CHOICES` / :data:`BOUNDS` allow it."""
-        choices = CHOICES.get(key)
+    def allowed(self, value: Any, rule: str, shown: str) -> Any:
+        """``value`` of setting ``rule`` ("table.key") if :data:`CHOICES` / :data:`BOUNDS`
+        allow it; a message names the key as ``shown``."""
+        choices = CHOICES.get(rule)
         if choices is not None:
-            seen = value.lower() if key in CASE_INSENSITIVE else value
+            seen = value.lower() if rule in CASE_INSENSITIVE else value
             if seen not in choices:
-                raise self.fail(key, f"unknown value {value!r}",
+                raise self.fail(shown, f"unknown value {value!r}",
                                 f"use one of {', '.join(choices)}")
-        bound = BOUNDS.get(key)
+        bound = BOUNDS.get(rule)
         if bound is not None and not bound.holds(value):
-            raise self.fail(key, f"must be {bound.describe()}, got {value}",
+            raise self.fail(shown, f"must be {bound.describe()}, got {value}",
                             f"give a value {bound.describe()}")
         return value
 
     def scenario(self, data: Mapping[str, Any], text: str) -> Scenario:
-        self.unknown(data, {"camera", "leds", "robots", "noise", "solver", "simulation"}, "")
+        self.unknown(data, {"camera", "leds", "robots", "solver", *SECTIONS}, "")
         camera_table = self.table(data, "camera", "")
         default_camera = self.camera(camera_table, "camera")
 
@@ -622,9 +478,7 @@ class _Parser:
             source=self.source,
             robots=tuple(robots),
             leds=leds,
-            noise=self.settings(data, "noise", NoiseSettings),
-            solver=self.settings(data, "solver", SolverSettings),
-            simulation=self.settings(data, "simulation", SimulationSettings),
+            **self.all_settings(data),
             text=text,
             warnings=tuple(self.warnings),
         )
@@ -666,6 +520,23 @@ class _Parser:
                                     f"relative poses form a cycle ({chain})",
                                     "remove one reference so the links form a tree")
                 seen.append(node)
+
+
+def _unknown_key_fix(table: str, key: str) -> str:
+    """What to do about ``key``, unknown in settings table ``table``: its close match there,
+    the table it belongs to, or the keys the table takes."""
+    keys = [f.name for f in dataclasses.fields(SECTIONS[table])]
+    match = difflib.get_close_matches(key, keys, n=1)
+    if match:
+        return f"did you mean {match[0]}?"
+    homes = [other for other, cls in SECTIONS.items()
+             if key in {f.name for f in dataclasses.fields(cls)}]
+    if homes:
+        return f"it is a [{homes[0]}] setting: move it there"
+    if key in SOLVER_KEYS:
+        home, name = SOLVER_KEYS[key]
+        return f"write it as {name} under [{home}]"
+    return f"[{table}] takes " + (", ".join(keys) if keys else "no keys")
 
 
 def _join(where: str, key: str) -> str:
@@ -741,8 +612,8 @@ def scenario_toml(scenario: Scenario, header: str = "") -> str:
                       f"quaternion = {_toml_value(rel.quat_xyzw)}",
                       f"sigma = {_toml_value(rel.sigma)}"]
         lines.append("")
-    for key, settings in (("noise", scenario.noise), ("solver", scenario.solver),
-                          ("simulation", scenario.simulation)):
+    for key in SECTIONS:
+        settings = getattr(scenario, key)
         changed = [(f.name, getattr(settings, f.name)) for f in dataclasses.fields(settings)
                    if getattr(settings, f.name) != getattr(type(settings)(), f.name)]
         if changed:

@@ -162,7 +162,7 @@ class _Robot:
 
 class StreamingEstimator:
     """Cooperative localization of a scenario's robots from messages fed one at a time (see
-    the module docstring). ``fixed_lag_s`` None takes the scenario's ``[solver]
+    the module docstring). ``fixed_lag_s`` None takes the scenario's ``[online]
     fixed_lag_s``; 0 keeps the whole history (memory then grows with the run)."""
 
     def __init__(self, scenario: Scenario, *, fixed_lag_s: float | None = None,
@@ -170,12 +170,11 @@ class StreamingEstimator:
                  clock_offsets_s: Mapping[str, float] | None = None,
                  detector: Detector | None = None) -> None:
         self.scenario = scenario
-        solver = scenario.solver
-        self.fixed_lag_s = solver.fixed_lag_s if fixed_lag_s is None else fixed_lag_s
+        self.fixed_lag_s = scenario.online.fixed_lag_s if fixed_lag_s is None else fixed_lag_s
         self.max_latency_ns = round(max_latency_s * 1e9)
         self.clock_offsets_ns = {k: round(v * 1e9) for k, v in (clock_offsets_s or {}).items()}
         self.detector = detector
-        self.step_ns = round(1e9 / solver.node_rate_hz)
+        self.step_ns = round(1e9 / scenario.graph.node_rate_hz)
         self.problem = _shell_problem(scenario)
         self.robots = {name: _robot_state(scenario, self.problem, name)
                        for name in scenario.names}
@@ -198,7 +197,7 @@ class StreamingEstimator:
         self._outputs: list[NodeEstimate] = []
         self._fitted: set[str] = set()
         self._calib_info: dict[str, FloatArray] = {}
-        period = solver.online_calibration_period_s
+        period = scenario.online.calibration_period_s
         self._calib_period_ns = round(period * 1e9) if period > 0 else 0
         self._next_calib_ns: int | None = None
         self._next_try_ns: dict[str, int] = {}  # tree -> when to try to start it again
@@ -455,7 +454,7 @@ class StreamingEstimator:
         for name, rn in waiting.items():
             if name not in seeds or not len(rn.leds):
                 continue
-            ok = footprint_residuals(rn, seeds[name]) <= self.problem.solver.gate_distance_m
+            ok = footprint_residuals(rn, seeds[name]) <= self.problem.settings.gate_distance_m
             self.robots[name].shell.rejected = int(np.sum(~ok))
             places.update(tuple(xy) for xy in np.round(rn.leds.led_world[ok, :2], 3).tolist())
         return places
@@ -732,7 +731,7 @@ def _shell_problem(scenario: Scenario) -> Problem:
              for r in scenario.robots if r.initial_relative_pose is not None]
     map_xy = np.array([led.position_world_m[:2] for led in scenario.leds.values()], float)
     cameras = {r.name: r.camera for r in scenario.robots}
-    return Problem(robots, scenario.noise, scenario.solver, cameras, {}, links, map_xy=map_xy)
+    return Problem(robots, scenario.noise, scenario.graph, cameras, {}, links, map_xy=map_xy)
 
 
 def _robot_state(scenario: Scenario, problem: Problem, name: str) -> _Robot:
@@ -897,7 +896,7 @@ class OnlineRecorder:
             smoothed[name], filtered[name] = (P, None), (F, None)
             jumps[name] = [health.smoothed_back(j, robots[name].stamps_ns, P[:, :2], F[:, :2])
                            for j in est.gates.logs[name].history]
-        problem = Problem(robots, est.problem.noise, est.problem.solver, est.problem.cameras,
+        problem = Problem(robots, est.problem.noise, est.problem.settings, est.problem.cameras,
                           {}, [])
         info = est.info()
         history = {name: log.history for name, log in est.gates.logs.items()}
