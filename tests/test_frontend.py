@@ -16,6 +16,7 @@ from vo_mrcl.errors import FrontEndError
 from vo_mrcl.frontend import (
     FrontEndSettings,
     PeriodFit,
+    RowTimedDetector,
     RowTimeEstimate,
     StripeDecode,
     apparent_period_rows,
@@ -255,6 +256,15 @@ def test_detect_two_leds_with_ids_and_positions(small):
         assert d.position_camera_m[2] == pytest.approx(2.5)
         assert d.position_camera_m[0] == pytest.approx((d.u - cam.cx) / cam.fx * 2.5)
         assert np.all(np.linalg.eigvalsh(d.pixel_covariance) > 0)
+
+
+def test_the_scenario_frontend_table_tunes_the_detector(small):
+    cam = small.robots[0].camera
+    img = synth(cam, [(80.2, 90.6, 30.0, 400.0, 0.0)])
+    assert [d.led_id for d in RowTimedDetector(small).detect("r1", img)] == [1]
+    # A minimum radius above the disk's 30 px, given in [frontend], rejects it.
+    tuned = parse_scenario(SMALL_TOML + "\n[frontend]\nmin_radius_px = 40.0\n", "small.toml")
+    assert RowTimedDetector(tuned).detect("r1", img) == []
 
 
 def test_detect_empty_image_and_led_cut_by_border(small):

@@ -433,7 +433,7 @@ class Problem:
 
     robots: dict[str, RobotNodes]
     noise: NoiseSettings
-    settings: GraphSettings
+    settings: GraphSettings  # [graph]: node rate, kernel, gates and LM iterations, online too
     cameras: dict[str, Camera]
     seeds: dict[str, FloatArray]
     links: list[tuple[str, str, FloatArray, FloatArray]]  # (ref, child, T21, sigma)

@@ -399,8 +399,7 @@ class _Parser:
         if unknown and name in STRICT:
             raise self.fail(f"{name}.{unknown[0]}", "unknown key",
                             _unknown_key_fix(name, unknown[0]))
-        if unknown:
-            self.unknown(table, set(hints), name)
+        self.unknown(table, set(hints), name)
         values: dict[str, Any] = {}
         for key in hints:
             if key not in table:
