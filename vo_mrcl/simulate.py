@@ -712,8 +712,44 @@ def simulate(
         raise ScenarioError(f"duration_s={duration_s}: must be > 0; give a positive duration")
 
     dt_ns = round(1e9 / sim.odom_rate_hz)
-    cam_dt_ns = round(1e9 / sim.camera_rate_hz)
     starts, relative = _start_poses(scenario, _rng(seed, _STREAM_PLACEMENT))
+    plan, steps = _planned(scenario, protocol, starts, dt_ns, duration_s, seed)
+    end_ns = steps * dt_ns
+    sensors = _sensors(scenario, plan, dt_ns, end_ns, seed, formation, faults)
+    # Events: (time since start, order, robot index, kind); odometry precedes frames at a tie.
+    events: list[tuple[int, int, int]] = []
+    for index, robot in enumerate(scenario.robots):
+        events.extend((k * dt_ns, 0, index) for k in range(steps + 1))
+        events.extend((t, 1, index) for t in plan.captures_ns[robot.name])
+    events.sort()
+
+    with LogWriter(out_path, scenario_text=sensors.scenario.text, overwrite=overwrite,
+                   attachments=sensors.attachments) as log:
+        sensors.write_fixed(log)
+        every = max(1, len(events) // 100)
+        for n, (t_ns, kind, index) in enumerate(events):
+            if kind == 0:
+                sensors.write_odometry(log, index, t_ns)
+            else:
+                sensors.write_frame(log, index, t_ns, detections_only, compress)
+            if progress is not None and n % every == 0:
+                progress(n / len(events))
+    if progress is not None:
+        progress(1.0)
+    return SimulationSummary(
+        path=Path(out_path), protocol=protocol, seed=seed, duration_s=end_ns * 1e-9,
+        counts=sensors.counts, start_poses_world=starts, true_relative_poses=relative,
+        capture_count={name: len(frames) for name, frames in plan.captures_ns.items()},
+        excursions_s=sensors.away,
+    )
+
+
+def _planned(scenario: Scenario, protocol: str, starts: dict[str, tuple[float, float, float]],
+             dt_ns: int, duration_s: float | None, seed: int) -> tuple[_Plan, int]:
+    """The protocol's plan and its number of odometry steps (the shortest robot's); captures
+    whose readout would end after the last step are dropped."""
+    sim = scenario.simulation
+    cam_dt_ns = round(1e9 / sim.camera_rate_hz)
     if protocol == "static":
         plan = _static_plan(scenario, starts, dt_ns, cam_dt_ns, _rng(seed, _STREAM_PLAN))
         if duration_s is not None:
@@ -728,99 +764,114 @@ def simulate(
     for name, frames in plan.captures_ns.items():
         readout_ns = math.ceil((scenario.robot(name).camera.readout_s + 1e-3) * 1e9)
         plan.captures_ns[name] = [t for t in frames if t + readout_ns <= end_ns]
+    return plan, steps
 
-    start_ns = round(sim.start_time_s * 1e9)
-    camera_offset_ns = round(sim.camera_time_offset_s * 1e9)
+
+def _sensors(scenario: Scenario, plan: _Plan, dt_ns: int, end_ns: int, seed: int,
+             formation: ImageFormation, faults: InstallationFaults | None) -> _Sensors:
+    """Each robot's odometry, occlusions and random streams along ``plan``, and the installation
+    its camera sees (``faults`` applied, the truth then attached)."""
+    sim = scenario.simulation
     away = {r.name: excursion_windows(sim, end_ns * 1e-9, _rng(seed, _STREAM_AWAY, i))
             for i, r in enumerate(scenario.robots)}
-    counts: dict[str, int] = {}
-
-    def count(topic: str) -> None:
-        counts[topic] = counts.get(topic, 0) + 1
-
-    # Events: (time since start, order, robot index, kind); odometry precedes frames at a tie.
-    events: list[tuple[int, int, int]] = []
-    for index, robot in enumerate(scenario.robots):
-        events.extend((k * dt_ns, 0, index) for k in range(steps + 1))
-        events.extend((t, 1, index) for t in plan.captures_ns[robot.name])
-    events.sort()
-
-    odometry = {}
-    for index, robot in enumerate(scenario.robots):
-        odometry[robot.name] = odometry_track(plan.trajectories[robot.name], sim,
-                                              _rng(seed, _STREAM_ODOM, index))
+    odometry = {robot.name: odometry_track(plan.trajectories[robot.name], sim,
+                                           _rng(seed, _STREAM_ODOM, index))
+                for index, robot in enumerate(scenario.robots)}
     pixel_rngs = [_rng(seed, _STREAM_PIXELS, i) for i in range(len(scenario.robots))]
     image_rngs = [_rng(seed, _STREAM_IMAGE, i) for i in range(len(scenario.robots))]
     truth, attachments = scenario, {}
     if faults is not None and faults.any:
         truth, scenario = faulty_installation(scenario, faults, _rng(seed, _STREAM_FAULTS))
         attachments[TRUE_SCENARIO_ATTACHMENT] = scenario_toml(truth)
-    leds = [truth.leds[k] for k in sorted(truth.leds)]
-    map_world = {k: led.position_world_m for k, led in scenario.leds.items()}
+    return _Sensors(scenario, truth, attachments, plan, odometry, away, pixel_rngs, image_rngs,
+                    formation, dt_ns, round(sim.start_time_s * 1e9),
+                    round(sim.camera_time_offset_s * 1e9))
 
-    with LogWriter(out_path, scenario_text=scenario.text, overwrite=overwrite,
-                   attachments=attachments) as log:
+
+@dataclass
+class _Sensors:
+    """What :func:`simulate` draws the log's messages from, and the messages counted by topic.
+
+    ``scenario`` is the nominal installation (embedded, ``/tf_static``, ``camera_info``, each
+    observation's ``position_world``); ``truth`` is the one the cameras see."""
+
+    scenario: Scenario
+    truth: Scenario
+    attachments: dict[str, str]
+    plan: _Plan
+    odometry: dict[str, tuple[list[tuple[float, float, float]], list[tuple[float, float]]]]
+    away: dict[str, list[tuple[float, float]]]  # per robot: excursions (s since the start)
+    pixel_rngs: list[np.random.Generator]
+    image_rngs: list[np.random.Generator]
+    formation: ImageFormation
+    dt_ns: int
+    start_ns: int
+    camera_offset_ns: int
+    counts: dict[str, int] = field(default_factory=dict)
+    leds: list[Led] = field(init=False)  # the LEDs as imaged (truth), by id
+    map_world: dict[int, tuple[float, float, float]] = field(init=False)  # nominal positions
+
+    def __post_init__(self) -> None:
+        self.leds = [self.truth.leds[k] for k in sorted(self.truth.leds)]
+        self.map_world = {k: led.position_world_m for k, led in self.scenario.leds.items()}
+
+    def count(self, topic: str) -> None:
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def write_fixed(self, log: LogWriter) -> None:
+        """``/tf_static`` (one message for every robot's camera) and each ``camera_info``."""
         transforms = []
-        for robot in scenario.robots:
+        for robot in self.scenario.robots:
             cam = robot.camera
             transforms.append(StaticTransform(
-                start_ns, f"{robot.name}/base_footprint", f"{robot.name}/camera_optical",
+                self.start_ns, f"{robot.name}/base_footprint", f"{robot.name}/camera_optical",
                 cam.translation_base_camera_m, cam.quat_base_camera_xyzw, robot=robot.name))
         log.write_static_transforms(transforms)
-        count("/tf_static")
-        for robot in scenario.robots:
+        self.count("/tf_static")
+        for robot in self.scenario.robots:
             cam = robot.camera
-            log.write(CameraInfo(robot.name, start_ns, cam.width, cam.height,
+            log.write(CameraInfo(robot.name, self.start_ns, cam.width, cam.height,
                                  tuple(float(v) for v in cam.K.ravel()),
                                  (*cam.distortion, 0.0), "plumb_bob",
                                  f"{robot.name}/camera_optical"))
-            count(f"/{robot.name}/camera/camera_info")
+            self.count(f"/{robot.name}/camera/camera_info")
 
-        every = max(1, len(events) // 100)
-        for n, (t_ns, kind, index) in enumerate(events):
-            robot = scenario.robots[index]
-            name = robot.name
-            traj = plan.trajectories[name]
-            stamp = start_ns + t_ns
-            if kind == 0:
-                k = t_ns // dt_ns
-                poses, twists = odometry[name]
-                x, y, yaw = poses[k]
-                log.write(Odometry(name, stamp, x, y, yaw, twists[k][0], twists[k][1]))
-                count(f"/{name}/odom")
-                gx, gy, gyaw = traj.poses[k]
-                log.write(GroundTruth(name, stamp, (gx, gy, 0.0), float4(yaw_to_quat(gyaw))))
-                count(f"/{name}/ground_truth")
-            else:
-                t_s = t_ns * 1e-9
-                stamp += camera_offset_ns
-                occluded = _in_dropout(sim, t_s) or _in_windows(away[name], t_s)
-                if detections_only:
-                    if not occluded:
-                        for obs in _detections(truth, truth.robots[index], traj, t_s, stamp,
-                                               sim.pixel_noise_px, pixel_rngs[index],
-                                               map_world):
-                            log.write(obs)
-                            count(f"/{name}/led")
-                else:
-                    rng = image_rngs[index]
-                    phases = {led.id: float(rng.uniform(0.0, 1.0 / led.frequency_hz))
-                              for led in leds}
-                    grey = render_image(truth.robots[index].camera, [] if occluded else leds,
-                                        functools.partial(_pose_after, traj, t_s),
-                                        phases, formation, rng)
-                    image = _encode(name, stamp, grey, compress, sim.png_compression)
-                    log.write(image)
-                    count("/" + name + ("/camera/image_raw/compressed" if compress
-                                        else "/camera/image_raw"))
-            if progress is not None and n % every == 0:
-                progress(n / len(events))
-    if progress is not None:
-        progress(1.0)
-    return SimulationSummary(
-        path=Path(out_path), protocol=protocol, seed=seed, duration_s=end_ns * 1e-9,
-        counts=counts, start_poses_world=starts, true_relative_poses=relative,
-        capture_count={name: len(frames) for name, frames in plan.captures_ns.items()},
-        excursions_s=away,
-    )
+    def write_odometry(self, log: LogWriter, index: int, t_ns: int) -> None:
+        """Robot ``index``'s odometry and ground truth ``t_ns`` after the start."""
+        name = self.scenario.robots[index].name
+        stamp = self.start_ns + t_ns
+        k = t_ns // self.dt_ns
+        poses, twists = self.odometry[name]
+        x, y, yaw = poses[k]
+        log.write(Odometry(name, stamp, x, y, yaw, twists[k][0], twists[k][1]))
+        self.count(f"/{name}/odom")
+        gx, gy, gyaw = self.plan.trajectories[name].poses[k]
+        log.write(GroundTruth(name, stamp, (gx, gy, 0.0), float4(yaw_to_quat(gyaw))))
+        self.count(f"/{name}/ground_truth")
 
+    def write_frame(self, log: LogWriter, index: int, t_ns: int, detections_only: bool,
+                    compress: str) -> None:
+        """Robot ``index``'s camera frame ``t_ns`` after the start: its LED observations, or
+        its image (empty of LEDs while occluded)."""
+        sim = self.scenario.simulation
+        name = self.scenario.robots[index].name
+        traj = self.plan.trajectories[name]
+        t_s = t_ns * 1e-9
+        stamp = self.start_ns + t_ns + self.camera_offset_ns
+        occluded = _in_dropout(sim, t_s) or _in_windows(self.away[name], t_s)
+        if detections_only:
+            if occluded:
+                return
+            for obs in _detections(self.truth, self.truth.robots[index], traj, t_s, stamp,
+                                   sim.pixel_noise_px, self.pixel_rngs[index], self.map_world):
+                log.write(obs)
+                self.count(f"/{name}/led")
+            return
+        rng = self.image_rngs[index]
+        phases = {led.id: float(rng.uniform(0.0, 1.0 / led.frequency_hz)) for led in self.leds}
+        grey = render_image(self.truth.robots[index].camera, [] if occluded else self.leds,
+                            functools.partial(_pose_after, traj, t_s), phases, self.formation,
+                            rng)
+        log.write(_encode(name, stamp, grey, compress, sim.png_compression))
+        self.count("/" + name + ("/camera/image_raw/compressed" if compress
+                                 else "/camera/image_raw"))
