@@ -4,17 +4,23 @@ fixed-lag variant, unobservable robots."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
+from shared import GRAPHS
 
 from vo_mrcl import observation_sim as gs
+from vo_mrcl import online as online_module
 from vo_mrcl.batch import smooth_graph
 from vo_mrcl.geometry import se2_between
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import OdometryTrack
 from vo_mrcl.online import MARGINALIZE_EVERY, run_online
-from vo_mrcl.scenario import Robot, with_settings
+from vo_mrcl.pipeline import read_observations
+from vo_mrcl.scenario import Robot, load_scenario, with_settings
+from vo_mrcl.simulate import simulate
+from vo_mrcl.streaming import run_streaming
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +100,37 @@ def test_fixed_lag_smooths_the_gaps_and_is_never_worse_than_the_filter() -> None
     assert total["long"] < 0.95 * total["filtered"], total
 
 
+def test_fixed_lag_holds_a_blind_stretch_longer_than_the_lag_until_the_next_sighting(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The robustness scenario's drifting wheels; robot1 sees no LED from 40 s to 80 s, four
+    # lags of 10 s. Its poses in that stretch wait in the window for its next sighting, which
+    # corrects them as a smoother should; retired at the lag (MAX_HOLD_LAGS = 1) they keep
+    # most of the filter's drift. The window stays within the hold's bound.
+    sc = with_settings(load_scenario(GRAPHS / "robust_two_robot.toml"),
+                       simulation={"excursion_interval_s": 0.0, "dropout_fraction": 0.0})
+    path = tmp_path / "drift.mcap"
+    simulate(sc, path, protocol="moving", duration_s=120.0, seed=1, detections_only=True)
+    obs, _ = read_observations(path, sc)
+    ro = obs.robots["robot1"]
+    t0 = int(ro.odometry.stamps_ns[0])
+    blind = (t0 + 40 * 10**9, t0 + 80 * 10**9)
+    seen = [o for o in ro.leds if not blind[0] <= o.stamp_ns <= blind[1]]
+    obs = dataclasses.replace(obs, robots={**obs.robots,
+                                           "robot1": dataclasses.replace(ro, leds=seen)})
+    err = {}
+    for hold in (online_module.MAX_HOLD_LAGS, 1.0):
+        monkeypatch.setattr(online_module, "MAX_HOLD_LAGS", hold)
+        res = run_online(obs, fixed_lag_s=10.0, covariances=False)
+        e = pose_errors(res.smoothed.robots["robot1"].trajectory, obs.ground_truth["robot1"])
+        inside = (e.stamps_ns > blind[0]) & (e.stamps_ns < blind[1])
+        err[hold] = float(e.horizontal_m[inside].mean())
+        rate_hz = len(res.smoothed.robots["robot1"].trajectory) / 120.0
+        bound = 2 * 10.0 * (hold + MARGINALIZE_EVERY) * rate_hz * 1.2
+        assert res.smoothed.info["window_poses_max"] <= bound
+    held, retired = err.values()
+    assert held < 0.7 * retired, err
+
+
 @pytest.mark.parametrize("n_robots, seed", [(2, 7), (3, 8)])
 def test_the_batch_graph_is_never_worse_than_the_filter(n_robots: int, seed: int) -> None:
     # Drifting wheels (1 %) and LEDs missing 30 % of the time: the batch smoother sees the
@@ -138,6 +175,32 @@ def test_online_odometry_calibration_is_estimated_causally() -> None:
                           obs.ground_truth["robot1"]).horizontal_m.mean()
            for k, e in (("cal", res), ("raw", raw))}
     assert err["cal"] < err["raw"]
+
+
+def test_online_estimates_the_odometry_noise_it_was_not_told() -> None:
+    # Wheels noisier than [noise] says: each wheel 0.4 % per sqrt(m), so the yaw random walk is
+    # sqrt(2) 0.004 / 0.16 = 0.035 rad per sqrt(m) against the scenario's 0.01. The refits must
+    # raise it (to the online ceiling of 10x the variance, 0.0316) and the estimate improve; with
+    # the estimation off, [noise] stays as given. The streaming estimator refits the same way.
+    online = {"calibration_period_s": 10.0}
+    sc = gs.scenario(2, online=online)
+    obs = gs.simulate(sc, gs.moving_paths(2, 120.0, seed=2), seed=2, wheel_noise=0.004,
+                      dropout_fraction=0.3)
+    fixed = dataclasses.replace(obs, scenario=with_settings(
+        sc, online={**online, "estimate_odometry_noise": False}))
+    runs = {"on": run_online(obs, covariances=False).smoothed,
+            "off": run_online(fixed, covariances=False).smoothed,
+            "streaming": run_streaming(obs)[0]}
+    claimed = sc.noise.odom_sigma_yaw_per_sqrt_m
+    for name in ("robot1", "robot2"):
+        for run in ("on", "streaming"):
+            yaw = runs[run].info["odometry_noise"][name]["odom_sigma_yaw_per_sqrt_m"]
+            assert yaw > 2.0 * claimed, (run, name, yaw)
+        assert runs["off"].info["odometry_noise"][name]["odom_sigma_yaw_per_sqrt_m"] == claimed
+    err = {run: np.mean([pose_errors(e.robots[n].trajectory, obs.ground_truth[n]).horizontal_m
+                         .mean() for n in ("robot1", "robot2")]) for run, e in runs.items()}
+    assert err["on"] < 0.9 * err["off"]
+    assert err["streaming"] < 0.9 * err["off"]
 
 
 def test_online_waits_for_a_chained_robots_reference_to_start() -> None:

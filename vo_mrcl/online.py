@@ -26,14 +26,14 @@ iSAM2 and re-solves it at the end with the final calibration (with smoothed cova
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Container
+from collections.abc import Callable, Container, Iterable
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl import gating, health
+from vo_mrcl import gating, health, noise_scale
 from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_compose, se2_inverse, world_covariances
@@ -50,6 +50,7 @@ from vo_mrcl.graph import (
     nodes_in,
 )
 from vo_mrcl.observations import Observations
+from vo_mrcl.settings import OnlineSettings
 
 Progress = Callable[[float], None]
 
@@ -66,11 +67,17 @@ class OnlineResult:
 
 
 ONLINE_CALIB_WINDOW_S = 120.0  # online odometry calibration: fit on this much recent history
+# Online odometry variance scales stay within this (0.3x-3x the [noise] sigmas): a window's
+# fit is too short to move them farther.
+ONLINE_NOISE_SCALE_RANGE = (0.1, 10.0)
 CALIB_SIGMA_UNFITTED = 0.02  # relative odometry error assumed before the first calibration fit
 CALIB_SIGMA_FITTED = 0.002  # ... and after it
 CALIB_FORGET = 0.5  # the share of earlier windows' information a calibration refit keeps
 ANCHOR_SIGMA = (0.005, 0.005, 0.005)  # calibration window: prior on its first poses
 MARGINALIZE_EVERY = 0.5  # fixed lag: marginalize the poses older than the lag every half lag
+# Fixed lag: a robot's poses since its last LED sighting stay in the window until it sees one
+# again, up to this many lags (a 140 s excursion with a 60 s lag is smoothed when it ends).
+MAX_HOLD_LAGS = 5.0
 WILDFIRE = 0.01  # back-substitution stops where the update changes poses less than this
 RELINEARIZE_SKIP = 10  # iSAM2: check for relinearization every this many updates
 NIS_WINDOW = 50  # a robot's last innovations, whose median scales its gate (consistency)
@@ -98,7 +105,9 @@ class _Engine:
     a Gaussian prior on its oldest kept pose (the robots' correlation through that past is
     dropped, so that their chains stay apart in the Bayes tree). A chunk's poses are read from
     a full back-substitution just before they go (``retired``): their smoothed estimate, with
-    every observation up to the lag after them."""
+    every observation up to the lag after them. The poses of a robot after its last LED
+    sighting wait for its next one (at most ``MAX_HOLD_LAGS`` lags): only that sighting can
+    correct them."""
 
     def __init__(self, fixed_lag_s: float | None) -> None:
         self.lag = fixed_lag_s if fixed_lag_s and fixed_lag_s > 0 else None
@@ -109,6 +118,7 @@ class _Engine:
         self.retired: list[tuple[int, FloatArray]] = []  # marginalized keys and final poses
         self.window_max = 0  # most poses the window has held
         self.next_cut_s = -np.inf
+        self.sighted_s: dict[int, float] = {}  # robot index -> time of its last LED sighting
 
     def _tip_params(self, new_keys: list[int]) -> gtsam.ISAM2UpdateParams:
         """Keep every robot's newest pose last in the elimination order, re-eliminating the
@@ -132,12 +142,17 @@ class _Engine:
         return params
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-               stamps: dict[int, float]) -> None:
+               stamps: dict[int, float], sighted: Iterable[int] = ()) -> None:
+        """Add ``graph`` and the new ``values`` (their times in ``stamps``); ``sighted``: the
+        new keys with an LED factor."""
         self.isam.update(graph, values, self._tip_params(list(values.keys())))
         if self.lag is None:
             return
         self.factors.extend((list(graph.at(i).keys()), graph.at(i)) for i in range(graph.size()))
         self.window.update(stamps)
+        for k in sighted:
+            robot = k >> ROBOT_KEY_SHIFT
+            self.sighted_s[robot] = max(self.sighted_s.get(robot, -np.inf), stamps[k])
         self.window_max = max(self.window_max, len(self.window))
         now_s = max(stamps.values())
         if now_s >= self.next_cut_s:
@@ -145,9 +160,14 @@ class _Engine:
             self.next_cut_s = now_s + MARGINALIZE_EVERY * self.lag
 
     def _marginalize(self, before_s: float) -> None:
-        """Marginalize the poses older than ``before_s`` (never a robot's newest)."""
+        """Marginalize the poses older than ``before_s`` (never a robot's newest, nor those
+        since its last sighting unless older than ``MAX_HOLD_LAGS`` lags)."""
+        assert self.lag is not None
         tips = set(self.tips.values())
-        old = {k for k, t in self.window.items() if t < before_s and k not in tips}
+        floor_s = before_s - (MAX_HOLD_LAGS - 1.0) * self.lag
+        cut = {robot: min(before_s, max(floor_s, t)) for robot, t in self.sighted_s.items()}
+        old = {k for k, t in self.window.items()
+               if t < cut.get(k >> ROBOT_KEY_SHIFT, before_s) and k not in tips}
         if not old:
             return
         estimate = self.isam.calculateBestEstimate()
@@ -283,6 +303,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                         gtsam.noiseModel.Diagonal.Sigmas(s)))
                 for f in problem.led_factors(r, np.asarray(ok, np.int64)):
                     into.graph.add(f)
+                if ok:
+                    into.sighted.append(r.key(i))
                 into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
                 into.values.insert(r.key(i), gtsam.Pose2(*pred))
                 into.stamps[r.key(i)] = (r.stamps_ns[i] - t_ref) * 1e-9
@@ -311,7 +333,7 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
                 batch.stamps = dict.fromkeys(batch.stamps, (stamp - t_ref) * 1e-9)
             live.add(tree)
             t0 = time.perf_counter()
-            engine.update(batch.graph, batch.values, batch.stamps)
+            engine.update(batch.graph, batch.values, batch.stamps, batch.sighted)
             for r, i in batch.nodes:
                 latest[r.name][i] = filtered[r.name][i] = engine.pose(r.key(i))
             latencies.append(time.perf_counter() - t0)
@@ -324,7 +346,11 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             t0 = time.perf_counter()
             for tree in live:
                 members = [r for r in robots if tree_of[r.name] == tree]
-                fitted.update(_refit_calibration(problem, members, latest, stamp, calib_info))
+                refitted = _refit_calibration(problem, members, latest, stamp, calib_info,
+                                              observations.scenario.online)
+                fitted.update(refitted)
+                # Their noise may have changed with it.
+                odo.update({r.name: problem.odometry(r) for r in members if r.name in refitted})
             calib_s.append(time.perf_counter() - t0)
         if progress is not None and e % 500 == 0:
             progress(e / max(1, len(events)))
@@ -378,6 +404,8 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
             "window_poses_max": engine.window_max,
             "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
             "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
+            "odometry_noise": {r.name: noise_scale.estimated_noise(
+                problem.noise, r.odometry_variance_scale) for r in robots},
             "rejected": {r.name: r.rejected for r in robots},
             "gate": gates.counts.as_dict(),
             "resets": {name: log.losses for name, log in gates.logs.items() if log.losses}}
@@ -402,10 +430,12 @@ class _Batch:
     stamps: dict[int, float] = field(default_factory=dict)
     nodes: list[tuple[RobotNodes, int]] = field(default_factory=list)
     places: set = field(default_factory=set)
+    sighted: list[int] = field(default_factory=list)  # keys with an LED factor
 
     def merge(self, other: _Batch | None) -> None:
         if other is None:
             return
+        self.sighted.extend(other.sighted)
         self.graph.push_back(other.graph)
         self.values.insert(other.values)
         self.stamps.update(other.stamps)
@@ -449,18 +479,19 @@ def _events(robots: list[RobotNodes]) -> list[tuple[int, list[tuple[RobotNodes, 
 
 
 def _window(r: RobotNodes, lo: int, hi: int) -> RobotNodes:
-    """Nodes lo..hi-1 of a robot as a robot of their own (keys and LED rows re-indexed)."""
+    """Nodes lo..hi-1 of a robot as a robot of their own (keys and LED rows re-indexed, the
+    rows the gates rejected kept inactive)."""
     m = r.leds
-    sel = (m.node >= lo) & (m.node < hi) & m.active
+    sel = (m.node >= lo) & (m.node < hi)
     leds = LedMeasurements(m.node[sel] - lo, m.led_world[sel], m.kind[sel], m.value[sel],
-                           m.cov[sel], m.footprint_base[sel], m.led_id[sel])
+                           m.cov[sel], m.footprint_base[sel], m.led_id[sel], m.active[sel])
     return RobotNodes(r.name, r.index, r.stamps_ns[lo:hi], r.odom[lo:hi], leds, r.root,
-                      r.T_root_odom, r.calibration.copy())
+                      r.T_root_odom, r.calibration.copy(), r.odometry_variance_scale.copy())
 
 
 def _refit_calibration(problem: Problem, members: list[RobotNodes],
                        latest: dict[str, FloatArray], stamp: int,
-                       info: dict[str, FloatArray]) -> list[str]:
+                       info: dict[str, FloatArray], settings: OnlineSettings) -> list[str]:
     """Refit the odometry calibration of a tree's robots on the last ``ONLINE_CALIB_WINDOW_S``
     of estimates (causal). The window's graph (odometry + LED factors, its first poses anchored
     at their current estimates) is solved and one joint calibration step taken (as in batch).
@@ -476,14 +507,15 @@ def _refit_calibration(problem: Problem, members: list[RobotNodes],
         hi = int(done[-1]) + 1
         lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
         wins.append((r, _window(r, lo, hi), latest[r.name][lo:hi]))
-    return fit_calibration(problem, wins, info)
+    return fit_calibration(problem, wins, info, settings.estimate_odometry_noise)
 
 
 def fit_calibration(problem: Problem, wins: list[tuple[RobotNodes, RobotNodes, FloatArray]],
-                    info: dict[str, FloatArray]) -> list[str]:
+                    info: dict[str, FloatArray], noise: bool = True) -> list[str]:
     """One calibration step on the windows ``wins`` (robot, its recent nodes as a robot of
     their own, their estimates) fused into each robot's calibration (see
-    :func:`_refit_calibration`); returns the robots refitted."""
+    :func:`_refit_calibration`), and with ``noise`` one step of its odometry noise
+    (:func:`_refit_noise`); returns the robots refitted."""
     if not wins:
         return []
     sub = Problem({w.name: w for _, w, _ in wins}, problem.noise, problem.settings,
@@ -502,6 +534,8 @@ def fit_calibration(problem: Problem, wins: list[tuple[RobotNodes, RobotNodes, F
         cov = np.linalg.inv(schur)
     except (RuntimeError, np.linalg.LinAlgError):  # an ill-posed window: keep the calibration
         return []
+    if noise:
+        _refit_noise(sub, [(r, w) for r, w, _ in wins if r.name in info], graph, values)
     for k, (r, _, _) in enumerate(wins):
         s = slice(NC * k, NC * (k + 1))
         window_info = np.linalg.inv(cov[s, s])
@@ -509,6 +543,27 @@ def fit_calibration(problem: Problem, wins: list[tuple[RobotNodes, RobotNodes, F
         info[r.name] = before + window_info
         r.calibration = r.calibration + np.linalg.solve(info[r.name], window_info @ step[s])
     return [r.name for r, _, _ in wins]
+
+
+def _refit_noise(sub: Problem, pairs: list[tuple[RobotNodes, RobotNodes]],
+                 graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+    """One Fisher-scoring step of each robot's odometry variance scales on its window's
+    solution (:func:`noise_scale.odometry_variance_scales`, as a batch noise round), for the
+    robots whose calibration an earlier window fitted (before that, the calibration's error
+    would pass for noise) and whose window agrees with its LEDs throughout (as in batch: where
+    the estimate followed wrong LEDs part of the way, the residuals are not the odometry's
+    noise). Edges made from now on use the new scales."""
+    pairs = [(r, w) for r, w in pairs if not health.disagreeing(w).any()]
+    if not pairs:
+        return
+    try:
+        scales = noise_scale.odometry_variance_scales(sub, [w for _, w in pairs], graph, values)
+    except (RuntimeError, np.linalg.LinAlgError):  # an ill-posed window: keep the noise
+        return
+    for r, w in pairs:
+        new = scales[w.name]
+        if new is not None:
+            r.odometry_variance_scale = np.clip(new, *ONLINE_NOISE_SCALE_RANGE)
 
 
 def _calibrated_sigmas(raw: FloatArray, sig: FloatArray, relative: float) -> FloatArray:

@@ -72,6 +72,8 @@ class OnlineSettings:
 
     fixed_lag_s: float = 60.0  # the smoothing window (s); 0 = full iSAM2, no window
     calibration_period_s: float = 30.0  # refit the odometry calibration this often (0 = off)
+    # with each refit, re-estimate each robot's odometry noise (false: [noise] as given)
+    estimate_odometry_noise: bool = True
 
 
 @dataclass(frozen=True)

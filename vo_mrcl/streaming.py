@@ -61,6 +61,7 @@ from vo_mrcl.graph import (
     led_measurements,
     seed_tree,
 )
+from vo_mrcl.noise_scale import estimated_noise
 from vo_mrcl.observations import (
     LedCounts,
     LedTable,
@@ -199,6 +200,7 @@ class StreamingEstimator:
         self._calib_info: dict[str, FloatArray] = {}
         period = scenario.online.calibration_period_s
         self._calib_period_ns = round(period * 1e9) if period > 0 else 0
+        self._estimate_noise = scenario.online.estimate_odometry_noise
         self._next_calib_ns: int | None = None
         self._next_try_ns: dict[str, int] = {}  # tree -> when to try to start it again
 
@@ -480,8 +482,9 @@ class StreamingEstimator:
             stamps[key] = now_s
             node.pose = pred
             r.tip = node
+        sighted = [r.shell.key(node.index) for r, node in items if node.leds.active.any()]
         t0 = time.perf_counter()
-        self.engine.update(graph, values, stamps)
+        self.engine.update(graph, values, stamps, sighted)
         for r, node in items:
             node.pose = self.engine.pose(r.shell.key(node.index))
         self.latencies_s.append(time.perf_counter() - t0)
@@ -644,6 +647,9 @@ class StreamingEstimator:
             "calibration_refit_s": float(np.sum(self.calibration_refit_s)),
             "calibration": {n: [float(v) for v in r.shell.calibration]
                             for n, r in self.robots.items()},
+            "odometry_noise": {n: estimated_noise(self.problem.noise,
+                                                  r.shell.odometry_variance_scale)
+                               for n, r in self.robots.items()},
             "rejected": {n: r.shell.rejected for n, r in self.robots.items()},
             "gate": self.gates.counts.as_dict(),
             "resets": {n: log.losses for n, log in self.gates.logs.items() if log.losses}}
@@ -670,7 +676,8 @@ class StreamingEstimator:
         for root in sorted(self.live):
             wins = [w for r in self.robots.values() if r.shell.root == root
                     for w in [self._calibration_window(r, stamp_ns)] if w is not None]
-            self._fitted.update(fit_calibration(self.problem, wins, self._calib_info))
+            self._fitted.update(fit_calibration(self.problem, wins, self._calib_info,
+                                                self._estimate_noise))
         self.calibration_refit_s.append(time.perf_counter() - t0)
 
     def _calibration_window(self, r: _Robot, stamp_ns: int
@@ -687,7 +694,7 @@ class StreamingEstimator:
         nodes = nodes[start:]
         if len(nodes) < MIN_WINDOW_NODES:
             return None
-        window = _as_robot_nodes(r, nodes, active_only=True)
+        window = _as_robot_nodes(r, nodes)
         return r.shell, window, np.array([n.pose for n in nodes])
 
 
@@ -763,23 +770,23 @@ def _node_measurements(scenario: Scenario, r: _Robot, stamp_ns: int, index: int,
     return m
 
 
-def _as_robot_nodes(r: _Robot, nodes: list[_Node], active_only: bool = False) -> RobotNodes:
-    """Consecutive ``nodes`` of ``r`` as a robot of their own (node indices from 0)."""
+def _as_robot_nodes(r: _Robot, nodes: list[_Node]) -> RobotNodes:
+    """Consecutive ``nodes`` of ``r`` as a robot of their own (node indices from 0; the LED
+    rows the gates rejected stay inactive)."""
     first = nodes[0].index
     parts = [n.leds for n in nodes if len(n.leds)]
     if parts:
         cat = {f: np.concatenate([getattr(m, f) for m in parts])
                for f in ("node", "led_world", "kind", "value", "cov", "footprint_base",
                          "led_id", "active")}
-        sel = cat.pop("active") if active_only else np.ones(len(cat["node"]), bool)
         cat["node"] = cat["node"] - first
-        leds = LedMeasurements(**{k: v[sel] for k, v in cat.items()})
+        leds = LedMeasurements(**cat)
     else:
         leds = _empty_measurements()
     s = r.shell
     return RobotNodes(s.name, s.index, np.array([n.stamp_ns for n in nodes], np.int64),
                       np.array([n.odom for n in nodes]), leds, s.root, s.T_root_odom,
-                      s.calibration.copy())
+                      s.calibration.copy(), s.odometry_variance_scale.copy())
 
 
 def _pixel_stamp_ns(r: _Robot, obs: LedObservation) -> int:
