@@ -317,3 +317,46 @@ def encode_pose_with_covariance(stamp_ns: int, frame_id: str, position_m: tuple[
     _pad_to(parts, n, 8)
     parts.append(struct.pack("<43d", *position_m, *quat_xyzw, *covariance))
     return b"".join(parts)
+
+
+# --- columnar decoding (a chunk's odometry or ground truth at once) ------------------------------
+
+
+def _pose_offset(short: str, lay: _Layouts, data: bytes) -> int:
+    """Byte offset of the pose (position, orientation) in a message of type ``short`` whose
+    frame ids are those of ``data``."""
+    (n1,) = lay.u32.unpack_from(data, 12)
+    if short == "geometry_msgs/PoseStamped":
+        return _align(16 + n1, 8)
+    (n2,) = lay.u32.unpack_from(data, _align(16 + n1, 4))
+    return _align(_align(16 + n1, 4) + 4 + n2, 8)
+
+
+def decode_pose_columns(short: str, buf: np.ndarray, starts: np.ndarray, length: int
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Header stamps (N,) int64 and planar poses (N, 3) = x, y, yaw of N messages of type
+    ``short`` (nav_msgs/Odometry or geometry_msgs/PoseStamped), each ``length`` bytes of
+    ``buf`` (uint8) from ``starts`` (N,); the values :data:`FAST_DECODERS` give. None unless
+    the first message decodes and every other has its byte order, frame ids and padding (then
+    decode them one by one)."""
+    first = buf[starts[0]:starts[0] + length].tobytes()
+    try:
+        FAST_DECODERS[short]("", first)
+        lay = _LITTLE if first[1] & 1 else _BIG
+        pose_at = _pose_offset(short, lay, first)
+    except (struct.error, ValueError, UnicodeDecodeError):
+        return None
+    if pose_at + 56 > length:
+        return None
+    rows = buf[starts[:, None] + np.arange(pose_at + 56)]  # what the decoders read
+    fixed = np.r_[0:4, 12:pose_at]  # everything before the pose but the stamp
+    if not np.array_equal(rows[:, fixed], np.broadcast_to(rows[0, fixed], (len(rows),
+                                                                           len(fixed)))):
+        return None
+    e = "<" if lay is _LITTLE else ">"
+    sec = rows[:, 4:8].copy().view(e + "i4")[:, 0].astype(np.int64)
+    nanosec = rows[:, 8:12].copy().view(e + "u4")[:, 0].astype(np.int64)
+    x, y, _z, qx, qy, qz, qw = rows[:, pose_at:pose_at + 56].copy().view(e + "f8").T
+    # yaw_of_quat's operations, element by element.
+    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return sec * 1_000_000_000 + nanosec, np.stack([x, y, yaw], axis=1)

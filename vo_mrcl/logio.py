@@ -14,12 +14,13 @@ import io
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, cast
 
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -32,6 +33,7 @@ from zstandard import ZstdError
 
 from vo_mrcl.cdr import (
     FAST_DECODERS,
+    decode_pose_columns,
     encode_led,
     encode_odometry,
     encode_pose_stamped,
@@ -109,11 +111,11 @@ def topic_for(record: Record) -> str:
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _OP_MESSAGE = 0x05
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")  # both heads of a message record
 
 
-def _parse_chunk(chunk: Chunk) -> list[Message]:
-    """The Message records of one chunk, CRC-checked. One struct unpack per message: mcap's
-    own chunk reader reads every field through a stream object, several times slower."""
+def _chunk_data(chunk: Chunk) -> bytes:
+    """The uncompressed, CRC-checked records of one chunk."""
     if chunk.compression == "zstd":
         data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
     elif chunk.compression == "lz4":
@@ -124,23 +126,103 @@ def _parse_chunk(chunk: Chunk) -> list[Message]:
         raise McapError(f"unsupported chunk compression {chunk.compression!r}")
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         raise McapError("chunk CRC mismatch")
+    return data
+
+
+@dataclass
+class PoseRows:
+    """The messages of the columnar channels of one chunk, in record order: ``channel_ids``,
+    ``log_times`` (N,), and where their data lie in ``data`` (``starts``, ``lengths`` (N,))."""
+
+    data: bytes
+    channel_ids: np.ndarray
+    log_times: np.ndarray
+    starts: np.ndarray
+    lengths: np.ndarray
+
+
+def _parse_chunk(chunk: Chunk, columnar: frozenset[int] = frozenset()
+                 ) -> tuple[list[Message], PoseRows]:
+    """The Message records of one chunk, CRC-checked, but those of the ``columnar`` channels,
+    which are only located (:class:`PoseRows`). One struct unpack per message: mcap's own chunk
+    reader reads every field through a stream object, several times slower."""
+    data = _chunk_data(chunk)
     messages: list[Message] = []
+    located: list[tuple[int, int, int, int]] = []  # channel, log time, start, length
     pos, end = 0, len(data)
+    whole = end - _MESSAGE_RECORD.size  # a message record's heads can be read at once before
     while pos < end:
-        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        if pos <= whole:
+            opcode, length, channel_id, sequence, log_time, publish_time = \
+                _MESSAGE_RECORD.unpack_from(data, pos)
+        else:
+            opcode, length = _RECORD_HEAD.unpack_from(data, pos)
         pos += _RECORD_HEAD.size
         if length > end - pos:
             raise McapError("a record runs past the end of its chunk")
         if opcode == _OP_MESSAGE:
             if length < _MESSAGE_HEAD.size:
                 raise McapError("a message record is shorter than its header")
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
-            messages.append(Message(channel_id=channel_id, sequence=sequence, log_time=log_time,
-                                    publish_time=publish_time,
-                                    data=data[pos + _MESSAGE_HEAD.size: pos + length]))
+            if channel_id in columnar:
+                located.append((channel_id, log_time, pos + _MESSAGE_HEAD.size,
+                                length - _MESSAGE_HEAD.size))
+            else:
+                messages.append(Message(channel_id=channel_id, sequence=sequence,
+                                        log_time=log_time, publish_time=publish_time,
+                                        data=data[pos + _MESSAGE_HEAD.size: pos + length]))
         pos += length
-    return messages
+    cols = np.array(located, np.int64).reshape(-1, 4)
+    return messages, PoseRows(data, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3])
 
+
+_NO_ROWS = PoseRows(b"", *np.zeros((4, 0), np.int64))
+POSE_KINDS: dict[type, str] = {Odometry: "nav_msgs/Odometry",
+                               GroundTruth: "geometry_msgs/PoseStamped"}
+
+
+class PoseColumnsError(Exception):
+    """The log's odometry or ground truth cannot be read as columns (see
+    :meth:`LogReader.records_and_poses`): read it record by record. A signal between the
+    reader and :func:`vo_mrcl.observations.collect`, never a user's error."""
+
+
+@dataclass
+class PoseBatch:
+    """One chunk's messages of one robot's odometry or ground truth (``kind``), sorted by log
+    time as :meth:`LogReader.records` yields them: ``log_times`` and header ``stamps_ns`` (N,),
+    ``poses`` (N, 3) = x, y, yaw (the odometry's pose, the ground truth's planar part)."""
+
+    robot: str
+    kind: type
+    log_times: np.ndarray
+    stamps_ns: np.ndarray
+    poses: np.ndarray
+
+
+def _pose_batches(rows: PoseRows, groups: Mapping[int, tuple[str, type]]) -> list[PoseBatch]:
+    """The :class:`PoseBatch` of every (robot, kind) of ``groups`` in one chunk's ``rows``."""
+    buf = np.frombuffer(rows.data, np.uint8)
+    by_group: dict[tuple[str, type], list[int]] = {}
+    for cid in np.unique(rows.channel_ids).tolist():
+        by_group.setdefault(groups[cid], []).append(cid)
+    out = []
+    for (robot, kind), cids in by_group.items():
+        where = np.flatnonzero(np.isin(rows.channel_ids, cids))
+        where = where[np.argsort(rows.log_times[where], kind="stable")]
+        stamps = np.empty(len(where), np.int64)
+        poses = np.empty((len(where), 3))
+        for cid in cids:
+            mine = rows.channel_ids[where] == cid
+            at = where[mine]
+            length = int(rows.lengths[at[0]])
+            if np.any(rows.lengths[at] != length) or length < 4:
+                raise PoseColumnsError("message lengths")
+            decoded = decode_pose_columns(POSE_KINDS[kind], buf, rows.starts[at], length)
+            if decoded is None:
+                raise PoseColumnsError("message layout")
+            stamps[mine], poses[mine] = decoded
+        out.append(PoseBatch(robot, kind, rows.log_times[where], stamps, poses))
+    return out
 
 
 class LogReader:
@@ -274,12 +356,15 @@ class LogReader:
             yield from _reorder(self._scan_messages(wanted))
 
     def _merge_chunks(
-        self, wanted: set[str] | None
+        self, wanted: set[str] | None, columnar: frozenset[int] = frozenset(),
+        take_rows: Callable[[Any, PoseRows], None] | None = None,
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Merge chunks by log time via the chunk index: a chunk is loaded only once no message
         before its start time is pending, so memory holds just the chunks that overlap. Each
         loaded chunk is one run sorted by log time (ties in chunk order), and the runs are
-        merged a stretch at a time: chunks written in time order need no per-message heap."""
+        merged a stretch at a time: chunks written in time order need no per-message heap.
+        The messages of the ``columnar`` channels are not merged but given to
+        ``take_rows(chunk index, rows)`` as each chunk is loaded."""
         assert self._summary is not None
         summary = self._summary
         wanted_ids = None if wanted is None else {
@@ -295,8 +380,10 @@ class LogReader:
         i = 0
         while i < len(chunks) or runs:
             while i < len(chunks) and (not runs or chunks[i].message_start_time <= runs[0][0]):
-                run = [m for m in self._chunk_messages(chunks[i])
-                       if wanted_ids is None or m.channel_id in wanted_ids]
+                messages, rows = self._chunk_messages(chunks[i], columnar)
+                if take_rows is not None and len(rows.log_times):
+                    take_rows(chunks[i], rows)
+                run = [m for m in messages if wanted_ids is None or m.channel_id in wanted_ids]
                 run.sort(key=lambda m: m.log_time)
                 if run:
                     heapq.heappush(runs, (run[0].log_time, i, 0, run))
@@ -319,8 +406,10 @@ class LogReader:
             if pos < len(run):
                 heapq.heappush(runs, (run[pos].log_time, k, pos, run))
 
-    def _chunk_messages(self, index: Any) -> list[Message]:
-        """Messages of one chunk; a chunk that fails its CRC or cannot be read is skipped with a
+    def _chunk_messages(self, index: Any, columnar: frozenset[int] = frozenset()
+                        ) -> tuple[list[Message], PoseRows]:
+        """Messages of one chunk, those of the ``columnar`` channels located only
+        (:func:`_parse_chunk`); a chunk that fails its CRC or cannot be read is skipped with a
         warning naming what was lost."""
         try:
             end = index.chunk_start_offset + index.chunk_length
@@ -329,13 +418,13 @@ class LogReader:
             self._file.seek(index.chunk_start_offset + 1 + 8)
             body = io.BytesIO(self._file.read(index.chunk_length - 9))
             chunk = Chunk.read(ReadDataStream(body))
-            return _parse_chunk(chunk)
+            return _parse_chunk(chunk, columnar)
         except _DAMAGE as err:
             self.warnings.append(
                 f"{self.path}: chunk at byte {index.chunk_start_offset} "
                 f"({index.message_start_time / 1e9:.3f}-{index.message_end_time / 1e9:.3f} s) "
                 f"is unreadable ({type(err).__name__}); its messages are skipped")
-            return []
+            return [], _NO_ROWS
 
     def _scan_messages(
         self, wanted: set[str] | None
@@ -366,6 +455,21 @@ class LogReader:
         self, kinds: Iterable[type] | None = None, robots: Iterable[str] | None = None
     ) -> Iterator[Record]:
         """Typed records of the contract topics in log-time order; other topics are skipped."""
+        selected = self._selected_topics(kinds, robots)
+        if not selected:
+            return
+        for schema, channel, message in self.raw_messages(selected):
+            # The channel's fast decoder, once decode() has set it up: the high-rate topics
+            # skip the per-message lookups.
+            record = self._fast_record(channel, message)
+            if record is not None:
+                yield record
+            else:
+                yield from self.decode(schema, channel, message)
+
+    def _selected_topics(self, kinds: Iterable[type] | None,
+                         robots: Iterable[str] | None) -> list[str]:
+        """The contract topics of ``kinds`` and ``robots`` (None: all) in the log."""
         kind_set = set(kinds) if kinds is not None else None
         robot_set = set(robots) if robots is not None else None
         selected = []
@@ -377,11 +481,42 @@ class LogReader:
             if robot_set is not None and info.robot and info.robot not in robot_set:
                 continue
             selected.append(info.topic)
-        if not selected:
-            return
-        for schema, channel, message in self.raw_messages(selected):
-            # The channel's fast decoder, once decode() has set it up: the high-rate topics
-            # skip the per-message lookups.
+        return selected
+
+    def records_and_poses(self, kinds: Iterable[type], robots: Iterable[str] | None,
+                          take: Callable[[PoseBatch], None]) -> Iterator[Record]:
+        """:meth:`records`, but the odometry and ground truth go to ``take`` a chunk at a time,
+        decoded as columns (:class:`PoseBatch`; one robot's batches, concatenated and stably
+        sorted by log time, are in the order :meth:`records` yields them). Reading a record
+        per message costs several times more than the rest of collecting them.
+
+        Raises :class:`PoseColumnsError` where they do not fit that: a log without an index, a
+        channel whose schema the fast decoders do not take, a message of another length or
+        frame id than its chunk's first on its channel, or a chunk whose index says it starts
+        after one of its messages; read with :meth:`records` then."""
+        selected = self._selected_topics(kinds, robots)
+        if not self.has_index:
+            raise PoseColumnsError("no index")
+        assert self._summary is not None
+        groups: dict[int, tuple[str, type]] = {}  # columnar channel -> (robot, kind)
+        for cid, channel in self._summary.channels.items():
+            robot, kind, ros_type = parse_topic(channel.topic)
+            if channel.topic not in selected or kind not in POSE_KINDS:
+                continue
+            self._topics_by_channel[cid] = (robot, kind, ros_type)
+            self._decoder_for(self._summary.schemas.get(channel.schema_id), channel, ros_type)
+            if cid not in self._fast:
+                raise PoseColumnsError(f"{channel.topic}: schema")
+            groups[cid] = (robot, kind)
+
+        def take_rows(index: Any, rows: PoseRows) -> None:
+            if int(rows.log_times.min()) < index.message_start_time:
+                raise PoseColumnsError("chunk index")
+            for batch in _pose_batches(rows, groups):
+                take(batch)
+
+        for schema, channel, message in self._merge_chunks(set(selected), frozenset(groups),
+                                                           take_rows):
             record = self._fast_record(channel, message)
             if record is not None:
                 yield record

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from vo_mrcl.errors import LogError
 from vo_mrcl.estimates import Trajectory
 from vo_mrcl.geometry import FloatArray, interpolate_se2, quat_to_rotation, yaw_of_quat
-from vo_mrcl.logio import LogReader, topic_for
+from vo_mrcl.logio import LogReader, PoseBatch, PoseColumnsError, topic_for
 from vo_mrcl.records import (
     CameraInfo,
     GroundTruth,
@@ -350,8 +350,26 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
     between tracks: more than :data:`MAX_ODOMETRY_JUMP_M` faster than
     :data:`MAX_ODOMETRY_SPEED_MPS` is a :class:`LogError` too.
     """
-    topics = reader.topics()
-    present = {t.topic for t in topics}
+    names, has_led, uses_detector, warnings = _plan(reader, scenario, detector)
+    acc = None
+    if not uses_detector:
+        # Any error is raised by the reading record by record: the first in log order is the
+        # one to name. (The front end is never run twice: its row time learns from images.)
+        read_warnings = len(reader.warnings)
+        try:
+            acc, notes = _read_columns(reader, scenario, names, has_led, progress)
+        except (PoseColumnsError, LogError):
+            del reader.warnings[read_warnings:]
+    if acc is None:
+        acc, notes = _read_records(reader, scenario, names, has_led, detector, progress)
+    return _observations(reader, scenario, acc, [*warnings, *notes], progress)
+
+
+def _plan(reader: LogReader, scenario: Scenario, detector: Detector | None
+          ) -> tuple[list[str], dict[str, bool], bool, list[str]]:
+    """Which robots have an LED topic, whether any needs the front end, and the warning about
+    log robots the scenario does not have; a :class:`LogError` where a topic is missing."""
+    present = {t.topic for t in reader.topics()}
     log_robots = [r for r in reader.robots() if r]
     names = scenario.names
     warnings: list[str] = []
@@ -373,52 +391,114 @@ def collect(reader: LogReader, scenario: Scenario, detector: Detector | None = N
         if not has_led[name] and has_images[name] and detector is None:
             raise LogError(f"{reader.path}: robot {name!r} has images but no /{name}/led "
                            "topic; run `vo-mrcl detect` first")
+    uses_detector = any(has_images[n] and not has_led[n] for n in names)
+    return names, has_led, uses_detector, warnings
 
+
+_KINDS = {Odometry, LedObservation, GroundTruth, Image, CameraInfo, StaticTransform}
+
+
+def _read_records(reader: LogReader, scenario: Scenario, names: list[str],
+                  has_led: dict[str, bool], detector: Detector | None,
+                  progress: Progress | None) -> tuple[dict[str, _Collector], list[str]]:
+    """Every record of the robots through :func:`_add_record`, one at a time: the
+    accumulators and the calibration warnings."""
     acc = {name: _Collector(name) for name in names}
+    notes: list[str] = []
     time_range = reader.time_range_ns()
-    kinds = {Odometry, LedObservation, GroundTruth, Image, CameraInfo, StaticTransform}
     last_report = 0
-    isfinite = math.isfinite
-    for count, record in enumerate(reader.records(kinds=kinds, robots=names)):
-        kind = type(record)  # the high-rate kinds first
-        if kind is not Odometry and kind is not GroundTruth and \
-                isinstance(record, CameraInfo | StaticTransform):
-            note = check_calibration(record, scenario, reader.path)
-            if note and note not in warnings:
-                warnings.append(note)
-            continue
-        a = acc.get(record.robot)
-        if a is None:
-            continue
-        _check_clock(a, record, reader.path)
-        if type(record) is Odometry:  # not kind: mypy narrows only this spelling
-            x, y, yaw = record.x_m, record.y_m, record.yaw_rad
-            if not (isfinite(x) and isfinite(y) and isfinite(yaw)):
-                raise LogError(f"{reader.path}: /{record.robot}/odom at {record.stamp_ns} ns: "
-                               "non-finite pose; fix the odometry source")
-            a.odom_ns.append(record.stamp_ns)
-            a.odom.extend((x, y, yaw))
-        elif isinstance(record, GroundTruth):
-            a.gt_ns.append(record.stamp_ns)
-            position, q = record.position_m, record.quat_xyzw
-            a.gt.extend((position[0], position[1], yaw_of_quat(*q)))
-        elif isinstance(record, LedObservation):
-            if has_led[record.robot]:
-                a.frames.append(record.stamp_ns)
-                _add_led(a, record, scenario)
-        elif isinstance(record, Image) and not has_led[record.robot]:
-            a.frames.append(record.stamp_ns)
-            assert detector is not None
-            for obs in detector(record.robot, record):
-                _add_led(a, obs, scenario)
+    for count, record in enumerate(reader.records(kinds=_KINDS, robots=names)):
+        _add_record(acc, record, scenario, has_led, detector, notes, reader.path)
         if progress is not None and time_range and count - last_report >= 2000:
             last_report = count
             span = max(1, time_range[1] - time_range[0])
             progress(min(1.0, (record.stamp_ns - time_range[0]) / span))
+    return acc, notes
 
+
+def _read_columns(reader: LogReader, scenario: Scenario, names: list[str],
+                  has_led: dict[str, bool], progress: Progress | None
+                  ) -> tuple[dict[str, _Collector], list[str]]:
+    """:func:`_read_records` with the odometry and ground truth read as columns
+    (:meth:`LogReader.records_and_poses`), the same values. Raises :class:`PoseColumnsError`
+    where they do not fit, or where they hold an error (a clock reset, non-finite odometry),
+    for the reading record by record to report."""
+    acc = {name: _Collector(name) for name in names}
+    notes: list[str] = []
+    batches: dict[tuple[str, type], list[PoseBatch]] = {}
+    time_range = reader.time_range_ns()
+
+    def take(batch: PoseBatch) -> None:
+        batches.setdefault((batch.robot, batch.kind), []).append(batch)
+        if progress is not None and time_range:
+            span = max(1, time_range[1] - time_range[0])
+            progress(min(1.0, (int(batch.log_times[-1]) - time_range[0]) / span))
+
+    for record in reader.records_and_poses(_KINDS, names, take):
+        _add_record(acc, record, scenario, has_led, None, notes, reader.path)
+    for (robot, kind), parts in batches.items():
+        log_times = np.concatenate([b.log_times for b in parts])
+        order = np.argsort(log_times, kind="stable")  # the order records() yields them
+        stamps = np.concatenate([b.stamps_ns for b in parts])[order]
+        poses = np.concatenate([b.poses for b in parts])[order]
+        newest = np.maximum.accumulate(stamps)
+        if np.any(newest[:-1] - stamps[1:] > CLOCK_RESET_NS) or (
+                kind is Odometry and not np.all(np.isfinite(poses))):
+            raise PoseColumnsError(f"/{robot}: clock reset or non-finite pose")
+        a = acc[robot]
+        if kind is Odometry:
+            a.odom_ns.frombytes(stamps.tobytes())
+            a.odom.frombytes(poses.tobytes())
+        else:
+            a.gt_ns.frombytes(stamps.tobytes())
+            a.gt.frombytes(poses.tobytes())
+    return acc, notes
+
+
+def _add_record(acc: dict[str, _Collector], record: Record, scenario: Scenario,
+                has_led: dict[str, bool], detector: Detector | None, notes: list[str],
+                path: object) -> None:
+    """One record into its robot's accumulator (see :func:`collect`); calibration records
+    are checked against the scenario, their warnings added to ``notes``."""
+    kind = type(record)  # the high-rate kinds first
+    if kind is not Odometry and kind is not GroundTruth and \
+            isinstance(record, CameraInfo | StaticTransform):
+        note = check_calibration(record, scenario, path)
+        if note and note not in notes:
+            notes.append(note)
+        return
+    a = acc.get(record.robot)
+    if a is None:
+        return
+    _check_clock(a, record, path)
+    if type(record) is Odometry:  # not kind: mypy narrows only this spelling
+        x, y, yaw = record.x_m, record.y_m, record.yaw_rad
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
+            raise LogError(f"{path}: /{record.robot}/odom at {record.stamp_ns} ns: "
+                           "non-finite pose; fix the odometry source")
+        a.odom_ns.append(record.stamp_ns)
+        a.odom.extend((x, y, yaw))
+    elif isinstance(record, GroundTruth):
+        a.gt_ns.append(record.stamp_ns)
+        position, q = record.position_m, record.quat_xyzw
+        a.gt.extend((position[0], position[1], yaw_of_quat(*q)))
+    elif isinstance(record, LedObservation):
+        if has_led[record.robot]:
+            a.frames.append(record.stamp_ns)
+            _add_led(a, record, scenario)
+    elif isinstance(record, Image) and not has_led[record.robot]:
+        a.frames.append(record.stamp_ns)
+        assert detector is not None
+        for obs in detector(record.robot, record):
+            _add_led(a, obs, scenario)
+
+
+def _observations(reader: LogReader, scenario: Scenario, acc: dict[str, _Collector],
+                  warnings: list[str], progress: Progress | None) -> Observations:
+    """The observations of every robot from its accumulator (sorted, checked)."""
     robots: dict[str, RobotObservations] = {}
     truth: dict[str, Trajectory] = {}
-    for name in names:
+    for name in scenario.names:
         a = acc[name]
         if not a.odom_ns:
             raise LogError(f"{reader.path}: /{name}/odom has no messages; the topic is required")
@@ -538,8 +618,9 @@ def screen_led(obs: LedObservation, scenario: Scenario, counts: _Collector | Led
     if clean is None:
         counts.non_finite += 1
         return None
-    world = np.asarray(clean.position_world_m, dtype=float)
-    if np.all(np.isfinite(world)) and np.linalg.norm(world - led.position_world_m) > \
+    world = [float(c) for c in clean.position_world_m]
+    if all(map(math.isfinite, world)) and math.sqrt(sum(
+            (a - b) ** 2 for a, b in zip(world, led.position_world_m, strict=True))) > \
             MAP_TOLERANCE_M:
         counts.map_mismatch += 1
     return clean
@@ -620,13 +701,14 @@ def _sanitized(obs: LedObservation, camera: Camera, a: _Collector | LedCounts
     """
     changes: dict[str, Any] = {}
     u, v = obs.u, obs.v
-    pixels_ok = bool(np.isfinite(u) and np.isfinite(v)
+    finite = math.isfinite  # plain floats: this runs for every observation
+    pixels_ok = bool(finite(u) and finite(v)
                      and -camera.width <= u <= 2 * camera.width
                      and -camera.height <= v <= 2 * camera.height)
-    if not pixels_ok and (np.isfinite(u) or np.isfinite(v)):
+    if not pixels_ok and (finite(u) or finite(v)):
         changes["u"] = changes["v"] = float("nan")
-    p = np.asarray(obs.position_camera_m, dtype=float)
-    position_ok = bool(np.all(np.isfinite(p)) and p[2] > 0)
+    p = [float(c) for c in obs.position_camera_m]
+    position_ok = all(map(finite, p)) and p[2] > 0
     if not pixels_ok and not position_ok:
         return None
     if not _valid_covariance(obs.pixel_covariance, 2):
@@ -636,7 +718,7 @@ def _sanitized(obs: LedObservation, camera: Camera, a: _Collector | LedCounts
         changes["position_covariance"] = (0.0,) * 9
         a.bad_covariance += 1
     r = obs.radius_px
-    if not np.isnan(r) and not (MIN_RADIUS_PX <= r <= max(camera.width, camera.height)):
+    if not math.isnan(r) and not (MIN_RADIUS_PX <= r <= max(camera.width, camera.height)):
         changes["radius_px"] = float("nan")
     return dataclasses.replace(obs, **changes) if changes else obs
 
