@@ -305,3 +305,63 @@ def test_covariance_check_agrees_with_eigenvalues() -> None:
     assert _valid_covariance((0.0,) * 9, 3)  # zeros: use the default
     assert not _valid_covariance((1.0, 0.0, 0.0, float("nan")), 2)
     assert not _valid_covariance((1.0, 0.5, 0.4, 1.0), 2)  # not symmetric
+
+
+def test_pose_columns_read_the_same_as_record_by_record(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Odometry and ground truth decoded a chunk at a time give the arrays of the reading one
+    record at a time: small chunks, disorder, duplicates and equal log times across chunks."""
+    from vo_mrcl import observations
+
+    path = tmp_path / "log.mcap"
+    rng = np.random.default_rng(3)
+    odom = [Odometry(r, 10**9 + (i // 2) * 10**7, *(0.001 * i + 1e-4 * rng.normal(size=3)))
+            for r in ("robot1", "robot2") for i in range(600)]  # every stamp twice
+    truth = [GroundTruth("robot1", 10**9 + i * 10**7, (*rng.normal(size=2), 0.0),
+                         tuple(rng.normal(size=4) / 2.0)) for i in range(300)]
+    leds = [_led("robot2", 10**9 + i * 10**8, 2) for i in range(30)]
+    write_log(path, [*odom[::-1], *truth, *leds], chunk_size=4096)
+    seen: list[int] = []
+    read_columns = observations._read_columns
+
+    def spy(*args, **kwargs):
+        seen.append(1)
+        return read_columns(*args, **kwargs)
+
+    monkeypatch.setattr(observations, "_read_columns", spy)
+    fast = _collect(path)
+    assert seen  # the columns were read (nothing made it fall back)
+
+    def unfit(*args, **kwargs):
+        raise observations.PoseColumnsError("test")
+
+    monkeypatch.setattr(observations, "_read_columns", unfit)
+    slow = _collect(path)
+    for name in ("robot1", "robot2"):
+        a, b = fast.robots[name], slow.robots[name]
+        np.testing.assert_array_equal(a.odometry.stamps_ns, b.odometry.stamps_ns)
+        np.testing.assert_array_equal(a.odometry.poses, b.odometry.poses)
+        assert len(a.odometry.stamps_ns) == 300
+        assert list(a.leds) == list(b.leds)
+    np.testing.assert_array_equal(fast.ground_truth["robot1"].poses,
+                                  slow.ground_truth["robot1"].poses)
+    assert fast.warnings == slow.warnings
+
+
+def test_pose_columns_refuse_messages_of_another_layout() -> None:
+    """The columnar decoder gives the per-message decoder's values, and None (read them one
+    by one) when a message's frame id differs from the first's."""
+    from vo_mrcl.cdr import decode_odometry, decode_pose_columns, encode_odometry
+
+    records = [Odometry("robot1", 10**9 + i, 0.5 * i, -0.25 * i, 0.0) for i in range(4)]
+    quats = [(0.0, 0.0, np.sin(0.1 * i), np.cos(0.1 * i)) for i in range(4)]
+    data = [encode_odometry(r, q) for r, q in zip(records, quats, strict=True)]
+    buf = np.frombuffer(b"".join(data), np.uint8)
+    starts = np.arange(4) * len(data[0])
+    stamps, poses = decode_pose_columns("nav_msgs/Odometry", buf, starts, len(data[0]))
+    one = [decode_odometry("robot1", d) for d in data]
+    assert stamps.tolist() == [o.stamp_ns for o in one]
+    assert poses.tolist() == [[o.x_m, o.y_m, o.yaw_rad] for o in one]
+    other = encode_odometry(dataclasses.replace(records[3], robot="robot9"), quats[3])
+    buf = np.frombuffer(b"".join([*data[:3], other]), np.uint8)
+    assert decode_pose_columns("nav_msgs/Odometry", buf, starts, len(data[0])) is None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import signal
 import sys
 import threading
@@ -603,8 +604,21 @@ def live(
 
 
 def main() -> None:
-    """Console-script entry point (typer exits with the command's code; usage errors exit 2)."""
-    app()
+    """Console-script entry point (typer exits with the command's code; usage errors exit 2).
+
+    The process then ends without the interpreter's teardown when nothing else runs in it:
+    freeing a batch job's graphs and arrays object by object takes a few tenths of a second,
+    and every file it wrote is closed by then."""
+    try:
+        app()
+        code: str | int | None = 0
+    except SystemExit as done:
+        code = done.code
+    if threading.active_count() > 1 or not (code is None or isinstance(code, int)):
+        sys.exit(code)  # threads to join, or a message to print: the usual exit
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(code or 0)
 
 
 if __name__ == "__main__":
