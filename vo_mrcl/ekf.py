@@ -82,7 +82,7 @@ def world_jacobian(H_body: FloatArray, yaw: float) -> FloatArray:
     """
     c, s = np.cos(yaw), np.sin(yaw)
     M = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    return H_body @ M
+    return H_body.dot(M)
 
 
 def measurement(pose: FloatArray, camera, kind: int, led_world: FloatArray, value: FloatArray
@@ -172,8 +172,9 @@ def propagate_run(state: FloatArray, inc: FloatArray, q_sigma: FloatArray, P: Fl
         Q[0, 1] = Q[1, 0] = cos * sin * (q0 - q1)
         Q[2, 2] = q2
         Q[3, 3], Q[4, 4], Q[5, 5] = w0 * d, w1 * d, w2 * d
-        P = F @ P @ F.T + Q
-        Phi = F @ Phi
+        # ndarray.dot: BLAS as `@`, at half its cost per call on these small matrices.
+        P = F.dot(P).dot(F.T) + Q
+        Phi = F.dot(Phi)
         covs[j] = P
     states = np.empty((K, NS))
     states[:, :3] = poses
@@ -315,8 +316,8 @@ class _Tree:
         states, covs, Phi = propagate_run(self.x[k:e], r.inc[r.cur:i], r.q_sigma[r.cur:i],
                                           self.P[k:e, k:e])
         P = self.P
-        P[k:e, :] = Phi @ P[k:e, :]
-        P[:, k:e] = P[:, k:e] @ Phi.T
+        P[k:e, :] = Phi.dot(P[k:e, :])
+        P[:, k:e] = P[:, k:e].dot(Phi.T)
         P[k:e, k:e] = covs[-1]
         self.x[k:e] = states[-1]
         r.out[r.cur + 1:i + 1] = states[:, :3]
@@ -348,10 +349,10 @@ class _Tree:
                 r.rejected += 1
                 m.active[j] = False
                 continue
-            PH = self.P[:, k:k + 3] @ H.T  # (n, 2)
-            S = H @ PH[k:k + 3] + m.cov[j]
+            PH = self.P[:, k:k + 3].dot(H.T)  # (n, 2)
+            S = H.dot(PH[k:k + 3]) + m.cov[j]
             Si = np.linalg.inv(S)
-            d2 = float(y @ Si @ y)
+            d2 = float(y.dot(Si).dot(y))
             if not np.isfinite(d2) or d2 > self.gate_chi2:
                 r.rejected += 1
                 r.streak += 1
@@ -363,10 +364,10 @@ class _Tree:
             elif r.log.awaiting_confirmation:
                 r.log.confirm(int(r.stamps_ns[i]), m.led_world[j, None, :2],
                               np.array([_miss(r, pose, j)]))
-            K = PH @ Si  # (n, 2)
-            self.x += K @ y
+            K = PH.dot(Si)  # (n, 2)
+            self.x += K.dot(y)
             self.x[2::NS] = wrap_angle(self.x[2::NS])  # every robot's yaw moved
-            self.P -= K @ PH.T  # K S K'
+            self.P -= K.dot(PH.T)  # K S K'
             self.P = 0.5 * (self.P + self.P.T)
             r.updates += 1
 
