@@ -409,6 +409,27 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
     t_start = time.perf_counter()
     gate = gating.chi2_threshold(observations.scenario.solver.gate_probability)
     trees = {root: _Tree(rs, gate) for root, rs in _robots(observations, gate).items()}
+    latencies, update_ns = _filter(trees)
+    results = _results(trees, health_check)
+    lat = np.asarray(latencies)
+    info: dict = {
+        "total_s": time.perf_counter() - t_start, "steps": int(lat.size),
+        "gate_chi2": gate, "odom_relative_sigma": ODOM_RELATIVE_SIGMA,
+        "led_updates": {r.name: r.updates for tree in trees.values() for r in tree.robots},
+        "rejected": {r.name: r.rejected for tree in trees.values() for r in tree.robots},
+        "resets": {root: sum(r.log.losses for r in tree.robots) for root, tree in trees.items()},
+        "initialized_ns": {root: tree.init_ns for root, tree in trees.items()},
+        "poses": int(sum(len(res.trajectory) for res in results.values())),
+    }
+    if lat.size:
+        info["latency_p50_s"] = float(np.median(lat))
+        info["latency_p99_s"] = float(np.percentile(lat, 99))
+    return EkfResult(Estimates(METHOD, results, info), lat, np.asarray(update_ns, np.int64))
+
+
+def _filter(trees: dict[str, _Tree]) -> tuple[list[float], list[int]]:
+    """Every robot's nodes in time order through its tree's filter: initialization, then
+    propagation and LED updates; the wall time and log time of every update."""
     events: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (stamps_ns, owner, index)
     for tree in trees.values():
         for r in tree.robots:
@@ -459,6 +480,12 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
         for r in tree.robots:
             if tree.ready:
                 tree.propagate(r, r.pending)
+    return latencies, update_ns
+
+
+def _results(trees: dict[str, _Tree], health_check: bool) -> dict[str, RobotResult]:
+    """Every robot's filtered trajectory from its tree's initialization on, or the reason it
+    has none; ``health_check`` as in :func:`run_ekf`."""
     results: dict[str, RobotResult] = {}
     for tree in trees.values():
         places = {tuple(np.round(w[:2], 3)) for r in tree.robots for w in r.leds.led_world}
@@ -488,20 +515,7 @@ def run_ekf(observations: Observations, health_check: bool = True) -> EkfResult:
                 unsolved_times=int(len(r.stamps_ns) - done.sum()),
                 rejected_observations=r.rejected, no_led_intervals_ns=gaps,
                 degraded_intervals_ns=spans)
-    lat = np.asarray(latencies)
-    info: dict = {
-        "total_s": time.perf_counter() - t_start, "steps": int(lat.size),
-        "gate_chi2": gate, "odom_relative_sigma": ODOM_RELATIVE_SIGMA,
-        "led_updates": {r.name: r.updates for tree in trees.values() for r in tree.robots},
-        "rejected": {r.name: r.rejected for tree in trees.values() for r in tree.robots},
-        "resets": {root: sum(r.log.losses for r in tree.robots) for root, tree in trees.items()},
-        "initialized_ns": {root: tree.init_ns for root, tree in trees.items()},
-        "poses": int(sum(len(res.trajectory) for res in results.values())),
-    }
-    if lat.size:
-        info["latency_p50_s"] = float(np.median(lat))
-        info["latency_p99_s"] = float(np.percentile(lat, 99))
-    return EkfResult(Estimates(METHOD, results, info), lat, np.asarray(update_ns, np.int64))
+    return results
 
 
 def solve_ekf(observations: Observations, health_check: bool = True) -> Estimates:
