@@ -28,6 +28,7 @@ floor (``"height"``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -381,41 +382,8 @@ def solve_closed_form(observations: Observations, tolerance_s: float | None = No
         lo = np.searchsorted(mine.stamps_ns, frames, "left")
         hi = np.searchsorted(mine.stamps_ns, frames, "right")
         seen = hi > lo
-        # (frame index, own observation, partner robot, partner observation)
-        pairs: list[tuple[int, int, str, int]] = []
-        counts: dict[str, int] = {}
-        if upward[name]:
-            for k, f in enumerate(frames):
-                own = list(range(lo[k], hi[k]))
-                if not own:
-                    continue
-                first: dict[int, int] = {}
-                for j in own:
-                    first.setdefault(int(mine.led_ids[j]), j)
-                if len(first) >= 2:
-                    items = list(first.items())
-                    best = max(((baseline(a[0], b[0]), a[1], b[1]) for x, a in enumerate(items)
-                                for b in items[x + 1:]), key=lambda c: c[0])
-                    pairs.append((k, best[1], name, best[2]))
-                    counts[name] = counts.get(name, 0) + 1
-                    continue
-                own_id, own_j = next(iter(first.items()))
-                choice: tuple[float, int, int, str, int] | None = None
-                for order, partner in enumerate(partners):
-                    theirs = prepared[partner]
-                    a = np.searchsorted(theirs.stamps_ns, f - tol_ns, "left")
-                    b = np.searchsorted(theirs.stamps_ns, f + tol_ns, "right")
-                    for j in range(a, b):
-                        led = int(theirs.led_ids[j])
-                        if led == own_id:
-                            continue
-                        key = (-baseline(own_id, led), abs(int(theirs.stamps_ns[j]) - int(f)),
-                               order, partner, j)
-                        if choice is None or key[:3] < choice[:3]:
-                            choice = key
-                if choice is not None:
-                    pairs.append((k, own_j, choice[3], choice[4]))
-                    counts[choice[3]] = counts.get(choice[3], 0) + 1
+        pairs, counts = ([], {}) if not upward[name] else _pairs(
+            name, frames, lo, hi, prepared, partners, tol_ns, baseline)
         stamps, poses = _solve_pairs(name, pairs, frames, prepared, observations, links)
         good = np.all(np.isfinite(poses), axis=1)
         stamps, poses = stamps[good], poses[good]
@@ -434,6 +402,51 @@ def solve_closed_form(observations: Observations, tolerance_s: float | None = No
     info = {"pairing_tolerance_s": tol, "timing": timing, "depth": depth,
             "own_pairs": own_pairs, "shared_pairs": partner_counts}
     return Estimates(METHOD, results, info)
+
+
+def _pairs(name: str, frames: NDArray[np.int64], lo: NDArray[np.intp], hi: NDArray[np.intp],
+           prepared: dict[str, _Prepared], partners: list[str], tol_ns: int,
+           baseline: Callable[[int, int], float]
+           ) -> tuple[list[tuple[int, int, str, int]], dict[str, int]]:
+    """The pair of LED observations of every frame of robot ``name`` (see
+    :func:`solve_closed_form`): (frame index, own observation, partner robot, partner
+    observation), the own observations of frame k being ``lo[k]:hi[k]``; and how many pairs
+    each robot (``name`` for its own) gave."""
+    mine = prepared[name]
+    pairs: list[tuple[int, int, str, int]] = []
+    counts: dict[str, int] = {}
+    for k, f in enumerate(frames):
+        own = list(range(lo[k], hi[k]))
+        if not own:
+            continue
+        first: dict[int, int] = {}
+        for j in own:
+            first.setdefault(int(mine.led_ids[j]), j)
+        if len(first) >= 2:
+            items = list(first.items())
+            best = max(((baseline(a[0], b[0]), a[1], b[1]) for x, a in enumerate(items)
+                        for b in items[x + 1:]), key=lambda c: c[0])
+            pairs.append((k, best[1], name, best[2]))
+            counts[name] = counts.get(name, 0) + 1
+            continue
+        own_id, own_j = next(iter(first.items()))
+        choice: tuple[float, int, int, str, int] | None = None
+        for order, partner in enumerate(partners):
+            theirs = prepared[partner]
+            a = np.searchsorted(theirs.stamps_ns, f - tol_ns, "left")
+            b = np.searchsorted(theirs.stamps_ns, f + tol_ns, "right")
+            for j in range(a, b):
+                led = int(theirs.led_ids[j])
+                if led == own_id:
+                    continue
+                key = (-baseline(own_id, led), abs(int(theirs.stamps_ns[j]) - int(f)),
+                       order, partner, j)
+                if choice is None or key[:3] < choice[:3]:
+                    choice = key
+        if choice is not None:
+            pairs.append((k, own_j, choice[3], choice[4]))
+            counts[choice[3]] = counts.get(choice[3], 0) + 1
+    return pairs, counts
 
 
 def _solve_pairs(name: str, pairs: list[tuple[int, int, str, int]], frames: NDArray[np.int64],
