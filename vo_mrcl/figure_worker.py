@@ -3,10 +3,10 @@
 Drawing the PNGs (matplotlib's import included) takes about as long as everything else a batch
 job writes after its estimate, and the machine has a second core. A :class:`FigureWorker` forks
 when the job starts and imports matplotlib while the job reads and estimates; it is then given
-the one report, draws its figures (:func:`vo_mrcl.report.write_figures`, each in a process of
-its own) while the job writes the other files, and sends back their paths or its error, which
-:meth:`FigureWorker.result` raises again in the job. The files are the ones the job would have
-drawn itself, and it draws them itself where ``os.fork`` is missing or the worker is gone.
+the one report, draws its figures (:func:`vo_mrcl.report.write_figures`) while the job writes
+the other files, and sends back their paths or its error, which :meth:`FigureWorker.result`
+raises again in the job. The files are the ones the job would have drawn itself, and it draws
+them itself where ``os.fork`` is missing or the worker is gone.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import os
 import threading
 from pathlib import Path
 
-from vo_mrcl.forked import Forked, end_child, exit_child, receive, reply_of, send, start_child
-from vo_mrcl.report import Report, draw_figure, figure_names, write_figures
+from vo_mrcl.forked import end_child, exit_child, receive, reply_of, send, start_child
+from vo_mrcl.report import Report, write_figures
 
 
 def _warm_up() -> None:
@@ -44,18 +44,7 @@ def _draw_a_small_figure() -> None:
 
 
 def _draw(report: Report, out_dir: Path) -> list[str]:
-    """Every figure of ``report``, each but the first in a child forked here (the figures take
-    about the same time each, and the job's process is mostly done writing its own files by
-    then): the children inherit the warmed-up matplotlib and the report."""
-    first, *others = figure_names(report)
-    children = [Forked(draw_figure, report, name, out_dir) for name in others]
-    try:
-        paths = [draw_figure(report, first, out_dir)]
-        paths += [child.result() for child in children]
-    finally:
-        for child in children:
-            child.close()
-    return [str(p) for p in paths]
+    return [str(p) for p in write_figures(report, out_dir)]
 
 
 def _serve(jobs: int, replies: int) -> None:

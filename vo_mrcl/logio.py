@@ -150,7 +150,7 @@ def _parse_chunk(chunk: Chunk, columnar: frozenset[int] = frozenset()
     messages: list[Message] = []
     located: list[tuple[int, int, int, int]] = []  # channel, log time, start, length
     pos, end = 0, len(data)
-    whole = end - _MESSAGE_RECORD.size  # a message record's heads can be read at once before
+    whole = end - _MESSAGE_RECORD.size  # up to here both heads of a message fit in the chunk
     while pos < end:
         if pos <= whole:
             opcode, length, channel_id, sequence, log_time, publish_time = \
@@ -171,7 +171,10 @@ def _parse_chunk(chunk: Chunk, columnar: frozenset[int] = frozenset()
                                         log_time=log_time, publish_time=publish_time,
                                         data=data[pos + _MESSAGE_HEAD.size: pos + length]))
         pos += length
-    cols = np.array(located, np.int64).reshape(-1, 4)
+    try:
+        cols = np.array(located, np.int64).reshape(-1, 4)
+    except OverflowError as err:  # a log time past 2262: the record-by-record reading takes it
+        raise PoseColumnsError("log time beyond int64") from err
     return messages, PoseRows(data, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3])
 
 

@@ -554,18 +554,13 @@ def plot_error_over_time(report: Report, path: str | Path) -> Path:
     return _save(fig, Path(path))
 
 
-def figure_names(report: Report) -> list[str]:
-    """The :data:`FIGURES` that ``report`` has (the CDF and the errors need ground truth)."""
-    return [name for name in FIGURES if report.has_truth or name == FIGURES[1]]
-
-
-def draw_figure(report: Report, name: str, out_dir: str | Path) -> Path:
-    """Draw the figure ``name`` (one of :data:`FIGURES`) of ``report`` into ``out_dir``."""
-    plot = {FIGURES[0]: plot_error_distribution, FIGURES[1]: plot_trajectories,
-            FIGURES[2]: plot_error_over_time}[name]
-    return plot(report, Path(out_dir) / name)
-
-
 def write_figures(report: Report, out_dir: str | Path) -> list[Path]:
     """Write :data:`FIGURES` into ``out_dir`` (the CDF is skipped without ground truth)."""
-    return [draw_figure(report, name, out_dir) for name in figure_names(report)]
+    d = Path(out_dir)
+    paths = []
+    if report.has_truth:
+        paths.append(plot_error_distribution(report, d / FIGURES[0]))
+    paths.append(plot_trajectories(report, d / FIGURES[1]))
+    if report.has_truth:
+        paths.append(plot_error_over_time(report, d / FIGURES[2]))
+    return paths
