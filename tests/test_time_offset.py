@@ -94,21 +94,6 @@ def test_simulated_offset_is_recovered(logs: dict[float, Observations], offset_s
         assert e.applied == (abs(e.offset_s) >= 0.002 and abs(e.offset_s) >= 3 * e.sigma_s)
 
 
-def test_offsets_estimated_in_forked_children_are_the_callers(
-        logs: dict[float, Observations], monkeypatch: pytest.MonkeyPatch) -> None:
-    """Each robot but the last is estimated in a forked child: the same numbers, in order."""
-    from vo_mrcl import time_offset
-
-    obs = logs[0.1]
-    monkeypatch.setattr(time_offset, "MIN_CHILD_OBSERVATIONS", 10**9)  # all in the caller
-    inline = estimate_time_offsets(obs)
-    monkeypatch.setattr(time_offset, "MIN_CHILD_OBSERVATIONS", 0)
-    forked = estimate_time_offsets(obs)
-    assert list(forked) == list(inline) == list(obs.robots)
-    assert forked == inline
-    assert all(e.observable for e in forked.values())
-
-
 def test_graph_reports_and_removes_the_offset(logs: dict[float, Observations]) -> None:
     reference = smooth_graph(_setting(logs[0.0], False), covariances=False)
     est = smooth_graph(logs[0.1], covariances=False)

@@ -27,7 +27,7 @@ from vo_mrcl import health
 from vo_mrcl.ekf import solve_ekf
 from vo_mrcl.errors import EstimationError
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
-from vo_mrcl.forked import MIN_CHILD_OBSERVATIONS, Forked
+from vo_mrcl.forked import Forked
 from vo_mrcl.geometry import FloatArray, interpolate_se2, world_covariances, wrap_angle
 from vo_mrcl.graph import (
     Problem,
@@ -356,16 +356,8 @@ def seeded_problem(observations: Observations) -> Problem:
     """The problem of method ``graph`` before any solve: seeded by the EKF's forward pass (whose
     covariance gates the LED observations), with the closed-form poses where they agree with it
     (within ``CLOSED_FORM_AGREE_M``)."""
-    # The closed form on the second core, beside the EKF.
-    leds = sum(len(ro.leds) for ro in observations.robots.values())
-    closed_form = Forked(closed_form_seeds, observations,
-                         in_child=leds >= MIN_CHILD_OBSERVATIONS)
-    try:
-        seeds = forward_seeds(observations)
-        cf = closed_form.result()
-    finally:
-        closed_form.close()
-    problem = build_problem(observations, seeds)
+    cf = closed_form_seeds(observations)
+    problem = build_problem(observations, forward_seeds(observations))
     for r in problem.active:
         if r.name in cf:
             P = _seed_at(cf[r.name], r.stamps_ns)

@@ -21,9 +21,6 @@ from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
 _LENGTH = struct.Struct(">Q")  # byte count before each pickled message
-# Work on fewer LED observations than this runs in the caller (``in_child=False``): a fork
-# costs about 10 ms, the seeds and clock offsets about 0.1 ms per observation.
-MIN_CHILD_OBSERVATIONS = 500
 
 
 def send(fd: int, message: Any) -> None:

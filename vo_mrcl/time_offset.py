@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl.forked import MIN_CHILD_OBSERVATIONS, Forked
 from vo_mrcl.geometry import FloatArray
 from vo_mrcl.graph import footprints_in_base, led_measurements
 from vo_mrcl.observations import LedTable, Observations, OdometryTrack, RobotObservations
@@ -309,20 +308,9 @@ def estimate_robot_offset(ro: RobotObservations, scenario: Scenario) -> OffsetEs
 
 
 def estimate_time_offsets(observations: Observations) -> dict[str, OffsetEstimate]:
-    """:func:`estimate_robot_offset` of every robot: all but the last in forked children
-    (:mod:`vo_mrcl.forked`, the machine's second core) while the caller does the last; those
-    of few LED observations in the caller (``forked.MIN_CHILD_OBSERVATIONS``)."""
-    robots = list(observations.robots.values())
-    scenario = observations.scenario
-    children = [Forked(estimate_robot_offset, ro, scenario,
-                       in_child=len(ro.leds) >= MIN_CHILD_OBSERVATIONS) for ro in robots[:-1]]
-    try:
-        last = [estimate_robot_offset(ro, scenario) for ro in robots[-1:]]
-        found = [child.result() for child in children] + last
-    finally:
-        for child in children:
-            child.close()
-    return {ro.robot: estimate for ro, estimate in zip(robots, found, strict=True)}
+    """:func:`estimate_robot_offset` of every robot."""
+    return {name: estimate_robot_offset(ro, observations.scenario)
+            for name, ro in observations.robots.items()}
 
 
 # --- applying offsets ----------------------------------------------------------------------------
