@@ -93,10 +93,16 @@ def format_tum(trajectory: Trajectory) -> str:
     quats = yaw_to_quat(trajectory.poses[:, 2])
     sec, nsec = np.divmod(trajectory.stamps_ns.astype(np.int64), 1_000_000_000)
     z = np.full(len(trajectory), float(trajectory.z_m))
-    # Plain Python numbers format several times faster than numpy scalars.
-    rows = zip(sec.tolist(), nsec.tolist(), trajectory.poses[:, 0].tolist(),
-               trajectory.poses[:, 1].tolist(), z.tolist(), *quats.T.tolist(), strict=True)
-    line = "%d.%09d %.9f %.9f %.9f %.9f %.9f %.9f %.9f"
+    columns = [trajectory.poses[:, 0], trajectory.poses[:, 1], z, *quats.T]
+    # A column of one value (z, qx, qy of a planar pose) goes into the line as its text: the
+    # float formatting is most of the time. Plain Python numbers format several times faster
+    # than numpy scalars.
+    same = [bool(np.all(c.view(np.int64) == c[:1].view(np.int64))) for c in columns]
+    line = "%d.%09d " + " ".join(f"{float(c[0]):.9f}" if one else "%.9f"
+                                 for c, one in zip(columns, same, strict=True))
+    rows = zip(sec.tolist(), nsec.tolist(),
+               *(c.tolist() for c, one in zip(columns, same, strict=True) if not one),
+               strict=True)
     return "\n".join(line % row for row in rows) + "\n"
 
 
