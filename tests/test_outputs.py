@@ -370,3 +370,31 @@ def test_unlocalized_robot_round_trip(run: dict, tmp_path: Path) -> None:
     assert len(back.trajectory) == 0
     rows = report_table(report_from_output_dirs([out])).rows
     assert rows[1][1] == "robot2" and rows[1][-1] == "unlocalized: robot2 saw no LED"
+
+
+def test_tum_lines_are_the_printf_of_every_column() -> None:
+    """Each line is ``t x y z qx qy qz qw`` with nine decimals, constant columns (z, qx, qy)
+    and the signs of zeros included; it reads back nanosecond-exact."""
+    from vo_mrcl.estimates import Trajectory, format_tum
+
+    stamps = np.array([1_000_000_007, 2_500_000_000, 3_000_000_001])
+    poses = np.array([[1.25, -0.5, 0.0], [1.25, 0.125, np.pi / 2], [1.25, -0.0, -0.0]])
+    text = format_tum(Trajectory("r", stamps, poses, z_m=-0.0))
+    rows = []
+    for t, (x, y, yaw) in zip(stamps.tolist(), poses.tolist(), strict=True):
+        q = (0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2))
+        rows.append(f"{t // 10**9}.{t % 10**9:09d} "
+                    + " ".join(f"{v:.9f}" for v in (x, y, -0.0, *q)))
+    assert text == "\n".join(rows) + "\n"
+    assert " -0.000000000 " in text.splitlines()[2]
+
+
+def test_tum_round_trip_keeps_stamps_exact(tmp_path: Path) -> None:
+    from vo_mrcl.estimates import Trajectory, write_tum
+
+    stamps = np.array([1_000_000_007, 2_500_000_000, 3_000_000_001])
+    poses = np.array([[1.0, 2.0, 0.1], [1.5, 2.5, -3.0], [2.0, 3.0, 3.1]])
+    write_tum(tmp_path / "r.tum", Trajectory("r", stamps, poses))
+    back = read_tum(tmp_path / "r.tum")
+    np.testing.assert_array_equal(back.stamps_ns, stamps)
+    np.testing.assert_allclose(back.poses, poses, atol=1e-9)
