@@ -17,13 +17,14 @@ from shared import GRAPHS
 from vo_mrcl import factors, gating
 from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import smooth_graph
-from vo_mrcl.geometry import se2_adjoint, se2_inverse
-from vo_mrcl.graph import SPREAD_MAX, SPREAD_MIN_ROWS, residual_spread
+from vo_mrcl.factors import tilt_rotation
+from vo_mrcl.geometry import se2_adjoint, se2_compose, se2_inverse
+from vo_mrcl.graph import SPREAD_MAX, SPREAD_MIN_ROWS, build_problem, residual_spread
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
 from vo_mrcl.online import run_online
-from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
+from vo_mrcl.scenario import load_scenario, parse_scenario
 from vo_mrcl.simulate import excursion_windows, simulate
 
 
@@ -44,14 +45,39 @@ def test_mahalanobis_by_hand() -> None:
     assert gating.mahalanobis2(e, H, P, R)[0] == pytest.approx(0.01 / 0.05 + 0.04 / 0.01)
 
 
-def test_numerical_jacobian_matches_the_factor_jacobian(paper: Scenario) -> None:
-    cam = paper.robots[0].camera
-    led = np.array([0.4, 1.9, 2.7])
-    poses = np.array([[0.1, 1.6, 0.3], [0.5, 2.2, -2.0]])
-    H = gating.numerical_jacobian(
-        lambda p: np.stack([factors.project_led(x, cam, led).value for x in p]), poses)
-    for k, x in enumerate(poses):
-        assert np.allclose(H[k], factors.project_led(x, cam, led).H, rtol=1e-5, atol=1e-4)
+def _central_differences(f, poses: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Jacobian (M, m, 3) of f(poses) (M, m) wrt the body tangent of poses (x' = x Exp(d))."""
+    cols = []
+    for k in range(3):
+        d = np.zeros((len(poses), 3))
+        d[:, k] = eps
+        cols.append((f(se2_compose(poses, d)) - f(se2_compose(poses, -d))) / (2 * eps))
+    return np.stack(cols, -1)
+
+
+def test_led_jacobians_match_numerical_derivatives_and_the_factor() -> None:
+    # A tilted camera off the axis with distortion, pixel rows and normalized rows: the
+    # gates' analytic Jacobians against central differences of the predictions, and the
+    # pixel ones against the factor's (factors.project_led).
+    obs = gs.simulate(gs.scenario(2), gs.moving_paths(2, 5.0, seed=1), seed=1)
+    problem = build_problem(obs)
+    r = problem.robots["robot1"]
+    q = tilt_rotation(0.03, -0.02)
+    cam = dataclasses.replace(problem.cameras["robot1"], distortion=(-0.08, 0.02, 1e-3, -2e-3),
+                              translation_base_camera_m=(0.05, -0.03, 0.2))
+    problem.cameras["robot1"] = dataclasses.replace(
+        cam, quat_base_camera_xyzw=tuple(gtsam.Rot3(q @ cam.T_base_camera[:3, :3]).toQuaternion()
+                                         .coeffs()))
+    rows = np.arange(min(len(r.leds), 12))
+    r.leds.kind[rows[::2]] = 1
+    rng = np.random.default_rng(3)
+    poses = r.odom[r.leds.node[rows]] + rng.normal(0.0, [0.2, 0.2, 0.5], (len(rows), 3))
+    H = problem.led_jacobians(r, poses, rows)
+    num = _central_differences(lambda p: problem.led_predictions(r, p, rows), poses)
+    assert np.allclose(H, num, rtol=1e-5, atol=1e-6)
+    for k in np.flatnonzero(r.leds.kind[rows] == 0):
+        ref = factors.project_led(poses[k], problem.cameras["robot1"], r.leds.led_world[k])
+        assert np.allclose(H[k], ref.H, rtol=1e-9, atol=1e-9)
 
 
 def test_footprint_ambiguity_geometry() -> None:

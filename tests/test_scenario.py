@@ -473,7 +473,8 @@ def test_the_frontend_table_reaches_the_front_end_settings() -> None:
     ("ekf", "gate_probability", "it is a [graph] setting: move it there"),
     ("closed_form", "closed_form_depth", "write it as depth under [closed_form]"),
     ("ekf", "colour", "[ekf] takes no keys"),
-    ("online", "colour", "[online] takes fixed_lag_s, calibration_period_s"),
+    ("online", "colour",
+     "[online] takes fixed_lag_s, calibration_period_s, estimate_odometry_noise"),
 ])
 def test_an_unknown_key_in_a_stage_is_an_error_naming_it(table: str, key: str, fix: str) -> None:
     assert table in STRICT

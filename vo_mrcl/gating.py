@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from vo_mrcl.geometry import FloatArray, se2_compose
+from vo_mrcl.geometry import FloatArray
 
 # Re-localization (the EKF and online): a robot whose LEDs agreed before and then fail the gate
 # this many times in a row is lost, and its pose uncertainty widens by RELOCALIZE_SIGMA.
@@ -41,18 +41,6 @@ def mahalanobis2(e: FloatArray, H: FloatArray, P: FloatArray, R: FloatArray) -> 
     S = H @ P @ np.transpose(H, (0, 2, 1)) + R
     sol = np.linalg.solve(S, e[..., None])[..., 0]
     return np.maximum(np.sum(e * sol, axis=1), 0.0)
-
-
-def numerical_jacobian(predict, poses: FloatArray, eps: float = 1e-6) -> FloatArray:
-    """Jacobian (M, m, 3) of ``predict(poses)`` (M, m) wrt the body tangent of ``poses`` (M, 3)
-    (x' = x Exp(delta), GTSAM's convention), by central differences."""
-    out = []
-    for k in range(3):
-        d = np.zeros((len(poses), 3))
-        d[:, k] = eps
-        out.append((predict(se2_compose(poses, d)) - predict(se2_compose(poses, -d)))
-                   / (2 * eps))
-    return np.stack(out, axis=-1)
 
 
 def footprint_ambiguous(pose: FloatArray, P: FloatArray, footprint_base: FloatArray,

@@ -598,6 +598,32 @@ class Problem:
         pc = (pb - T[:3, 3]) @ T[:3, :3]
         return np.where((m.kind[rows] == 0)[:, None], cam.project(pc), pc[:, :2] / pc[:, 2:3])
 
+    def led_jacobians(self, r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]
+                      ) -> FloatArray:
+        """Jacobians (M, 2, 3) of :meth:`led_predictions` wrt the body tangent of ``poses``
+        (GTSAM's x' = x Exp(delta)), analytic and vectorized: the chain of
+        :func:`factors.project_led` (eqs. 1-5) for pixels, of its first two links for
+        normalized coordinates."""
+        m = r.leds
+        cam = self.cameras[r.name]
+        T = cam.T_base_camera
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        d = m.led_world[rows] - np.c_[poses[:, :2], np.zeros(len(rows))]
+        bx, by = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        pc = (np.stack([bx, by, d[:, 2]], -1) - T[:3, 3]) @ T[:3, :3]
+        dpb = np.zeros((len(rows), 3, 3))  # the LED in the base frame (factors.led_in_camera)
+        dpb[:, 0, 0] = dpb[:, 1, 1] = -1.0
+        dpb[:, 0, 2], dpb[:, 1, 2] = by, -bx
+        Hc = np.einsum("ji,mjk->mik", T[:3, :3], dpb)
+        X, Y, Z = pc[:, 0], pc[:, 1], pc[:, 2]
+        Jn = np.zeros((len(rows), 2, 3))
+        Jn[:, 0, 0] = Jn[:, 1, 1] = 1.0 / Z
+        Jn[:, 0, 2], Jn[:, 1, 2] = -X / Z**2, -Y / Z**2
+        Hn = Jn @ Hc
+        _, Jd = factors.distort_with_jacobian(np.stack([X / Z, Y / Z], -1), cam.distortion)
+        Hp = np.array([cam.fx, cam.fy])[None, :, None] * (Jd @ Hn)
+        return np.where((m.kind[rows] == 0)[:, None, None], Hp, Hn)
+
     def whitened_residuals(self, r: RobotNodes, poses: FloatArray) -> FloatArray:
         """Mahalanobis norm (M,) of every LED measurement's error at ``poses`` (vectorized)."""
         m = r.leds
@@ -614,12 +640,8 @@ class Problem:
         (M, 3) with body covariances ``covs_body`` (M, 3, 3), and whether another map LED is
         as plausible (M,) (see :mod:`vo_mrcl.gating`)."""
         m = r.leds
-
-        def predict(p: FloatArray) -> FloatArray:
-            return self.led_predictions(r, p, rows)
-
-        e = m.value[rows] - predict(poses)
-        H = gating.numerical_jacobian(predict, poses)
+        e = m.value[rows] - self.led_predictions(r, poses, rows)
+        H = self.led_jacobians(r, poses, rows)
         d2 = gating.mahalanobis2(e, H, covs_body, m.cov[rows])
         both = gating.footprint_ambiguous(poses, covs_body, m.footprint_base[rows],
                                           m.led_world[rows, :2], self.map_xy,

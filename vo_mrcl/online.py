@@ -671,8 +671,7 @@ class _Gates:
             miss = footprint_misses(r.leds, np.tile(pred, (len(ok), 1)), ok)
             log.confirm(stamp_ns, r.leds.led_world[ok, :2], np.hypot(*miss.T))
         self.streak[r.name] = 0
-        H = gating.numerical_jacobian(
-            lambda p: self.problem.led_predictions(r, p, ok), np.tile(pred, (len(ok), 1)))
+        H = self.problem.led_jacobians(r, np.tile(pred, (len(ok), 1)), np.asarray(ok))
         info = np.einsum("mki,mkl,mlj->ij", H, np.linalg.inv(r.leds.cov[ok]), H)
         P = self.cov.get(r.name, np.diag(np.square(gating.RELOCALIZE_SIGMA)))
         self.cov[r.name] = np.linalg.inv(np.linalg.inv(P) + info)
