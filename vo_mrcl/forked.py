@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import select
 import signal
 import struct
 import sys
@@ -102,10 +103,15 @@ class Forked(Generic[T]):
             os.close(write)
             self._pid, self._replies = pid, read
 
-    def result(self) -> T:
-        """What the function returned; raises what it raised."""
+    def result(self, timeout_s: float | None = None) -> T:
+        """What the function returned; raises what it raised. A child that has not replied
+        within ``timeout_s`` is ended and :class:`TimeoutError` raised."""
         reply = None
         if self._pid is not None:
+            if timeout_s is not None and not select.select([self._replies], [], [],
+                                                           timeout_s)[0]:
+                self.close()
+                raise TimeoutError(f"no reply from the child within {timeout_s:g} s")
             reply = receive(self._replies)
             self.close(finished=reply is not None)
         if reply is None:

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from vo_mrcl import factors, health
 from vo_mrcl.batch import results_from
 from vo_mrcl.estimates import Estimates
+from vo_mrcl.forked import Forked
 from vo_mrcl.geometry import (
     FloatArray,
     interpolate_se2,
@@ -85,6 +86,10 @@ from vo_mrcl.online import (
 from vo_mrcl.records import Image, LedObservation, Odometry
 from vo_mrcl.scenario import Camera, Scenario, odom_frames_in_root
 
+# A calibration refit started at log time t applies at t + REFIT_APPLY_AFTER_S (it runs on the
+# second core meanwhile); one that has not answered REFIT_TIMEOUT_S after that is skipped.
+REFIT_APPLY_AFTER_S = 2.0
+REFIT_TIMEOUT_S = 30.0
 DEFAULT_MAX_LATENCY_S = 0.5  # messages later than this behind the newest stamp are dropped
 SILENCE_S = 1.0  # no odometry for longer than this: no fill nodes in between
 CLOCK_WARN_S = 0.1  # header stamps this far from their arrival (log_time) are warned about
@@ -198,6 +203,12 @@ class StreamingEstimator:
         self._outputs: list[NodeEstimate] = []
         self._fitted: set[str] = set()
         self._calib_info: dict[str, FloatArray] = {}
+        # The running calibration refit: (log time to apply it, its job), and the refits
+        # skipped because their child did not answer.
+        self._refit: tuple[int, Forked[tuple[list[tuple[str, FloatArray, FloatArray,
+                                                      FloatArray]], float]]] | None = None
+        self.refits_skipped = 0
+        self.refit_in_child = True  # False: each refit runs here when it applies
         period = scenario.online.calibration_period_s
         self._calib_period_ns = round(period * 1e9) if period > 0 else 0
         self._estimate_noise = scenario.online.estimate_odometry_noise
@@ -244,6 +255,9 @@ class StreamingEstimator:
         """End of the stream: release every held message, make the last nodes and hand over
         the smoothed estimate of every pose still in the window."""
         self._release(None)
+        if self._refit is not None:
+            self._refit[1].close()
+            self._refit = None
         estimate = self.engine.estimate() if self.live else None
         for r in self.robots.values():
             for node in r.nodes.values():
@@ -645,6 +659,7 @@ class StreamingEstimator:
             "late_dropped": dict(self.late), "duplicates": self.duplicates,
             "calibration_refits": len(self.calibration_refit_s),
             "calibration_refit_s": float(np.sum(self.calibration_refit_s)),
+            "calibration_refits_skipped": self.refits_skipped,
             "calibration": {n: [float(v) for v in r.shell.calibration]
                             for n, r in self.robots.items()},
             "odometry_noise": {n: estimated_noise(self.problem.noise,
@@ -664,21 +679,42 @@ class StreamingEstimator:
 
     def _maybe_refit(self, stamp_ns: int) -> None:
         """Every ``online_calibration_period_s``, refit each live tree's odometry
-        calibration on its last ``ONLINE_CALIB_WINDOW_S`` of estimates."""
+        calibration (and noise) on its last ``ONLINE_CALIB_WINDOW_S`` of estimates. The fit
+        runs in a child process on the second core while the estimator goes on, and applies
+        ``REFIT_APPLY_AFTER_S`` of log time after it started (the same place in every run of
+        the same log: a replay gives what live gave)."""
         if not self._calib_period_ns:
             return
+        if self._refit is not None and stamp_ns >= self._refit[0]:
+            self._apply_refit()
         if self._next_calib_ns is None:
             self._next_calib_ns = stamp_ns + self._calib_period_ns
-        if stamp_ns < self._next_calib_ns or not self.live:
+        if stamp_ns < self._next_calib_ns or not self.live or self._refit is not None:
             return
         self._next_calib_ns = stamp_ns + self._calib_period_ns
-        t0 = time.perf_counter()
-        for root in sorted(self.live):
-            wins = [w for r in self.robots.values() if r.shell.root == root
-                    for w in [self._calibration_window(r, stamp_ns)] if w is not None]
-            self._fitted.update(fit_calibration(self.problem, wins, self._calib_info,
-                                                self._estimate_noise))
-        self.calibration_refit_s.append(time.perf_counter() - t0)
+        trees = [[w for r in self.robots.values() if r.shell.root == root
+                  for w in [self._calibration_window(r, stamp_ns)] if w is not None]
+                 for root in sorted(self.live)]
+        job = Forked(_refit_trees, self.problem, trees, dict(self._calib_info),
+                     self._estimate_noise, in_child=self.refit_in_child)
+        self._refit = (stamp_ns + round(REFIT_APPLY_AFTER_S * 1e9), job)
+
+    def _apply_refit(self) -> None:
+        """The pending refit's calibrations, noise scales and information, into the robots
+        (a refit whose child did not answer within ``REFIT_TIMEOUT_S`` is skipped, counted)."""
+        assert self._refit is not None
+        job, self._refit = self._refit[1], None
+        try:
+            results, seconds = job.result(timeout_s=REFIT_TIMEOUT_S)
+        except TimeoutError:
+            self.refits_skipped += 1
+            return
+        for name, calibration, scale, info in results:
+            shell = self.robots[name].shell
+            shell.calibration, shell.odometry_variance_scale = calibration, scale
+            self._calib_info[name] = info
+            self._fitted.add(name)
+        self.calibration_refit_s.append(seconds)
 
     def _calibration_window(self, r: _Robot, stamp_ns: int
                             ) -> tuple[RobotNodes, RobotNodes, FloatArray] | None:
@@ -699,6 +735,21 @@ class StreamingEstimator:
 
 
 # --- helpers --------------------------------------------------------------------------------
+
+
+def _refit_trees(problem: Problem, trees: list[list[tuple[RobotNodes, RobotNodes, FloatArray]]],
+                 info: dict[str, FloatArray], noise: bool
+                 ) -> tuple[list[tuple[str, FloatArray, FloatArray, FloatArray]], float]:
+    """:func:`~vo_mrcl.online.fit_calibration` of each tree's windows (in the refit's child):
+    per robot refitted, its new calibration, odometry variance scales and calibration
+    information; and the seconds it took."""
+    t0 = time.perf_counter()
+    out = []
+    for wins in trees:
+        fitted = set(fit_calibration(problem, wins, info, noise))
+        out += [(r.name, r.calibration.copy(), r.odometry_variance_scale.copy(), info[r.name])
+                for r, _, _ in wins if r.name in fitted]
+    return out, time.perf_counter() - t0
 
 
 def link_measurement(odom_a: FloatArray, odom_b: FloatArray, T21: FloatArray, sigma21: FloatArray,
