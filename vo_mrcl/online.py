@@ -234,190 +234,257 @@ def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
     """Incremental estimate of every robot (see the module docstring)."""
     if fixed_lag_s is None:
         fixed_lag_s = observations.scenario.online.fixed_lag_s
-    problem = build_problem(observations)
-    robots = problem.active
-    # Online gating is against the odometry prediction, not the seed: re-activate all.
-    for r in robots:
-        r.leds.active = np.ones(len(r.leds), bool)
-        r.rejected = 0
-    events = _events(robots)
-    engine = _Engine(fixed_lag_s)
-    latest: dict[str, FloatArray] = {r.name: np.full((len(r.stamps_ns), 3), np.nan)
-                                     for r in robots}
-    filtered = {r.name: np.full((len(r.stamps_ns), 3), np.nan) for r in robots}
-    tree_of = {r.name: r.root for r in robots}
-    places: dict[str, set] = {}  # LED positions seen by the joined robots of each tree
-    buffered: dict[str, _Batch] = {}  # per tree, until it is observable
-    pending: dict[str, _Batch] = {}  # per robot, until its relative pose joins it to its tree
-    live: set[str] = set()
-    ref_of = {child: ref for ref, child, _, _ in problem.links}
-    link_factors: dict[str, gtsam.NonlinearFactor] = {}
-    started: set[str] = set()
-    joined: set[str] = set()
-    for f, (_, child, _, _) in zip(problem.link_factors(), [lk for lk in problem.links
-                                   if problem.robots[lk[0]].observable
-                                   and problem.robots[lk[1]].observable], strict=True):
-        link_factors[child] = f
-    odo = {r.name: problem.odometry(r) for r in robots}
-    led_rows = {r.name: _rows_by_node(r) for r in robots}
-    gates = _Gates(problem)
-    latencies: list[float] = []
-    update_ns: list[int] = []
-    robot_by_index = {r.index + 1: r.name for r in robots}
-    fitted: set[str] = set()  # robots whose odometry calibration has been fitted once
-    calib_info: dict[str, FloatArray] = {}  # information of each robot's calibration so far
-    calib_s: list[float] = []  # wall time of each periodic calibration refit
-    calib_period_ns = int(observations.scenario.online.calibration_period_s * 1e9)
-    next_calib = (min(int(r.stamps_ns[0]) for r in robots) + calib_period_ns) if robots else 0
-    t_ref = float(min(r.stamps_ns[0] for r in robots)) if robots else 0.0
+    replay = _Replay(observations, fixed_lag_s)
+    events = _events(replay.robots)
     for e, (stamp, group) in enumerate(events):
-        tree_groups: dict[str, list[tuple[RobotNodes, int]]] = {}
-        for r, i in group:
-            tree_groups.setdefault(tree_of[r.name], []).append((r, i))
-        for tree, items in tree_groups.items():
-            batch = buffered.pop(tree, None) or _Batch()
-            for r, i in items:
-                # A robot's factors wait until its relative pose can join it to its tree (its
-                # reference has started and is joined): alone, one LED leaves it undetermined.
-                into = batch if r.name in joined else pending.setdefault(r.name, _Batch())
-                pred = _predict(problem, r, i, latest[r.name], odo[r.name][0])
-                if i > 0:
-                    raw, _, sig = odo[r.name]
-                    z = correct_increments(raw[i - 1:i], r.calibration)[0]
-                    s = _calibrated_sigmas(raw[i - 1], sig[i - 1],
-                                           CALIB_SIGMA_FITTED if r.name in fitted
-                                           else CALIB_SIGMA_UNFITTED)
-                    gates.propagate(r, z, s)
-                rows = led_rows[r.name].get(i, [])
-                ok, back = (gates.test(r, rows, pred, int(r.stamps_ns[i])) if rows
-                            else ([], False))
-                if back:
-                    moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
-                    jump_m = float(np.hypot(*(moved - pred)[:2]))
-                    gates.logs[r.name].relocalize(int(r.stamps_ns[i]), jump_m,
-                                                  r.leds.led_world[ok[0], :2])
-                    pred = moved
-                if i > 0:
-                    into.graph.add(gtsam.BetweenFactorPose2(
-                        r.key(i - 1), r.key(i), gtsam.Pose2(*z),
-                        gtsam.noiseModel.Diagonal.Sigmas(s)))
-                for f in problem.led_factors(r, np.asarray(ok, np.int64)):
-                    into.graph.add(f)
-                if ok:
-                    into.sighted.append(r.key(i))
-                into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
-                into.values.insert(r.key(i), gtsam.Pose2(*pred))
-                into.stamps[r.key(i)] = (r.stamps_ns[i] - t_ref) * 1e-9
-                into.nodes.append((r, i))
-                latest[r.name][i] = pred
-                if i == 0:
-                    started.add(r.name)
-                    for name in _join(started, joined, ref_of, link_factors):
-                        if name in ref_of:
-                            batch.graph.add(link_factors[name])
-                        waited = pending.pop(name, None)
-                        if waited is not None:
-                            # Date the waiting poses to when they join, so that they stay in
-                            # the window for the lag after that.
-                            waited.stamps = dict.fromkeys(waited.stamps, (stamp - t_ref) * 1e-9)
-                        batch.merge(waited)
-            places.setdefault(tree, set()).update(batch.places)
-            batch.places.clear()
-            if tree not in live and len(places[tree]) < 2:
-                buffered[tree] = batch
-                continue
-            if batch.values.size() == 0:
-                continue
-            if tree not in live:
-                # Same for a tree's first update, which may hold more than the lag's worth.
-                batch.stamps = dict.fromkeys(batch.stamps, (stamp - t_ref) * 1e-9)
-            live.add(tree)
-            t0 = time.perf_counter()
-            engine.update(batch.graph, batch.values, batch.stamps, batch.sighted)
-            for r, i in batch.nodes:
-                latest[r.name][i] = filtered[r.name][i] = engine.pose(r.key(i))
-            latencies.append(time.perf_counter() - t0)
-            update_ns.append(int(stamp))
-            for key, p in engine.retired:
-                latest[robot_by_index[key >> ROBOT_KEY_SHIFT]][key & NODE_MASK] = p
-            engine.retired.clear()
-        if calib_period_ns and stamp >= next_calib:
-            next_calib = stamp + calib_period_ns
-            t0 = time.perf_counter()
-            for tree in live:
-                members = [r for r in robots if tree_of[r.name] == tree]
-                refitted = _refit_calibration(problem, members, latest, stamp, calib_info,
-                                              observations.scenario.online)
-                fitted.update(refitted)
-                # Their noise may have changed with it.
-                odo.update({r.name: problem.odometry(r) for r in members if r.name in refitted})
-            calib_s.append(time.perf_counter() - t0)
+        replay.step(stamp, group)
+        replay.calibrate(stamp)
         if progress is not None and e % 500 == 0:
             progress(e / max(1, len(events)))
-    # Final smoothed estimate; a few extra iterations let relinearization settle.
-    smoothed_values = None
-    if live:
-        if engine.lag is None:
-            # End of the run (full iSAM2 only): the smoothed estimate re-solves the whole graph
-            # from iSAM2's estimate with every odometry edge corrected by the final calibration
-            # (edges made before the calibration converged would otherwise twist the yaw) and
-            # the online gating decisions; a few iterations, warm-started.
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(problem.settings.lm_max_iterations)
-            params.setRelativeErrorTol(1e-7)
-            live_tree = Problem({r.name: r for r in robots if tree_of[r.name] in live},
-                                problem.noise, problem.settings, problem.cameras, {},
-                                [lk for lk in problem.links if tree_of.get(lk[1]) in live])
-            graph = live_tree.graph()
-            smoothed_values = gtsam.LevenbergMarquardtOptimizer(
-                graph, engine.estimate(), params).optimize()
-        else:
-            smoothed_values = engine.estimate()
-    smoothed: dict[str, tuple[FloatArray, FloatArray | None]] = {}
-    filt: dict[str, tuple[FloatArray, FloatArray | None]] = {}
-    body_covs: dict[str, FloatArray] = {}
-    smoothed_jumps: dict[str, list[health.Relocalization]] = {}
-    if smoothed_values is not None and engine.lag is None and covariances:
-        live_robots = [r for r in robots if tree_of[r.name] in live]
-        try:
-            body_covs = marginal_covariances(graph, smoothed_values, live_robots)
-        except RuntimeError:
-            body_covs = {}
-    for r in robots:
-        if tree_of[r.name] not in live:
-            r.observable = False
-            r.reason = r.reason or "the LED observations never fixed this robot"
-            continue
-        P = latest[r.name].copy()
-        if smoothed_values is not None:
-            nodes, poses = nodes_in(smoothed_values, r)
-            P[nodes] = poses
-        C = world_covariances(P, body_covs[r.name]) if r.name in body_covs else None
-        smoothed[r.name] = (P, C)
-        F = filtered[r.name]
-        missing = ~np.all(np.isfinite(F), axis=1)
-        F[missing] = P[missing]
-        filt[r.name] = (F, None)
-        smoothed_jumps[r.name] = [health.smoothed_back(j, r.stamps_ns, P[:, :2], F[:, :2])
-                                  for j in gates.logs[r.name].history]
-    info = {"updates": len(latencies), "fixed_lag_s": fixed_lag_s or 0.0,
-            "window_poses_max": engine.window_max,
-            "calibration_refits": len(calib_s), "calibration_refit_s": float(np.sum(calib_s)),
-            "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
-            "odometry_noise": {r.name: noise_scale.estimated_noise(
-                problem.noise, r.odometry_variance_scale) for r in robots},
-            "rejected": {r.name: r.rejected for r in robots},
-            "gate": gates.counts.as_dict(),
-            "resets": {name: log.losses for name, log in gates.logs.items() if log.losses}}
-    lat = np.asarray(latencies)
-    if len(lat):
-        info.update({"latency_p50_s": float(np.median(lat)),
-                     "latency_p99_s": float(np.percentile(lat, 99))})
-    return OnlineResult(
-        Estimates("online-filtered", results_from(problem, filt, {
-            name: log.history for name, log in gates.logs.items()}), dict(info)),
-        Estimates("online", results_from(problem, smoothed, smoothed_jumps), info),
-        lat, np.asarray(update_ns, np.int64))
+    return replay.result(covariances)
+
+
+class _Replay:
+    """One online run over a log's nodes in time order: :meth:`step` feeds one node time's
+    nodes to the engine (:meth:`_node` for each node, :meth:`_update_tree` for each tree),
+    :meth:`calibrate` refits the odometry calibration every period, and :meth:`result`
+    packages the filtered and smoothed estimates at the end."""
+
+    def __init__(self, observations: Observations, fixed_lag_s: float | None) -> None:
+        self.settings = observations.scenario.online
+        self.fixed_lag_s = fixed_lag_s
+        self.problem = problem = build_problem(observations)
+        self.robots = robots = problem.active
+        # Online gating is against the odometry prediction, not the seed: re-activate all.
+        for r in robots:
+            r.leds.active = np.ones(len(r.leds), bool)
+            r.rejected = 0
+        self.engine = _Engine(fixed_lag_s)
+        self.gates = _Gates(problem)
+        self.latest: dict[str, FloatArray] = {r.name: np.full((len(r.stamps_ns), 3), np.nan)
+                                              for r in robots}
+        self.filtered = {r.name: np.full((len(r.stamps_ns), 3), np.nan) for r in robots}
+        self.tree_of = {r.name: r.root for r in robots}
+        self.places: dict[str, set] = {}  # LED positions seen by the joined robots of a tree
+        self.buffered: dict[str, _Batch] = {}  # per tree, until it is observable
+        self.pending: dict[str, _Batch] = {}  # per robot, until its tree joins it
+        self.live: set[str] = set()  # trees given to the engine
+        self.ref_of = {child: ref for ref, child, _, _ in problem.links}
+        observable = [lk for lk in problem.links
+                      if problem.robots[lk[0]].observable and problem.robots[lk[1]].observable]
+        self.link_factors: dict[str, gtsam.NonlinearFactor] = {
+            child: f for f, (_, child, _, _) in zip(problem.link_factors(), observable,
+                                                    strict=True)}
+        self.started: set[str] = set()
+        self.joined: set[str] = set()
+        self.odo = {r.name: problem.odometry(r) for r in robots}
+        self.led_rows = {r.name: _rows_by_node(r) for r in robots}
+        self.latencies: list[float] = []
+        self.update_ns: list[int] = []
+        self.robot_by_index = {r.index + 1: r.name for r in robots}
+        self.fitted: set[str] = set()  # robots whose odometry calibration has been fitted
+        self.calib_info: dict[str, FloatArray] = {}  # information of each calibration so far
+        self.calib_s: list[float] = []  # wall time of each periodic calibration refit
+        self.calib_period_ns = int(self.settings.calibration_period_s * 1e9)
+        first_ns = min(int(r.stamps_ns[0]) for r in robots) if robots else 0
+        self.next_calib = first_ns + self.calib_period_ns if robots else 0
+        self.t_ref = float(min(r.stamps_ns[0] for r in robots)) if robots else 0.0
+
+    def step(self, stamp: int, group: list[tuple[RobotNodes, int]]) -> None:
+        """The nodes ``group`` at time ``stamp``: one engine update per tree."""
+        tree_groups: dict[str, list[tuple[RobotNodes, int]]] = {}
+        for r, i in group:
+            tree_groups.setdefault(self.tree_of[r.name], []).append((r, i))
+        for tree, items in tree_groups.items():
+            batch = self.buffered.pop(tree, None) or _Batch()
+            for r, i in items:
+                self._node(batch, r, i, stamp)
+            self._update_tree(tree, batch, stamp)
+
+    def _node(self, batch: _Batch, r: RobotNodes, i: int, stamp: int) -> None:
+        """Node ``i`` of ``r``: its predicted pose, odometry edge and gated LED factors."""
+        # A robot's factors wait until its relative pose can join it to its tree (its
+        # reference has started and is joined): alone, one LED leaves it undetermined.
+        into = batch if r.name in self.joined else self.pending.setdefault(r.name, _Batch())
+        pred = _predict(self.problem, r, i, self.latest[r.name], self.odo[r.name][0])
+        edge = self._odometry_edge(r, i)
+        ok, pred = self._gate(r, i, pred)
+        if edge is not None:
+            z, s = edge
+            into.graph.add(gtsam.BetweenFactorPose2(
+                r.key(i - 1), r.key(i), gtsam.Pose2(*z), gtsam.noiseModel.Diagonal.Sigmas(s)))
+        for f in self.problem.led_factors(r, np.asarray(ok, np.int64)):
+            into.graph.add(f)
+        if ok:
+            into.sighted.append(r.key(i))
+        into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
+        into.values.insert(r.key(i), gtsam.Pose2(*pred))
+        into.stamps[r.key(i)] = (r.stamps_ns[i] - self.t_ref) * 1e-9
+        into.nodes.append((r, i))
+        self.latest[r.name][i] = pred
+        if i == 0:
+            self._start(batch, r, stamp)
+
+    def _odometry_edge(self, r: RobotNodes, i: int) -> tuple[FloatArray, FloatArray] | None:
+        """The calibrated odometry increment into node ``i`` and its sigmas (None for the
+        first node), carried into ``r``'s gate covariance."""
+        if i == 0:
+            return None
+        raw, _, sig = self.odo[r.name]
+        z = correct_increments(raw[i - 1:i], r.calibration)[0]
+        s = _calibrated_sigmas(raw[i - 1], sig[i - 1], CALIB_SIGMA_FITTED
+                               if r.name in self.fitted else CALIB_SIGMA_UNFITTED)
+        self.gates.propagate(r, z, s)
+        return z, s
+
+    def _gate(self, r: RobotNodes, i: int, pred: FloatArray) -> tuple[list[int], FloatArray]:
+        """The LED rows of node ``i`` that pass the gate at ``pred``, and the node's initial
+        value: ``pred``, or moved onto those LEDs where they re-localize ``r``."""
+        rows = self.led_rows[r.name].get(i, [])
+        ok, back = self.gates.test(r, rows, pred, int(r.stamps_ns[i])) if rows else ([], False)
+        if not back:
+            return ok, pred
+        moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
+        jump_m = float(np.hypot(*(moved - pred)[:2]))
+        self.gates.logs[r.name].relocalize(int(r.stamps_ns[i]), jump_m,
+                                           r.leds.led_world[ok[0], :2])
+        return ok, moved
+
+    def _start(self, batch: _Batch, r: RobotNodes, stamp: int) -> None:
+        """``r`` has started: the robots that can now join their tree go into ``batch`` with
+        their relative-pose factors and their waiting nodes."""
+        self.started.add(r.name)
+        for name in _join(self.started, self.joined, self.ref_of, self.link_factors):
+            if name in self.ref_of:
+                batch.graph.add(self.link_factors[name])
+            waited = self.pending.pop(name, None)
+            if waited is not None:
+                # Date the waiting poses to when they join, so that they stay in the window
+                # for the lag after that.
+                waited.stamps = dict.fromkeys(waited.stamps, (stamp - self.t_ref) * 1e-9)
+            batch.merge(waited)
+
+    def _update_tree(self, tree: str, batch: _Batch, stamp: int) -> None:
+        """Give ``batch`` to the engine once ``tree`` is observable (LEDs seen at two places),
+        else keep it for the next update; read back the new and the retired poses."""
+        self.places.setdefault(tree, set()).update(batch.places)
+        batch.places.clear()
+        if tree not in self.live and len(self.places[tree]) < 2:
+            self.buffered[tree] = batch
+            return
+        if batch.values.size() == 0:
+            return
+        if tree not in self.live:
+            # Same for a tree's first update, which may hold more than the lag's worth.
+            batch.stamps = dict.fromkeys(batch.stamps, (stamp - self.t_ref) * 1e-9)
+        self.live.add(tree)
+        t0 = time.perf_counter()
+        self.engine.update(batch.graph, batch.values, batch.stamps, batch.sighted)
+        for r, i in batch.nodes:
+            self.latest[r.name][i] = self.filtered[r.name][i] = self.engine.pose(r.key(i))
+        self.latencies.append(time.perf_counter() - t0)
+        self.update_ns.append(int(stamp))
+        for key, p in self.engine.retired:
+            self.latest[self.robot_by_index[key >> ROBOT_KEY_SHIFT]][key & NODE_MASK] = p
+        self.engine.retired.clear()
+
+    def calibrate(self, stamp: int) -> None:
+        """Once a calibration period has passed: refit the odometry calibration of every live
+        tree's robots, and their odometry edges from now on."""
+        if not self.calib_period_ns or stamp < self.next_calib:
+            return
+        self.next_calib = stamp + self.calib_period_ns
+        t0 = time.perf_counter()
+        for tree in self.live:
+            members = [r for r in self.robots if self.tree_of[r.name] == tree]
+            refitted = _refit_calibration(self.problem, members, self.latest, stamp,
+                                          self.calib_info, self.settings)
+            self.fitted.update(refitted)
+            # Their noise may have changed with it.
+            self.odo.update({r.name: self.problem.odometry(r)
+                             for r in members if r.name in refitted})
+        self.calib_s.append(time.perf_counter() - t0)
+
+    def _smoothed(self) -> tuple[gtsam.Values | None, gtsam.NonlinearFactorGraph | None]:
+        """The final smoothed estimate (None if no tree went live), and with full iSAM2 the
+        graph it re-solved."""
+        if not self.live:
+            return None, None
+        if self.engine.lag is not None:
+            return self.engine.estimate(), None
+        # End of the run (full iSAM2 only): the smoothed estimate re-solves the whole graph
+        # from iSAM2's estimate with every odometry edge corrected by the final calibration
+        # (edges made before the calibration converged would otherwise twist the yaw) and the
+        # online gating decisions; a few iterations, warm-started, let relinearization settle.
+        problem = self.problem
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(problem.settings.lm_max_iterations)
+        params.setRelativeErrorTol(1e-7)
+        live_tree = Problem({r.name: r for r in self.robots if self.tree_of[r.name] in self.live},
+                            problem.noise, problem.settings, problem.cameras, {},
+                            [lk for lk in problem.links if self.tree_of.get(lk[1]) in self.live])
+        graph = live_tree.graph()
+        return gtsam.LevenbergMarquardtOptimizer(graph, self.engine.estimate(),
+                                                 params).optimize(), graph
+
+    def result(self, covariances: bool) -> OnlineResult:
+        """The filtered and smoothed estimates of every robot (the robots of trees that never
+        went live are marked unobservable), with the run's figures in their ``info``."""
+        smoothed_values, graph = self._smoothed()
+        body_covs: dict[str, FloatArray] = {}
+        if smoothed_values is not None and graph is not None and covariances:
+            live_robots = [r for r in self.robots if self.tree_of[r.name] in self.live]
+            try:
+                body_covs = marginal_covariances(graph, smoothed_values, live_robots)
+            except RuntimeError:
+                body_covs = {}
+        smoothed: dict[str, tuple[FloatArray, FloatArray | None]] = {}
+        filt: dict[str, tuple[FloatArray, FloatArray | None]] = {}
+        smoothed_jumps: dict[str, list[health.Relocalization]] = {}
+        for r in self.robots:
+            if self.tree_of[r.name] not in self.live:
+                r.observable = False
+                r.reason = r.reason or "the LED observations never fixed this robot"
+                continue
+            P = self.latest[r.name].copy()
+            if smoothed_values is not None:
+                nodes, poses = nodes_in(smoothed_values, r)
+                P[nodes] = poses
+            C = world_covariances(P, body_covs[r.name]) if r.name in body_covs else None
+            smoothed[r.name] = (P, C)
+            F = self.filtered[r.name]
+            missing = ~np.all(np.isfinite(F), axis=1)
+            F[missing] = P[missing]
+            filt[r.name] = (F, None)
+            smoothed_jumps[r.name] = [health.smoothed_back(j, r.stamps_ns, P[:, :2], F[:, :2])
+                                      for j in self.gates.logs[r.name].history]
+        info = self._info()
+        history = {name: log.history for name, log in self.gates.logs.items()}
+        return OnlineResult(
+            Estimates("online-filtered", results_from(self.problem, filt, history), dict(info)),
+            Estimates("online", results_from(self.problem, smoothed, smoothed_jumps), info),
+            np.asarray(self.latencies), np.asarray(self.update_ns, np.int64))
+
+    def _info(self) -> dict:
+        """The run's figures: updates and their latency, the window, the calibration refits
+        and their results, the gates' decisions."""
+        robots = self.robots
+        info = {"updates": len(self.latencies), "fixed_lag_s": self.fixed_lag_s or 0.0,
+                "window_poses_max": self.engine.window_max,
+                "calibration_refits": len(self.calib_s),
+                "calibration_refit_s": float(np.sum(self.calib_s)),
+                "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
+                "odometry_noise": {r.name: noise_scale.estimated_noise(
+                    self.problem.noise, r.odometry_variance_scale) for r in robots},
+                "rejected": {r.name: r.rejected for r in robots},
+                "gate": self.gates.counts.as_dict(),
+                "resets": {name: log.losses for name, log in self.gates.logs.items()
+                           if log.losses}}
+        lat = np.asarray(self.latencies)
+        if len(lat):
+            info.update({"latency_p50_s": float(np.median(lat)),
+                         "latency_p99_s": float(np.percentile(lat, 99))})
+        return info
 
 
 @dataclass
