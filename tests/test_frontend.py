@@ -31,6 +31,7 @@ from vo_mrcl.frontend import (
     ellipse_centre_offset_px,
     find_candidates,
     fit_stripe_period,
+    lit_extent,
     match_period,
     measure_disk,
     normalized_profile,
@@ -208,7 +209,8 @@ def test_stripe_transitions_on_a_rendered_disk(small):
     img = synth(cam, [(u, v, r, 700.0, phase)], noise=0.5)
     A = img.astype(np.float32)
     prof = row_profile(row_cumsum(A), u, v, r)
-    edges = stripe_transitions(prof, 5.0, 0.5, v, r, [25.0, 14.2857], FrontEndSettings())
+    extent = lit_extent(prof, 5.0, 0.5, v, r, [25.0, 14.2857], FrontEndSettings())
+    edges = stripe_transitions(prof, extent)
     # True edges: the square wave switches every half period, in time phase + k * row_time plus
     # half the exposure (the ramp's midpoint).
     half = 0.5 / 700.0

@@ -17,16 +17,16 @@ Stages, each a function of its own so that it can be tested on small synthetic i
    is measured on its clean rows, its radius by a model of the clipped, blurred rim (the
    half-level chord of a clipped edge lies outside the rim). Disks that reach the image border
    are rejected (contract rule 8).
-3. **ID** (:func:`stripe_transitions`, :func:`decode_stripes`, :func:`fit_stripe_period`,
-   :func:`combine_decodes`): the row profile over the LED's central columns is split into lit
-   and dark runs with a low threshold (a dim stripe of a bloomed real LED still counts); each
-   run boundary inside the LED is placed where the profile crosses the mean of its two runs;
-   the edges are fitted by a line whose slope is half the stripe period ``1 / (f * row_time)``
-   rows. Independently, a sinusoid scanned over frequency is fitted to the envelope-normalized
-   profile, with a Cramer-Rao sigma (so few stripes still decode) and the chi-square of every
-   mapped LED's period. Each period is matched to the scenario's LED frequencies with a
-   tolerance and a posterior confidence; ``led_id = 0`` when two LEDs stay plausible or the
-   two decodes disagree.
+3. **ID** (:func:`lit_extent`, :func:`stripe_transitions`, :func:`decode_stripes`,
+   :func:`fit_stripe_period`, :func:`combine_decodes`): the row profile over the LED's central
+   columns is split into lit and dark runs with a low threshold (a dim stripe of a bloomed real
+   LED still counts); each run boundary inside the LED is placed where the profile crosses the
+   mean of its two runs; the edges are fitted by a line whose slope is half the stripe period
+   ``1 / (f * row_time)`` rows. Independently, a sinusoid scanned over frequency is fitted to the
+   envelope-normalized profile, with a Cramer-Rao sigma (so few stripes still decode) and the
+   chi-square of every mapped LED's period. Each period is matched to the scenario's LED
+   frequencies with a tolerance and a posterior confidence; ``led_id = 0`` when two LEDs stay
+   plausible or the two decodes disagree.
 4. **Position** (:func:`position_camera`): eqs. (1)-(5) in the contract's optical frame (x right,
    y down, z along the optical axis): the ray through the undistorted centre is scaled so that
    the point lies at the LED's known height above the camera (eq. 4 with the camera height from
@@ -667,7 +667,7 @@ def _runs(lit: np.ndarray) -> list[tuple[int, int, bool]]:
 LitExtent = tuple[list[tuple[int, int, bool]], int, int] | None
 
 
-def _lit_extent(
+def lit_extent(
     profile: np.ndarray,
     background: float,
     noise_dn: float,
@@ -716,29 +716,14 @@ def _lit_extent(
     return runs, max(top, 0), min(bottom, h)
 
 
-def stripe_transitions(
-    profile: np.ndarray,
-    background: float,
-    noise_dn: float,
-    v: float,
-    radius_px: float,
-    periods_rows: list[float],
-    settings: FrontEndSettings,
-) -> np.ndarray:
-    """Sub-row positions (ROI rows) of the stripe edges of one LED, in order.
+def stripe_transitions(profile: np.ndarray, extent: LitExtent) -> np.ndarray:
+    """Sub-row positions (ROI rows) of the stripe edges of one LED, in order, given the lit
+    and dark runs of its row ``profile`` and its ``extent`` (:func:`lit_extent`).
 
-    Rows are split into lit and dark runs (:func:`_lit_extent`); each edge is then placed where
-    the profile crosses the mean of the two runs it separates, which is unbiased for a
-    symmetric exposure ramp. Only boundaries strictly inside the LED's extent count, so the
-    disk's own top and bottom edges are never taken for stripe edges.
+    Each edge is placed where the profile crosses the mean of the two runs it separates, which
+    is unbiased for a symmetric exposure ramp. Only boundaries strictly inside the LED's extent
+    count, so the disk's own top and bottom edges are never taken for stripe edges.
     """
-    return _edges_within(profile, _lit_extent(profile, background, noise_dn, v, radius_px,
-                                              periods_rows, settings))
-
-
-def _edges_within(profile: np.ndarray,
-                  extent: LitExtent) -> np.ndarray:
-    """:func:`stripe_transitions` given the profile's lit ``extent`` (runs, top, bottom)."""
     if extent is None:
         return np.zeros(0)
     runs, top, bottom = extent
@@ -995,7 +980,7 @@ def combine_decodes(
 def stripe_rows(rows: int, v: float, radius_px: float,
                 extent: LitExtent) -> tuple[int, int]:
     """ROI rows ``[lo, hi)`` (of ``rows``) for the sinusoid fit: the disk less 1.5 rows at top
-    and bottom, or the LED's lit ``extent`` (:func:`_lit_extent`) less 2 rows at either end
+    and bottom, or the LED's lit ``extent`` (:func:`lit_extent`) less 2 rows at either end
     where that is longer (a bloom shows stripes beyond the fitted disk; the ends of either
     fade, which is not a stripe)."""
     half = max(radius_px - 1.5, 0.0)
@@ -1086,8 +1071,8 @@ def identify(
     """Stage 3 on one LED's row profile: the edge decode and the sinusoid-fit decode (on
     ``fit_profile`` if given: a wider band has less noise), combined (:func:`combine_decodes`)."""
     plist = list(periods.values())
-    extent = _lit_extent(profile, background, noise_dn, v, radius_px, plist, settings)
-    edges = _edges_within(profile, extent)
+    extent = lit_extent(profile, background, noise_dn, v, radius_px, plist, settings)
+    edges = stripe_transitions(profile, extent)
     rows = stripe_rows(profile.size, v, radius_px, extent)
     wide = profile if fit_profile is None else fit_profile
     fit = fit_stripe_period(normalized_profile(wide, background, plist), rows, periods,
