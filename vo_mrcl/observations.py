@@ -91,6 +91,22 @@ _PIXEL_COV, _POSITION_COV = slice(9, 13), slice(13, 22)
 _N_VALUES = 22
 
 
+class _Column:
+    """A named read-only view of :attr:`LedTable.values`: ``columns`` of every row."""
+
+    def __init__(self, columns: int | slice) -> None:
+        self.columns = columns
+
+    @overload
+    def __get__(self, table: None, owner: type) -> _Column: ...
+
+    @overload
+    def __get__(self, table: LedTable, owner: type) -> FloatArray: ...
+
+    def __get__(self, table: LedTable | None, owner: type) -> _Column | FloatArray:
+        return self if table is None else table.values[:, self.columns]
+
+
 class LedTable(Sequence[LedObservation]):
     """One robot's LED observations as numpy columns: a read-only sequence of
     :class:`LedObservation` built on access (~200 bytes per row instead of ~1 KB per object).
@@ -142,35 +158,13 @@ class LedTable(Sequence[LedObservation]):
         return leds if isinstance(leds, LedTable) else cls.from_observations(robot, leds)
 
     # --- named column views (N,) or (N, k) --------------------------------------------------
-    @property
-    def position_world_m(self) -> FloatArray:
-        return self.values[:, _WORLD]
-
-    @property
-    def position_camera_m(self) -> FloatArray:
-        return self.values[:, _CAMERA]
-
-    @property
-    def u(self) -> FloatArray:
-        return self.values[:, _U]
-
-    @property
-    def v(self) -> FloatArray:
-        return self.values[:, _V]
-
-    @property
-    def radius_px(self) -> FloatArray:
-        return self.values[:, _RADIUS]
-
-    @property
-    def pixel_covariance(self) -> FloatArray:
-        """(N, 4): row-major 2x2, px^2; zeros = the scenario default."""
-        return self.values[:, _PIXEL_COV]
-
-    @property
-    def position_covariance(self) -> FloatArray:
-        """(N, 9): row-major 3x3, m^2; zeros = unknown."""
-        return self.values[:, _POSITION_COV]
+    position_world_m = _Column(_WORLD)
+    position_camera_m = _Column(_CAMERA)
+    u = _Column(_U)
+    v = _Column(_V)
+    radius_px = _Column(_RADIUS)
+    pixel_covariance = _Column(_PIXEL_COV)  # (N, 4): row-major 2x2, px^2; 0 = scenario default
+    position_covariance = _Column(_POSITION_COV)  # (N, 9): row-major 3x3, m^2; 0 = unknown
 
     @property
     def nbytes(self) -> int:
@@ -640,22 +634,16 @@ class LedCounts:
 def led_count_warnings(source: str, robot: str, counts: LedCounts) -> list[str]:
     """The warnings that say how many of ``robot``'s LED observations were dropped or
     repaired, and why (undecoded ones are normal and not warned about)."""
-    topic = f"{source}: /{robot}/led"
-    out = []
-    if counts.unknown_ids:
-        out.append(f"{topic}: {counts.unknown_ids} observations have an led_id not in the "
-                   "scenario's map; they are ignored")
-    if counts.non_finite:
-        out.append(f"{topic}: {counts.non_finite} observations have neither finite pixels in "
-                   "the image nor a finite position_camera in front of the camera; they are "
-                   "ignored")
-    if counts.bad_covariance:
-        out.append(f"{topic}: {counts.bad_covariance} covariances are not finite and positive "
-                   "definite; the scenario's [noise] defaults are used")
-    if counts.map_mismatch:
-        out.append(f"{topic}: {counts.map_mismatch} observations give a position_world that "
-                   "disagrees with the map; the map is used")
-    return out
+    causes = (
+        (counts.unknown_ids, "observations have an led_id not in the scenario's map; they are "
+         "ignored"),
+        (counts.non_finite, "observations have neither finite pixels in the image nor a finite "
+         "position_camera in front of the camera; they are ignored"),
+        (counts.bad_covariance, "covariances are not finite and positive definite; the "
+         "scenario's [noise] defaults are used"),
+        (counts.map_mismatch, "observations give a position_world that disagrees with the map; "
+         "the map is used"))
+    return [f"{source}: /{robot}/led: {n} {what}" for n, what in causes if n]
 
 
 def _valid_covariance(values: tuple[float, ...], n: int) -> bool:
