@@ -128,12 +128,14 @@ LogArg = Annotated[Path, typer.Argument(help="MCAP log.")]
 ScenarioOpt = Annotated[Path | None, typer.Option(
     "--scenario", "-s", help="Scenario TOML; overrides the log's embedded scenario.toml.")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+OutLogOpt = Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")]
+OutDirOpt = Annotated[Path, typer.Option("--out", "-o", help="Output folder.")]
 
 
 @app.command()
 def simulate(
     scenario: Annotated[Path, typer.Argument(help="Scenario TOML (graphs/*.toml).")],
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    out_path: OutLogOpt,
     protocol: Annotated[str | None, typer.Option(
         help="static (the paper's 35 points x 6 captures) or moving.")] = None,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same log.")] = 0,
@@ -198,7 +200,7 @@ def info(log: LogArg) -> None:
 @app.command()
 def detect(
     log: LogArg,
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    out_path: OutLogOpt,
     scenario: ScenarioOpt = None,
     force: ForceOpt = False,
 ) -> None:
@@ -253,7 +255,7 @@ def _run_estimation(call: Callable[..., RunResult], as_json: bool) -> None:
 @app.command()
 def smooth(
     log: LogArg,
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    out_dir: OutDirOpt,
     method: MethodOpt = None,
     scenario: ScenarioOpt = None,
     force: ForceOpt = False,
@@ -311,7 +313,7 @@ def _write_map(path: Path, scenario: Scenario, estimates: list[Estimates]) -> st
 @app.command()
 def online(
     log: LogArg,
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    out_dir: OutDirOpt,
     fixed_lag: Annotated[float | None, typer.Option(
         "--fixed-lag", help="Smoothing window in seconds (default: the scenario's [online] "
         "fixed_lag_s, 60); 0 keeps the whole history.")
@@ -339,8 +341,7 @@ def online(
 
 @app.command()
 def demo(
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
-        "vo_mrcl_demo"),
+    out_dir: OutDirOpt = Path("vo_mrcl_demo"),
     force: ForceOpt = False,
     no_figures: NoFigOpt = False,
 ) -> None:
@@ -391,7 +392,7 @@ app.add_typer(convert_app, name="convert")
 def convert_bag(
     inputs: Annotated[list[Path], typer.Argument(
         help="A rosbag2 folder, or one or more ROS 1 .bag files (merged).")],
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    out_path: OutLogOpt,
     maps: Annotated[list[str] | None, typer.Option(
         "--map", metavar="/OLD=/NEW", help="Rename a topic (exact names; repeatable).")] = None,
     scenario: Annotated[Path | None, typer.Option(
@@ -420,7 +421,7 @@ def convert_bag(
 
 @convert_app.command("mrclam")
 def convert_mrclam(
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="Output MCAP log.")],
+    out_path: OutLogOpt,
     data: Annotated[Path | None, typer.Option(
         help="MRCLAM dataset folder [default: ../shared/data/mrclam6 beside the repository]")
     ] = None,
