@@ -8,18 +8,20 @@ update. A robot's factors wait until that relative pose joins it to its tree, an
 until its joined robots have seen LEDs at two places (before that the system is not
 observable); they go in with the first update that makes it so.
 
-Odometry calibration online: every ``online_calibration_period_s`` the last
+Odometry calibration online: every ``[online] calibration_period_s`` the last
 ``ONLINE_CALIB_WINDOW_S`` of estimates are re-solved as a small anchored graph and one joint
-calibration step is taken (as in batch); new edges use the new calibration, with sigmas widened
-by its uncertainty. This periodic refit is timed separately from the per-update latency (a live
-system runs it beside the filter).
+calibration step is taken (as in batch), with one step of the odometry noise scales
+(``[online] estimate_odometry_noise``); new edges use the new calibration and noise, with sigmas
+widened by the calibration's uncertainty. This periodic refit is timed separately from the
+per-update latency (the streaming estimator runs it on the second core).
 
 Outputs the estimate available right after each node's update (``online-filtered``), the
 smoothed one (``online``) and the latency of every update (``update`` plus reading the new
 poses). ``fixed_lag_s`` > 0 (the default, 60 s) bounds memory and time for unbounded runs: the
 poses older than the lag are marginalized, and a pose's smoothed estimate is its estimate when
 it leaves the window, with every observation up to the lag after it (a robot coming back from
-an excursion corrects the whole excursion). ``fixed_lag_s`` = 0 keeps the whole history in
+an excursion corrects the whole excursion; a robot's poses since its last LED sighting wait for
+its next one, up to ``MAX_HOLD_LAGS`` lags). ``fixed_lag_s`` = 0 keeps the whole history in
 iSAM2 and re-solves it at the end with the final calibration (with smoothed covariances).
 """
 

@@ -678,7 +678,7 @@ class StreamingEstimator:
     # --- odometry calibration ---------------------------------------------------------------
 
     def _maybe_refit(self, stamp_ns: int) -> None:
-        """Every ``online_calibration_period_s``, refit each live tree's odometry
+        """Every ``[online] calibration_period_s``, refit each live tree's odometry
         calibration (and noise) on its last ``ONLINE_CALIB_WINDOW_S`` of estimates. The fit
         runs in a child process on the second core while the estimator goes on, and applies
         ``REFIT_APPLY_AFTER_S`` of log time after it started (the same place in every run of
