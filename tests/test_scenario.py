@@ -545,3 +545,16 @@ def test_a_log_with_a_solver_table_embedded_still_reads(tmp_path: Path) -> None:
 def test_shipped_scenarios_load_without_warnings() -> None:
     for path in sorted(GRAPHS.glob("*.toml")):
         assert load_scenario(path).warnings == (), path
+
+
+def test_a_robots_clock_offset_reads_writes_back_and_is_checked() -> None:
+    text = MINIMAL.replace('name = "b"', 'name = "b"\nclock_offset_s = -0.25')
+    s = parse_scenario(text, source="x.toml")
+    assert s.robot("b").clock_offset_s == -0.25 and s.robot("b").clock_offset_ns == -250_000_000
+    assert s.robot("a").clock_offset_s == 0.0
+    back = parse_scenario(scenario_toml(s), source="back.toml")
+    assert back.robot("b").clock_offset_s == -0.25 and back.robot("a").clock_offset_s == 0.0
+    with pytest.raises(ScenarioError, match=r"x.toml: robots\[1\].clock_offset_s: must be a "
+                                            r"number"):
+        parse_scenario(MINIMAL.replace('name = "b"', 'name = "b"\nclock_offset_s = "1s"'),
+                       source="x.toml")

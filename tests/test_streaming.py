@@ -15,6 +15,7 @@ from vo_mrcl.estimates import Estimates, Trajectory
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.metrics import pose_errors
+from vo_mrcl.observations import collect
 from vo_mrcl.online import run_online
 from vo_mrcl.pipeline import stream_log
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
@@ -241,3 +242,50 @@ def test_log_time_off_the_header_stamps_warns_once(sim, tmp_path: Path) -> None:
     for name in ("robot1", "robot2"):
         np.testing.assert_array_equal(_traj(plain[0], name).poses, _traj(shifted[0], name).poses)
         assert len(plain[2][name]) == len(obs.ground_truth[name])
+
+
+def _clock_ahead(sc, obs, robot: str, offset_s: float):
+    """The scenario saying ``robot``'s clock runs ``offset_s`` ahead, and the records as that
+    robot would stamp them (arriving in the same order)."""
+    ahead = dataclasses.replace(sc, robots=tuple(
+        dataclasses.replace(r, clock_offset_s=offset_s) if r.name == robot else r
+        for r in sc.robots))
+    shift = round(offset_s * 1e9)
+    records = [dataclasses.replace(r, stamp_ns=r.stamp_ns + shift) if r.robot == robot else r
+               for r in replay_records(obs)]
+    return ahead, records
+
+
+def test_a_robots_clock_offset_from_the_scenario_puts_it_on_the_fleet_clock(sim) -> None:
+    # robot2's clock runs 0.8 s ahead. With [[robots]] clock_offset_s the estimator moves its
+    # stamps back: the estimates of the log without the offset. Without it, robot2's stamps
+    # push the reordering watermark ahead and robot1's messages arrive "late" and are lost.
+    sc, obs = sim
+    ahead, records = _clock_ahead(sc, obs, "robot2", 0.8)
+    a, _, _ = _run(sc, list(replay_records(obs)))
+    b, _, est = _run(ahead, records)
+    for name in ("robot1", "robot2"):
+        np.testing.assert_array_equal(_traj(a, name).stamps_ns, _traj(b, name).stamps_ns)
+        np.testing.assert_allclose(_traj(a, name).poses, _traj(b, name).poses, atol=1e-9)
+    assert est.info()["late_dropped"] == {}
+    _, _, blind = _run(sc, records)
+    assert sum(blind.info()["late_dropped"].values()) > 100
+
+
+def test_the_log_reader_puts_a_robots_sensors_on_the_fleet_clock(sim, tmp_path: Path) -> None:
+    # The same log read with robot2's clock_offset_s = 0.8: its odometry, LED and frame stamps
+    # are 0.8 s earlier, robot1's and the ground truth unchanged.
+    sc, obs = sim
+    path = _write(tmp_path / "run.mcap", obs)
+    ahead, _ = _clock_ahead(sc, obs, "robot2", 0.8)
+    with LogReader(path) as log:
+        plain = collect(log, sc)
+    with LogReader(path) as log:
+        moved = collect(log, ahead)
+    for name, shift in (("robot1", 0), ("robot2", 800_000_000)):
+        p, m = plain.robots[name], moved.robots[name]
+        np.testing.assert_array_equal(m.odometry.stamps_ns, p.odometry.stamps_ns - shift)
+        np.testing.assert_array_equal(m.leds.stamps_ns, p.leds.stamps_ns - shift)
+        np.testing.assert_array_equal(m.frame_stamps_ns, p.frame_stamps_ns - shift)
+        np.testing.assert_array_equal(moved.ground_truth[name].stamps_ns,
+                                      plain.ground_truth[name].stamps_ns)

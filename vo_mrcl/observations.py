@@ -172,6 +172,11 @@ class LedTable(Sequence[LedObservation]):
         return sum(a.nbytes for a in (self.stamps_ns, self.led_ids, self.values,
                                       self.frame_index))
 
+    def shifted(self, delta_ns: int) -> LedTable:
+        """The same rows with every stamp moved by ``delta_ns``."""
+        return LedTable(self.robot, self.stamps_ns + delta_ns, self.led_ids, self.values,
+                        self.frame_index, self.frame_ids)
+
     # --- Sequence ---------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -501,11 +506,15 @@ def _observations(reader: LogReader, scenario: Scenario, acc: dict[str, _Collect
         led_stamps = np.frombuffer(a.leds.stamps, np.int64) if a.leds else np.zeros(0, np.int64)
         leds = a.leds.table(np.argsort(led_stamps, kind="stable"))  # as sorted(key=stamp)
         a.leds = _LedColumns(name)  # the buffers go now, not at the end of collect()
+        # The robot's own sensors on the fleet's clock ([[robots]] clock_offset_s).
+        offset_ns = scenario.robot(name).clock_offset_ns
+        frames = np.unique(np.frombuffer(a.frames, np.int64)) if a.frames \
+            else np.zeros(0, np.int64)
         robots[name] = RobotObservations(
             robot=name, camera=scenario.robot(name).camera,
-            odometry=OdometryTrack(name, stamps, poses), leds=leds,
-            frame_stamps_ns=np.unique(np.frombuffer(a.frames, np.int64)) if a.frames
-            else np.zeros(0, np.int64),
+            odometry=OdometryTrack(name, stamps - offset_ns, poses),
+            leds=leds.shifted(-offset_ns) if offset_ns else leds,
+            frame_stamps_ns=frames - offset_ns,
             undecoded=a.undecoded, unknown_ids=a.unknown_ids, map_mismatch=a.map_mismatch,
             non_finite=a.non_finite, bad_covariance=a.bad_covariance)
         if a.gt_ns:

@@ -145,6 +145,13 @@ class Robot:
     name: str
     camera: Camera
     initial_relative_pose: RelativePose | None = None
+    # This robot's clock minus the fleet's (s): its odometry, LED and image stamps are moved back
+    # by it before estimation (ground truth, from an external system, is not).
+    clock_offset_s: float = 0.0
+
+    @property
+    def clock_offset_ns(self) -> int:
+        return round(self.clock_offset_s * 1e9)
 
 
 @dataclass(frozen=True)
@@ -455,7 +462,8 @@ class _Parser:
             where = f"robots[{i}]"
             if not isinstance(entry, dict):
                 raise self.fail(where, "must be a table", "write each robot as [[robots]]")
-            self.unknown(entry, {"name", "camera", "initial_relative_pose"}, where)
+            self.unknown(entry, {"name", "camera", "initial_relative_pose", "clock_offset_s"},
+                         where)
             name = self.get(entry, "name", where, str)
             if not name or "/" in name or name.strip() != name:
                 raise self.fail(_join(where, "name"), f"invalid robot name {name!r}",
@@ -470,7 +478,10 @@ class _Parser:
             if "initial_relative_pose" in entry:
                 rel = self.relative_pose(entry["initial_relative_pose"],
                                          f"{where}.initial_relative_pose")
-            robots.append(Robot(name=name, camera=camera, initial_relative_pose=rel))
+            offset = (self.get(entry, "clock_offset_s", where, float)
+                      if "clock_offset_s" in entry else 0.0)
+            robots.append(Robot(name=name, camera=camera, initial_relative_pose=rel,
+                                clock_offset_s=offset))
         self.check_links(robots)
 
         return Scenario(
@@ -601,6 +612,8 @@ def scenario_toml(scenario: Scenario, header: str = "") -> str:
         lines.append("")
     for robot in scenario.robots:
         lines += ["[[robots]]", f"name = {_toml_value(robot.name)}"]
+        if robot.clock_offset_s:
+            lines.append(f"clock_offset_s = {robot.clock_offset_s!r}")
         if robot.camera != default:
             lines += ["[robots.camera]", *_camera_lines(robot.camera, "robots.camera")]
         rel = robot.initial_relative_pose

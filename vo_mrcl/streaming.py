@@ -178,7 +178,9 @@ class StreamingEstimator:
         self.scenario = scenario
         self.fixed_lag_s = scenario.online.fixed_lag_s if fixed_lag_s is None else fixed_lag_s
         self.max_latency_ns = round(max_latency_s * 1e9)
-        self.clock_offsets_ns = {k: round(v * 1e9) for k, v in (clock_offsets_s or {}).items()}
+        # Each robot's clock minus the fleet's ([[robots]] clock_offset_s, or the argument).
+        self.clock_offsets_ns = {r.name: r.clock_offset_ns for r in scenario.robots} | {
+            k: round(v * 1e9) for k, v in (clock_offsets_s or {}).items()}
         self.detector = detector
         self.step_ns = round(1e9 / scenario.graph.node_rate_hz)
         self.problem = _shell_problem(scenario)
