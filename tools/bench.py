@@ -2,6 +2,7 @@
 an all-C++ graph and scaling in the number of robots, in one run, with the machine in the output.
 
     python tools/bench.py [--out bench_out] [--quick] [--repeat N] [--cache DIR]
+        [--results docs/results.md]
 
 Logs are regenerated every run (seeded) with vo_mrcl.simulate from the recipes of
 ``datasets/regenerate.sh bench`` (paper static, moving 60 s, dropout 30 % 120 s, large room with
@@ -21,7 +22,8 @@ LM solve of the same problem built from GTSAM's built-in factors only (tools/ben
 first-vs-last-minute trend; real-time factor = log duration / processing time; peak RSS
 (``resource.getrusage``, the process's high-water mark after each stage); scaling in robots
 (2, 5, 10, 20) at a fixed duration. Timings are medians of ``--repeat`` runs (default 3; 1 with
---quick). Writes OUT/bench.json and OUT/bench.md and prints the Markdown.
+--quick). Writes OUT/bench.json and OUT/bench.md and prints the Markdown; ``--results FILE``
+also puts it into FILE's block between the ``RESULTS_BEGIN`` and ``RESULTS_END`` lines.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from vo_mrcl import observation_sim as gs  # noqa: E402
 from vo_mrcl.batch import smooth_graph  # noqa: E402
 from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
 from vo_mrcl.ekf import run_ekf  # noqa: E402
+from vo_mrcl.estimates import write_text_atomic  # noqa: E402
 from vo_mrcl.observations import Observations  # noqa: E402
 from vo_mrcl.online import run_online  # noqa: E402
 from vo_mrcl.scenario import load_scenario  # noqa: E402
@@ -177,7 +180,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep and reuse the simulated logs here (default: regenerate in tmp)")
     ap.add_argument("--quick", action="store_true", help="short logs, fewer sizes (< 3 min)")
     ap.add_argument("--repeat", type=int, default=None, help="timing repeats (median)")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="also put the tables into this file's bench.py block "
+                         "(docs/results.md)")
     args = ap.parse_args(argv)
+    if args.results is not None:
+        replace_results(args.results, None)  # check the block is there before the long run
     repeat = args.repeat or (1 if args.quick else 3)
     quick = args.quick
     t_all = time.perf_counter()
@@ -301,7 +309,35 @@ def main(argv: list[str] | None = None) -> int:
     write_results(args.out, "bench", R, md)
     print(md)
     log(f"wrote {args.out}/bench.json and .md")
+    if args.results is not None:
+        replace_results(args.results, md)
+        log(f"wrote the tables into {args.results}")
     return 0
+
+
+RESULTS_BEGIN = "<!-- tools/bench.py --results: begin -->"
+RESULTS_END = "<!-- tools/bench.py --results: end -->"
+
+
+def replace_results(path: Path, markdown: str | None) -> None:
+    """Put ``markdown`` (its headings two levels down) between the ``RESULTS_BEGIN`` and
+    ``RESULTS_END`` lines of ``path``, atomically, the rest unchanged; None only checks that
+    the block is there. Exits with one line naming the file where it is not."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise SystemExit(f"{path}: cannot read it ({err.strerror}); give the results file, "
+                         "e.g. docs/results.md") from err
+    begin, end = text.find(RESULTS_BEGIN), text.find(RESULTS_END)
+    if begin < 0 or end < begin:
+        raise SystemExit(f"{path}: no bench.py block; add the lines {RESULTS_BEGIN!r} and "
+                         f"{RESULTS_END!r} where the tables go")
+    if markdown is None:
+        return
+    body = "\n".join("##" + line if line.startswith("#") else line
+                     for line in markdown.strip().splitlines())
+    write_text_atomic(path, text[:begin + len(RESULTS_BEGIN)] + "\n\n" + body + "\n\n"
+                      + text[end:])
 
 
 def _f(v, fmt: str = ".2f") -> str:
