@@ -13,7 +13,8 @@ import synth_estimates as synth
 from shared import process_gone
 
 from vo_mrcl.figure_worker import FigureWorker
-from vo_mrcl.report import FIGURES, Report, build_report, write_figures
+from vo_mrcl.plots import FIGURES, write_figures
+from vo_mrcl.report import Report, build_report
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="the worker needs os.fork")
 

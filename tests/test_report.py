@@ -13,16 +13,19 @@ import synth_estimates as synth
 
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.metrics import error_stats, pose_errors, rest_intervals
-from vo_mrcl.report import (
-    REPORT_COLUMNS,
-    build_report,
+from vo_mrcl.plots import (
     plot_error_distribution,
     plot_error_over_time,
     plot_trajectories,
+    stop_means,
+    write_figures,
+)
+from vo_mrcl.report import (
+    REPORT_COLUMNS,
+    build_report,
     report_table,
     report_to_json,
     rest_points_table,
-    write_figures,
 )
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -145,6 +148,30 @@ def test_static_protocol_gets_rest_points() -> None:
     assert len(data["methods"][0]["rest_points"]["robot1"]) == 3
     assert build_report(Estimates("closed-form", robots), truth, static=False).protocol == (
         "moving")
+
+
+def test_static_figure_joins_each_stop_to_the_mean_of_its_estimates(tmp_path: Path) -> None:
+    # Estimates at each of three stops, off by a known offset per stop: the mean drawn against
+    # each true point is that point plus its offset; the figure is drawn.
+    points = np.array([[0.5, 1.0], [1.5, 1.2], [2.0, 0.5]])
+    offsets = np.array([[0.03, 0.0], [0.0, -0.02], [-0.01, 0.01]])
+    tr = synth.static_truth(points, captures=2, robot="robot1")
+    spans = rest_intervals(tr)
+    at_rest = np.flatnonzero(np.any((tr.stamps_ns[:, None] >= spans[:, 0])
+                                    & (tr.stamps_ns[:, None] <= spans[:, 1]), axis=1))[::25]
+    stop = np.argmin(np.linalg.norm(tr.poses[at_rest, None, :2] - points[None], axis=2), axis=1)
+    poses = tr.poses[at_rest].copy()
+    poses[:, :2] += offsets[stop]
+    est = Estimates("graph", {"robot1": RobotResult(Trajectory("robot1", tr.stamps_ns[at_rest],
+                                                               poses))})
+    report = build_report(est, {"robot1": tr}, synth.scenario())
+    stops = report.methods[0].rest_points["robot1"]
+    true_xy, mean_xy = stop_means(stops, est.robots["robot1"].trajectory)
+    order = np.argmin(np.linalg.norm(true_xy[:, None] - points[None], axis=2), axis=1)
+    np.testing.assert_allclose(true_xy, points[order], atol=5e-4)  # the truth jitters 0.5 mm
+    np.testing.assert_allclose(mean_xy - true_xy, offsets[order], atol=5e-4)
+    path = plot_trajectories(report, tmp_path / "t.png")
+    assert path.read_bytes()[:8] == PNG_MAGIC
 
 
 def test_bad_arguments(moving: tuple) -> None:

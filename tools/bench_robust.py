@@ -131,7 +131,8 @@ def stage_times(path: Path) -> dict[str, float]:
     system is made (``covariances`` is what they add after it) and the figures are drawn by a
     worker while the other outputs are written; here the figures are drawn after them."""
     from vo_mrcl.outputs import write_output_dir
-    from vo_mrcl.report import build_report, write_figures
+    from vo_mrcl.plots import write_figures
+    from vo_mrcl.report import build_report
 
     t = time.perf_counter()
     subprocess.run([sys.executable, "-c", "import vo_mrcl.cli, vo_mrcl.batch, vo_mrcl.outputs"],

@@ -3,7 +3,7 @@
 Drawing the PNGs (matplotlib's import included) takes about as long as everything else a batch
 job writes after its estimate, and the machine has a second core. A :class:`FigureWorker` forks
 when the job starts and imports matplotlib while the job reads and estimates; it is then given
-the one report, draws its figures (:func:`vo_mrcl.report.write_figures`) while the job writes
+the one report, draws its figures (:func:`vo_mrcl.plots.write_figures`) while the job writes
 the other files, and sends back their paths or its error, which :meth:`FigureWorker.result`
 raises again in the job. The files are the ones the job would have drawn itself, and it draws
 them itself where ``os.fork`` is missing or the worker is gone.
@@ -17,7 +17,8 @@ import threading
 from pathlib import Path
 
 from vo_mrcl.forked import end_child, exit_child, receive, reply_of, send, start_child
-from vo_mrcl.report import Report, write_figures
+from vo_mrcl.plots import write_figures
+from vo_mrcl.report import Report
 
 
 def _warm_up() -> None:

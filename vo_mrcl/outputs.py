@@ -54,7 +54,8 @@ from vo_mrcl.figure_worker import FigureWorker
 from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.metrics import pose_errors, spread_sample
-from vo_mrcl.report import Report, build_report, report_to_json, write_figures
+from vo_mrcl.plots import write_figures
+from vo_mrcl.report import Report, build_report, report_to_json
 from vo_mrcl.scenario import Scenario, parse_scenario
 from vo_mrcl.settings import SECTIONS
 
