@@ -65,3 +65,23 @@ def test_close_ends_a_running_child() -> None:
     assert process_gone(pid)
     assert time.perf_counter() - t < 5.0
     job.close()
+
+
+def test_a_child_gone_without_a_reply_raises_when_not_rerun_here() -> None:
+    killed = Forked(_slow_pid, 5.0)
+    pid = killed._pid
+    os.kill(pid, signal.SIGKILL)
+    with pytest.raises(ChildProcessError, match="ended without a reply"):
+        killed.result(rerun=False)
+    assert process_gone(pid)
+
+
+def test_a_child_that_does_not_answer_in_time_is_ended() -> None:
+    job = Forked(_slow_pid, 30.0)
+    pid = job._pid
+    t = time.perf_counter()
+    with pytest.raises(TimeoutError, match=r"within 0\.2 s"):
+        job.result(timeout_s=0.2)
+    assert time.perf_counter() - t < 5.0
+    assert process_gone(pid)
+    assert Forked(_slow_pid, 0.0).result(timeout_s=10.0) != os.getpid()

@@ -103,18 +103,22 @@ class Forked(Generic[T]):
             os.close(write)
             self._pid, self._replies = pid, read
 
-    def result(self, timeout_s: float | None = None) -> T:
+    def result(self, timeout_s: float | None = None, rerun: bool = True) -> T:
         """What the function returned; raises what it raised. A child that has not replied
-        within ``timeout_s`` is ended and :class:`TimeoutError` raised."""
+        within ``timeout_s`` is ended and :class:`TimeoutError` raised; one gone without a
+        reply has the function run here, or with ``rerun`` False raises
+        :class:`ChildProcessError`."""
         reply = None
-        if self._pid is not None:
-            if timeout_s is not None and not select.select([self._replies], [], [],
-                                                           timeout_s)[0]:
+        forked = self._pid is not None
+        if forked:
+            if timeout_s is not None and not _readable(self._replies, timeout_s):
                 self.close()
                 raise TimeoutError(f"no reply from the child within {timeout_s:g} s")
             reply = receive(self._replies)
             self.close(finished=reply is not None)
         if reply is None:
+            if forked and not rerun:
+                raise ChildProcessError("the child ended without a reply")
             fn, args = self._call
             return fn(*args)
         status, value = reply
@@ -129,6 +133,13 @@ class Forked(Generic[T]):
         pid, self._pid = self._pid, None
         os.close(self._replies)
         end_child(pid, finished)
+
+
+def _readable(fd: int, timeout_s: float) -> bool:
+    """Whether ``fd`` has data (or its end) within ``timeout_s`` (poll: no limit on the fd)."""
+    poller = select.poll()
+    poller.register(fd, select.POLLIN | select.POLLHUP)
+    return bool(poller.poll(max(0, round(timeout_s * 1000))))
 
 
 def _serve(replies: int, fn: Callable[..., Any], args: tuple) -> None:

@@ -154,11 +154,12 @@ def plot_trajectories(report: Report, path: str | Path, ellipse_interval_s: floa
 
 
 def _during(p: RestPoint, traj: Trajectory) -> np.ndarray:
-    """Which estimates of ``traj`` (N,) were made during the visits of stop ``p``."""
+    """Which estimates of ``traj`` (N,) were made during the visits of stop ``p`` (finite
+    ones)."""
     inside = np.zeros(len(traj), bool)
     for a, b in p.intervals_ns:
         inside |= (traj.stamps_ns >= a) & (traj.stamps_ns <= b)
-    return inside
+    return inside & np.all(np.isfinite(traj.poses[:, :2]), axis=1)
 
 
 def at_stops(stops: list[RestPoint], traj: Trajectory) -> Trajectory:

@@ -702,13 +702,14 @@ class StreamingEstimator:
         self._refit = (stamp_ns + round(REFIT_APPLY_AFTER_S * 1e9), job)
 
     def _apply_refit(self) -> None:
-        """The pending refit's calibrations, noise scales and information, into the robots
-        (a refit whose child did not answer within ``REFIT_TIMEOUT_S`` is skipped, counted)."""
+        """The pending refit's calibrations, noise scales and information, into the robots. A
+        refit that failed, whose child died or did not answer within ``REFIT_TIMEOUT_S`` is
+        skipped and counted (``calibration_refits_skipped``)."""
         assert self._refit is not None
         job, self._refit = self._refit[1], None
         try:
-            results, seconds = job.result(timeout_s=REFIT_TIMEOUT_S)
-        except TimeoutError:
+            results, seconds = job.result(timeout_s=REFIT_TIMEOUT_S, rerun=False)
+        except Exception:  # the calibration is a refinement: a failed refit keeps it
             self.refits_skipped += 1
             return
         for name, calibration, scale, info in results:
@@ -884,13 +885,16 @@ def feed(estimator: StreamingEstimator, records: Iterable[object]) -> None:
 
 def replay_records(observations: Observations) -> Iterator[Odometry | LedObservation]:
     """The odometry and LED observations of ``observations`` as records in stamp order (LEDs
-    first at equal stamps), as a robot would have published them."""
+    first at equal stamps), as a robot would have published them: on its own clock (the
+    observations are on the fleet's, ``[[robots]] clock_offset_s`` is added back)."""
     def of(name: str) -> Iterator[tuple[int, int, Odometry | LedObservation]]:
         ro = observations.robots[name]
-        odo = ((int(t), 1, Odometry(name, int(t), float(x), float(y), float(yaw)))
+        off = observations.scenario.robot(name).clock_offset_ns
+        odo = ((int(t), 1, Odometry(name, int(t) + off, float(x), float(y), float(yaw)))
                for t, (x, y, yaw) in zip(ro.odometry.stamps_ns, ro.odometry.poses.tolist(),
                                          strict=True))
-        leds = ((obs.stamp_ns, 0, obs) for obs in ro.leds)
+        leds = ((obs.stamp_ns, 0, _restamped(obs, obs.stamp_ns + off) if off else obs)
+                for obs in ro.leds)
         return heapq.merge(leds, odo, key=lambda item: (item[0], item[1]))
 
     streams = [of(name) for name in observations.robots]
