@@ -291,14 +291,7 @@ def test_the_log_reader_puts_a_robots_sensors_on_the_fleet_clock(sim, tmp_path: 
                                       plain.ground_truth[name].stamps_ns)
     # Replayed, those observations go back on robot2's clock and the estimator takes the
     # offset off once: its nodes are 0.8 s earlier, and nothing arrives late.
-    est = StreamingEstimator(ahead, fixed_lag_s=LAG_S)
-    rec = OnlineRecorder(est)
-    for r in replay_records(moved):
-        est.add(r)
-        rec.take(est.take_outputs())
-    est.finish()
-    rec.take(est.take_outputs())
-    smoothed, _ = rec.estimates()
+    smoothed, _, est = _run(ahead, list(replay_records(moved)))
     assert est.info()["late_dropped"] == {}
     a, _, _ = _run(sc, list(replay_records(plain)))
     np.testing.assert_array_equal(_traj(smoothed, "robot2").stamps_ns,

@@ -589,14 +589,20 @@ class Problem:
                         ) -> FloatArray:
         """Predicted measurements (M, 2) of LED ``rows`` from ``poses`` (M, 3), one per row:
         pixels (kind 0) or normalized coordinates (kind 1), vectorized."""
-        m = r.leds
         cam = self.cameras[r.name]
-        T = cam.T_base_camera
+        _, pc = self._leds_in_base_and_camera(r, poses, rows)
+        return np.where((r.leds.kind[rows] == 0)[:, None], cam.project(pc),
+                        pc[:, :2] / pc[:, 2:3])
+
+    def _leds_in_base_and_camera(self, r: RobotNodes, poses: FloatArray,
+                                 rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+        """LED ``rows`` in the base frame (M, 3) and in the camera's optical frame (M, 3) from
+        ``poses`` (M, 3): :func:`factors.led_in_camera`, vectorized."""
+        T = self.cameras[r.name].T_base_camera
         c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        d = m.led_world[rows] - np.c_[poses[:, :2], np.zeros(len(rows))]
+        d = r.leds.led_world[rows] - np.c_[poses[:, :2], np.zeros(len(rows))]
         pb = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
-        pc = (pb - T[:3, 3]) @ T[:3, :3]
-        return np.where((m.kind[rows] == 0)[:, None], cam.project(pc), pc[:, :2] / pc[:, 2:3])
+        return pb, (pb - T[:3, 3]) @ T[:3, :3]
 
     def led_jacobians(self, r: RobotNodes, poses: FloatArray, rows: NDArray[np.int64]
                       ) -> FloatArray:
@@ -604,17 +610,14 @@ class Problem:
         (GTSAM's x' = x Exp(delta)), analytic and vectorized: the chain of
         :func:`factors.project_led` (eqs. 1-5) for pixels, of its first two links for
         normalized coordinates."""
-        m = r.leds
         cam = self.cameras[r.name]
-        T = cam.T_base_camera
-        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        d = m.led_world[rows] - np.c_[poses[:, :2], np.zeros(len(rows))]
-        bx, by = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-        pc = (np.stack([bx, by, d[:, 2]], -1) - T[:3, 3]) @ T[:3, :3]
+        pb, pc = self._leds_in_base_and_camera(r, poses, rows)
         dpb = np.zeros((len(rows), 3, 3))  # the LED in the base frame (factors.led_in_camera)
         dpb[:, 0, 0] = dpb[:, 1, 1] = -1.0
-        dpb[:, 0, 2], dpb[:, 1, 2] = by, -bx
-        Hc = np.einsum("ji,mjk->mik", T[:3, :3], dpb)
+        dpb[:, 0, 2], dpb[:, 1, 2] = pb[:, 1], -pb[:, 0]
+        Hc = np.einsum("ji,mjk->mik", cam.T_base_camera[:3, :3], dpb)
+        # factors.normalized_from_camera's Jacobian, without its refusal of points behind the
+        # camera: a gate tests whatever a wild prediction gives.
         X, Y, Z = pc[:, 0], pc[:, 1], pc[:, 2]
         Jn = np.zeros((len(rows), 2, 3))
         Jn[:, 0, 0] = Jn[:, 1, 1] = 1.0 / Z
@@ -622,7 +625,7 @@ class Problem:
         Hn = Jn @ Hc
         _, Jd = factors.distort_with_jacobian(np.stack([X / Z, Y / Z], -1), cam.distortion)
         Hp = np.array([cam.fx, cam.fy])[None, :, None] * (Jd @ Hn)
-        return np.where((m.kind[rows] == 0)[:, None, None], Hp, Hn)
+        return np.where((r.leds.kind[rows] == 0)[:, None, None], Hp, Hn)
 
     def whitened_residuals(self, r: RobotNodes, poses: FloatArray) -> FloatArray:
         """Mahalanobis norm (M,) of every LED measurement's error at ``poses`` (vectorized)."""

@@ -173,14 +173,12 @@ class StreamingEstimator:
 
     def __init__(self, scenario: Scenario, *, fixed_lag_s: float | None = None,
                  max_latency_s: float = DEFAULT_MAX_LATENCY_S,
-                 clock_offsets_s: Mapping[str, float] | None = None,
                  detector: Detector | None = None) -> None:
         self.scenario = scenario
         self.fixed_lag_s = scenario.online.fixed_lag_s if fixed_lag_s is None else fixed_lag_s
         self.max_latency_ns = round(max_latency_s * 1e9)
-        # Each robot's clock minus the fleet's ([[robots]] clock_offset_s, or the argument).
-        self.clock_offsets_ns = {r.name: r.clock_offset_ns for r in scenario.robots} | {
-            k: round(v * 1e9) for k, v in (clock_offsets_s or {}).items()}
+        # Each robot's clock minus the fleet's ([[robots]] clock_offset_s).
+        self.clock_offsets_ns = {r.name: r.clock_offset_ns for r in scenario.robots}
         self.detector = detector
         self.step_ns = round(1e9 / scenario.graph.node_rate_hz)
         self.problem = _shell_problem(scenario)
