@@ -14,15 +14,21 @@ from vo_mrcl import observation_sim as gs
 from vo_mrcl.batch import _lm, seeded_problem, smooth_graph
 from vo_mrcl.factors import ODOMETRY_COMPONENTS, odometry_variances
 from vo_mrcl.geometry import compose_increments, se2_between
+from vo_mrcl.graph import build_problem
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.noise_scale import (
     KERNEL_WIDTH_RANGE,
+    LEG_SAMPLE,
     MIN_FACTORS,
+    MIN_LEG_TRAVEL_M,
+    MOVED_M_PER_RAD,
     huber_width,
     joint_marginals,
     led_contamination,
     leg_covariances,
+    odometry_legs,
     robust_scale,
+    travel_overlap,
 )
 from vo_mrcl.observations import Observations
 from vo_mrcl.scenario import NoiseSettings, with_settings
@@ -94,10 +100,28 @@ def test_legs_carry_the_increment_noise_to_their_end() -> None:
         for z in noisy:
             end = end.compose(z)
         samples.append(gtsam.Pose2.Logmap(gtsam.Pose2(*motion).between(end)))
-    legs = leg_covariances(chain, terms, np.zeros(len(inc), np.int64),
-                           np.array([len(inc)]), 1).sum(0)[0]
+    legs = leg_covariances(chain, terms, np.array([0]), np.array([len(inc)])).sum(0)[0]
     np.testing.assert_allclose(np.cov(np.array(samples).T), legs, rtol=0.1,
                                atol=0.05 * np.sqrt(np.outer(np.diag(legs), np.diag(legs))).max())
+
+
+def test_overlapping_legs_each_get_the_covariance_they_would_get_alone() -> None:
+    rng = np.random.default_rng(2)
+    inc = np.c_[rng.uniform(0.0, 0.05, 30), np.zeros(30), rng.uniform(-0.2, 0.2, 30)]
+    terms = odometry_variances(np.hypot(inc[:, 0], inc[:, 1]), inc[:, 2], NoiseSettings())
+    chain = compose_increments(inc)
+    start, end = np.array([0, 5, 12]), np.array([20, 25, 30])
+    together = leg_covariances(chain, terms, start, end)
+    for k, (a, b) in enumerate(zip(start, end, strict=True)):
+        alone = leg_covariances(chain[a:], terms[:, a:], np.array([0]), np.array([b - a]))
+        np.testing.assert_allclose(together[:, k], alone[:, 0], rtol=1e-12, atol=1e-18)
+
+
+@pytest.mark.parametrize("lo, hi, overlap", [([0, 1, 5], [1, 2, 6], 1.0),
+                                             ([0, 1, 2], [2, 3, 4], 1.5),
+                                             ([0, 0], [4, 4], 2.0)])
+def test_overlap_is_summed_travel_over_covered_travel(lo: list, hi: list, overlap: float) -> None:
+    assert travel_overlap(np.array(lo, float), np.array(hi, float)) == pytest.approx(overlap)
 
 
 def _true_variances(obs: Observations, wheel_noise: float) -> tuple[float, float]:
@@ -139,6 +163,48 @@ def test_odometry_noise_is_estimated_from_a_wrong_model(claimed: float) -> None:
         # interpolation of odometry at the camera times adds, and trades with the scale term).
         assert 0.5 < y2 / true_y2 < 1.7, (name, y2 / true_y2)
         assert 0.25 < d2 / true_d2 < 4.0, (name, d2 / true_d2)
+
+
+def test_distance_noise_from_legs_longer_than_a_camera_frame() -> None:
+    # Logs long enough for LEG_SAMPLE legs of MIN_LEG_TRAVEL_M: the distance random walk comes
+    # out near the wheels' (from legs between consecutive camera frames it came out 2.4-4.8x
+    # the true variance on these logs, a median of 3), the yaw random walk stays right.
+    sc = gs.scenario(2)
+    w = 0.004
+    distance, yaw = [], []
+    for seed in (6, 7, 8):
+        obs = gs.simulate(sc, gs.moving_paths(2, 150.0, seed=seed), seed=seed, wheel_noise=w)
+        n = sc.noise
+        wrong = dataclasses.replace(n, **{f: getattr(n, f) * 3.0 for f in ODOMETRY_COMPONENTS})
+        est = smooth_graph(dataclasses.replace(obs, scenario=dataclasses.replace(sc, noise=wrong)),
+                           covariances=False)
+        for name in obs.robots:
+            one = dataclasses.replace(obs, ground_truth={name: obs.ground_truth[name]})
+            true_d2, true_y2 = _true_variances(one, w)
+            fitted = dataclasses.replace(wrong, **est.info["odometry_noise"][name])
+            d2, y2 = _model_variances(obs, fitted, name)
+            distance.append(d2 / true_d2)
+            yaw.append(y2 / true_y2)
+    assert 0.7 < np.median(distance) < 1.6, distance
+    assert all(0.5 < d < 3.5 for d in distance), distance
+    assert all(0.4 < y < 1.7 for y in yaw), yaw
+
+
+def test_legs_span_the_minimum_travel_where_the_log_allows_it() -> None:
+    # 150 s of motion: every leg travels at least MIN_LEG_TRAVEL_M; 20 s: consecutive frames.
+    sc = gs.scenario(2)
+    for seconds, long_legs in ((150.0, True), (20.0, False)):
+        obs = gs.simulate(sc, gs.moving_paths(2, seconds, seed=6), seed=6, wheel_noise=0.004)
+        problem = build_problem(obs)
+        r = problem.robots["robot1"]
+        legs = odometry_legs(problem, r)
+        raw = problem.odometry(r)[0]
+        travel = np.concatenate([[0.0], np.cumsum(np.hypot(raw[:, 0], raw[:, 1])
+                                                  + MOVED_M_PER_RAD * np.abs(raw[:, 2]))])
+        spans = travel[legs.end] - travel[legs.start]
+        assert len(spans) == LEG_SAMPLE if long_legs else len(spans) > MIN_FACTORS
+        assert (spans.min() >= MIN_LEG_TRAVEL_M) == long_legs, spans.min()
+        assert 1.0 <= legs.overlap < 1.2, legs.overlap
 
 
 def test_estimated_odometry_noise_improves_the_estimate() -> None:

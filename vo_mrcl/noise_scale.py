@@ -2,11 +2,12 @@
 
 Odometry (applied): each robot's odometry noise is the [noise] random walk in four components
 (distance, sideways, yaw per metre, yaw per turn: ``factors.ODOMETRY_COMPONENTS``). Between two
-nodes with an LED the odometry is one leg; its residual at the solution, with the share of it
-the estimate absorbed (the joint marginal of the leg's two poses), gives each component's
-variance scale by restricted maximum likelihood (:func:`odometry_variance_scales`, one
-Fisher-scoring step per round of the batch solve). A wrong [noise] misweights odometry against
-the LEDs (e.g. yaw drift trusted 2x too much while distance is trusted 7x too little).
+nodes with an LED, at least ``MIN_LEG_TRAVEL_M`` apart, the odometry is one leg; its residual
+at the solution, with the share of it the estimate absorbed (the joint marginal of the leg's
+two poses), gives each component's variance scale by restricted maximum likelihood
+(:func:`odometry_variance_scales`, one Fisher-scoring step per round of the batch solve). A
+wrong [noise] misweights odometry against the LEDs (e.g. yaw drift trusted 2x too much while
+distance is trusted 7x too little).
 
 LEDs (reported): a factor with whitened residual r (m dof) and leverage h = tr(A Sigma A^T) has
 E|r|^2 = s^2 (m - h) when the true noise is s times the modelled one: s^2 = sum |r|^2 /
@@ -41,6 +42,17 @@ LED_SAMPLE = 400
 LEG_SAMPLE = 200
 MOVED_M = 1e-3  # a leg with less travel (distance + MOVED_M_PER_RAD * turn) is a stop
 MOVED_M_PER_RAD = 0.1
+# Legs span at least this much travel where the robot travelled enough for LEG_SAMPLE of them.
+# Between two camera frames (1-2 cm) the along-track residual is mostly the odometry floor and
+# the poses' LED error: the distance noise estimated from such legs stayed at 3-4x the truth on
+# the 20-minute robustness logs (0.005 against 0.0015 m per sqrt(m)); from 0.1 m legs it came
+# within 25 %. A shorter log keeps every leg it has (one per camera frame): there the spread of
+# the estimate outweighs that bias.
+MIN_LEG_TRAVEL_M = 0.1
+# A round lowers a variance scale by at most this factor: a scoring step from far above the
+# truth overshoots below it (0.066 -> 0.0016 against 0.02 on the 2-robot robustness log). A
+# step up is taken whole: an odometry the model underrates must be free to grow at once.
+MAX_SCALE_DROP = 10.0
 MAX_RELATIVE_ERROR = 1.0  # an odometry component less well determined than this keeps its scale
 # Components estimated (of factors.ODOMETRY_COMPONENTS): not the sideways one, which for a
 # differential drive is the heading change within an increment (geometry, not a random walk);
@@ -106,50 +118,76 @@ def led_scale(problem: Problem, r: RobotNodes, values: gtsam.Values, covs_body: 
 
 @dataclass(frozen=True)
 class Legs:
-    """A robot's odometry between consecutive nodes with an active LED measurement, composed:
-    the nodes each leg joins, ``start`` and ``end`` (L,), its motion (L, 3) and the covariance
-    of that motion per variance term of :func:`factors.odometry_variances` (5, L, 3, 3), at unit
-    scales (the floors first)."""
+    """A robot's odometry between two nodes with an active LED measurement, composed: the
+    nodes each leg joins, ``start`` and ``end`` (L,), its motion (L, 3), the covariance of that
+    motion per variance term of :func:`factors.odometry_variances` (5, L, 3, 3) at unit scales
+    (the floors first), and ``overlap``: the legs' summed travel over the travel they cover
+    (1 when they are disjoint; overlapping legs share errors, so count as fewer)."""
 
     start: NDArray[np.int64]
     end: NDArray[np.int64]
     motion: FloatArray
     terms: FloatArray
+    overlap: float = 1.0
 
 
-def leg_covariances(chain: FloatArray, terms: FloatArray, leg_of: NDArray[np.int64],
-                    end: NDArray[np.int64], legs: int) -> FloatArray:
-    """Covariances (5, legs, 3, 3) at their ends of legs along the composed increments
-    ``chain`` (K+1, 3) with variance ``terms`` (5, K, 3), each increment carried to its leg's
-    end by its adjoint; ``leg_of`` (K,) is each increment's leg (-1: none), ``end`` (legs,)
-    each leg's last node."""
-    idx = np.flatnonzero(leg_of >= 0)
-    Ad = se2_adjoint(se2_between(chain[end[leg_of[idx]]], chain[idx + 1]))
-    cov = np.zeros((len(terms), legs, 3, 3))
+def leg_covariances(chain: FloatArray, terms: FloatArray, start: NDArray[np.int64],
+                    end: NDArray[np.int64]) -> FloatArray:
+    """Covariances (5, L, 3, 3) at their ends of the legs from nodes ``start`` to ``end`` (L,)
+    along the composed increments ``chain`` (K+1, 3) with variance ``terms`` (5, K, 3), each
+    increment carried to its leg's end by its adjoint."""
+    lengths = end - start
+    leg = np.repeat(np.arange(len(start)), lengths)
+    idx = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths, lengths) \
+        + np.repeat(start, lengths)
+    Ad = se2_adjoint(se2_between(chain[end[leg]], chain[idx + 1]))
+    cov = np.zeros((len(terms), len(start), 3, 3))
     for t in range(len(terms)):
-        np.add.at(cov[t], leg_of[idx], np.einsum("kij,kj,klj->kil", Ad, terms[t, idx], Ad))
+        np.add.at(cov[t], leg, np.einsum("kij,kj,klj->kil", Ad, terms[t, idx], Ad))
     return cov
 
 
 def odometry_legs(problem: Problem, r: RobotNodes, at_most: int = LEG_SAMPLE) -> Legs:
-    """An even sample of robot ``r``'s legs in which it moved (see :class:`Legs`), at its
-    current calibration; the increments of a leg are carried to its end by their adjoints.
-    Stops make no legs (a robot standing still says nothing about its odometry noise)."""
+    """An even sample of robot ``r``'s legs in which it moved (see :class:`Legs`), each from
+    an LED node to the first one at least ``MIN_LEG_TRAVEL_M`` further on (on a short log:
+    the next one it moved to, see there), at the robot's current calibration; the increments
+    of a leg are carried to its end by their adjoints. Stops make no legs (a robot standing
+    still says nothing about its odometry noise)."""
     m = r.leds
-    nodes = np.unique(m.node[m.active])
     raw, corr, _ = problem.odometry(r)
     distance = np.hypot(raw[:, 0], raw[:, 1])
     travel = np.concatenate([[0.0], np.cumsum(distance + MOVED_M_PER_RAD * np.abs(raw[:, 2]))])
-    moved = np.flatnonzero(np.diff(travel[nodes]) > MOVED_M)
-    pick = moved[spread_sample(len(moved), at_most)]
-    start, end = nodes[pick], nodes[pick + 1]
+    nodes = np.unique(m.node[m.active])
+    at = travel[nodes]
+    length = MIN_LEG_TRAVEL_M if len(at) and at[-1] - at[0] >= at_most * MIN_LEG_TRAVEL_M \
+        else MOVED_M
+    nxt = np.searchsorted(at, at + length, side="left")
+    has_end = nxt < len(nodes)
+    starts, ends = nodes[has_end], nodes[nxt[has_end]]
+    pick = spread_sample(len(starts), at_most)
+    start, end = starts[pick], ends[pick]
     terms = odometry_variances(distance, raw[:, 2], problem.noise)
-    leg_of = np.full(len(corr), -1)
-    for k, (a, b) in enumerate(zip(start, end, strict=True)):
-        leg_of[a:b] = k
     chain = compose_increments(corr)
     return Legs(start, end, se2_between(chain[start], chain[end]),
-                leg_covariances(chain, terms, leg_of, end, len(start)))
+                leg_covariances(chain, terms, start, end),
+                travel_overlap(travel[start], travel[end]))
+
+
+def travel_overlap(lo: FloatArray, hi: FloatArray) -> float:
+    """Summed length of the intervals [lo, hi] (sorted by ``lo``) over the length of their
+    union (1 if they are disjoint or there are none)."""
+    if not len(lo):
+        return 1.0
+    union = 0.0
+    cur_lo, cur_hi = float(lo[0]), float(hi[0])
+    for a, b in zip(lo[1:], hi[1:], strict=True):
+        if a > cur_hi:
+            union += cur_hi - cur_lo
+            cur_lo, cur_hi = float(a), float(b)
+        else:
+            cur_hi = max(cur_hi, float(b))
+    union += cur_hi - cur_lo
+    return float(np.sum(hi - lo)) / union if union > 0.0 else 1.0
 
 
 def joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -247,9 +285,10 @@ def _scoring_step(r: RobotNodes, legs: Legs, values: gtsam.Values, joints: Float
         idx, fixed = np.flatnonzero(free), np.flatnonzero(~free)
         Si = np.linalg.inv(S[np.ix_(idx, idx)])
         est = Si @ (q[idx] - f[idx] - S[np.ix_(idx, fixed)] @ theta[fixed])
-        # Standard error of each scale (Fisher information S/2), relative to the larger of its
-        # estimate and its current value: a component the model underrates must be free to grow.
-        std = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0))
+        # Standard error of each scale (Fisher information S/2 over the legs' overlap), relative
+        # to the larger of its estimate and its current value: a component the model underrates
+        # must be free to grow.
+        std = np.sqrt(2.0 * np.maximum(np.diag(Si), 0.0) * legs.overlap)
         rel = std / np.maximum(np.abs(est), theta[idx])
         worst = int(np.argmax(rel))
         if rel[worst] <= MAX_RELATIVE_ERROR:
@@ -257,7 +296,8 @@ def _scoring_step(r: RobotNodes, legs: Legs, values: gtsam.Values, joints: Float
             # errors): residuals of a model that is right up to small systematic errors would
             # otherwise nudge it on every log.
             moved = np.abs(est - theta[idx]) > SIGNIFICANCE * std
-            new[idx] = np.where(moved, np.clip(est, *SCALE_RANGE), theta[idx])
+            step = np.maximum(est, theta[idx] / MAX_SCALE_DROP)
+            new[idx] = np.where(moved, np.clip(step, *SCALE_RANGE), theta[idx])
             break
         free[idx[worst]] = False
     return new
