@@ -326,18 +326,18 @@ def rest_intervals(truth: Trajectory, radius_m: float = 0.005, yaw_tol_rad: floa
                      | (np.abs(wrap_angle(np.diff(yaw))) > yaw_tol_rad), False][:n]
     starts = np.flatnonzero(~step_out) if min_ns > 0 else np.arange(n)
     at = np.searchsorted(starts, np.arange(n))
-    next_start = np.append(starts, n)[at].tolist()  # the first start at or after each sample
-    first = _first_outside(xy, yaw, radius_m, yaw_tol_rad, REST_LOOKAHEAD).tolist()
-    stamps = truth.stamps_ns.tolist()
+    next_start = np.append(starts, n)[at]  # the first start at or after each sample
+    first = _first_outside(xy, yaw, radius_m, yaw_tol_rad, REST_LOOKAHEAD)
+    stamps = truth.stamps_ns
     i = 0
     while i < n:
-        i = next_start[i]
+        i = int(next_start[i])
         if i >= n:
             break
-        j = first[i] if first[i] >= 0 else _first_outside_beyond(xy, yaw, radius_m,
-                                                                 yaw_tol_rad, i)
+        j = int(first[i]) if first[i] >= 0 else _first_outside_beyond(xy, yaw, radius_m,
+                                                                      yaw_tol_rad, i)
         if stamps[j - 1] - stamps[i] >= min_ns:
-            out.append((stamps[i], stamps[j - 1]))
+            out.append((int(stamps[i]), int(stamps[j - 1])))
         i = j if j > i else i + 1
     return np.asarray(out, np.int64).reshape(-1, 2)
 
