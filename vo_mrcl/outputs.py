@@ -1,7 +1,8 @@
 """The output folder of a run, written atomically, and read back for ``vo-mrcl report DIR...``.
 
 Layout of ``DIR`` (every file is written into ``DIR.partial-<pid>``, which is renamed to ``DIR``
-only when complete)::
+only when complete; the online run's TUM files grow there as ``<name>.tum.partial`` while it
+runs, :class:`OnlinePoseFiles`, so a run that dies leaves its poses so far under those names)::
 
     <robot>.tum                        primary method's estimate (TUM: t x y z qx qy qz qw)
     ground_truth/<robot>.tum           truth at the primary's scored stamps (for evo_ape)
@@ -32,10 +33,11 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from array import array
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -51,13 +53,16 @@ from vo_mrcl.estimates import (
     write_tum,
 )
 from vo_mrcl.figure_worker import FigureWorker
-from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
+from vo_mrcl.geometry import interpolate_se2, wrap_angle, yaw_to_quat
 from vo_mrcl.logio import LogWriter
 from vo_mrcl.metrics import pose_errors, spread_sample
 from vo_mrcl.plots import write_figures
 from vo_mrcl.report import Report, build_report, report_to_json
 from vo_mrcl.scenario import Scenario, parse_scenario
 from vo_mrcl.settings import SECTIONS
+
+if TYPE_CHECKING:
+    from vo_mrcl.streaming import NodeEstimate
 
 OUTPUT_VERSION = 1
 ESTIMATES_JSON = "estimates.json"
@@ -67,6 +72,7 @@ ESTIMATES_MCAP = "estimates.mcap"
 UNESTIMATED_VARIANCE = 1e6
 PAYLOAD_BLOCK = 4096  # pose messages encoded at once: fast, and bounded memory on long runs
 MAX_TRUTH_PATH_POSES = 5000  # the truth Path is decimated to at most this many poses
+POSE_FILE_BLOCK = 256  # online poses formatted and appended at a time (a robot's ~25 s)
 
 
 @dataclass
@@ -140,6 +146,7 @@ def write_output_dir(
     overwrite: bool = False,
     figures: bool = True,
     figure_worker: FigureWorker | None = None,
+    streamed: OnlinePoseFiles | None = None,
 ) -> OutputSummary:
     """Write the output folder ``out_dir`` atomically (layout in the module docstring).
 
@@ -148,8 +155,9 @@ def write_output_dir(
     ``report``: built with :func:`vo_mrcl.report.build_report` when None; ``inputs``: the input
     log(s), never overwritten. Refuses an existing ``out_dir`` unless ``overwrite``, which
     replaces it only once the new folder is complete. ``figure_worker``: draws the figures
-    while the other files are written (:mod:`vo_mrcl.figure_worker`). Raises
-    :class:`LogWriteError`.
+    while the other files are written (:mod:`vo_mrcl.figure_worker`). ``streamed``: the TUM
+    files an online run wrote into the partial folder as it went (:class:`OnlinePoseFiles`),
+    renamed into place where they hold the estimate. Raises :class:`LogWriteError`.
     """
     out = Path(out_dir).resolve()  # "." or "x/" have no name to derive the partial from
     methods = [estimates] if isinstance(estimates, Estimates) else list(estimates)
@@ -161,19 +169,23 @@ def write_output_dir(
     if report is None:
         report = build_report(everything, truth, scenario)
 
-    tmp = out.with_name(f"{out.name}.partial-{os.getpid()}")
-    if tmp.exists():
+    tmp = partial_dir(out)
+    if streamed is not None and streamed.folder != tmp:
+        raise ValueError(f"streamed files are in {streamed.folder}, not in {tmp}")
+    if tmp.exists() and streamed is None:
         shutil.rmtree(tmp)
     try:
-        tmp.mkdir()
+        tmp.mkdir(exist_ok=streamed is not None)
         if figures and figure_worker is not None:
             figure_worker.submit(report, tmp)
         try:
             _write_contents(tmp, methods, online, folders, truth, scenario, settings, report,
-                            figures, figure_worker)
+                            figures, figure_worker, streamed)
         finally:
             if figure_worker is not None:
                 figure_worker.close()  # before the partial folder may be removed
+        if streamed is not None:
+            streamed.close()  # what it streamed and the writer did not take goes
         files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file())
         _commit(tmp, out, overwrite)
     except OSError as err:
@@ -193,6 +205,12 @@ def write_output_dir(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return OutputSummary(out, files, report)
+
+
+def partial_dir(out_dir: str | Path) -> Path:
+    """The folder ``out_dir`` is written into until complete: ``<out_dir>.partial-<pid>``."""
+    out = Path(out_dir).resolve()
+    return out.with_name(f"{out.name}.partial-{os.getpid()}")
 
 
 def _method_folders(methods: list[Estimates]) -> list[str]:
@@ -226,8 +244,8 @@ def _commit(tmp: Path, out: Path, overwrite: bool) -> None:
 def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | None,
                     folders: list[str], truth: Mapping[str, Trajectory] | None,
                     scenario: Scenario | None, settings: Mapping[str, Any] | None,
-                    report: Report, figures: bool, figure_worker: FigureWorker | None
-                    ) -> None:
+                    report: Report, figures: bool, figure_worker: FigureWorker | None,
+                    streamed: OnlinePoseFiles | None) -> None:
     everything = methods + ([online] if online is not None else [])
     primary = methods[0]
     if truth:
@@ -236,14 +254,12 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
             write_tum(tmp / "ground_truth" / "full" / f"{name}.tum", tr)
     for est, folder in zip(everything, folders, strict=True):
         d = tmp / "methods" / folder
-        d.mkdir(parents=True)
+        d.mkdir(parents=True, exist_ok=streamed is not None)
         covs: dict[str, Any] = {}  # Any: savez_compressed(**covs) also has allow_pickle: bool
         for name, result in est.robots.items():
-            # The primary's files at the top are the same texts: formatted once.
-            text = format_tum(result.trajectory)
-            write_text_atomic(d / f"{name}.tum", text)
-            if est is primary:
-                write_text_atomic(tmp / f"{name}.tum", text)
+            # The primary's files at the top are the same texts.
+            _put_tum([d / f"{name}.tum", *([tmp / f"{name}.tum"] if est is primary else [])],
+                     result.trajectory, streamed)
             if result.trajectory.covariances is not None:
                 covs[name] = result.trajectory.covariances
             if truth and name in truth:
@@ -273,6 +289,17 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
             write_figures(report, tmp)
         report_data["figures"] = [p.name for p in drawn]
     _write_json(tmp / REPORT_JSON, report_data)
+
+
+def _put_tum(paths: list[Path], trajectory: Trajectory, streamed: OnlinePoseFiles | None
+             ) -> None:
+    """Each of ``paths`` gets the TUM text of ``trajectory``: the streamed file where it holds
+    it, else the text, formatted once."""
+    left = [p for p in paths if streamed is None or not streamed.claim(p, trajectory)]
+    if left:
+        text = format_tum(trajectory)
+        for path in left:
+            write_text_atomic(path, text)
 
 
 def truth_at_estimates(estimate: Trajectory, truth: Trajectory) -> Trajectory:
@@ -328,6 +355,160 @@ def _jsonable(value: Any) -> Any:
 
 def _write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+
+
+# --- the online run's TUM files, as its poses come -------------------------------------------
+
+
+def _partial_file(path: Path) -> Path:
+    return path.with_name(f"{path.name}.partial")
+
+
+class _TumAppender:
+    """One TUM text appended to each of ``paths`` (as ``<name>.partial``) as its poses come, a
+    block at a time. Poses out of stamp order make it ``broken``: it stops, and the output
+    folder's writer formats that file from the estimate instead."""
+
+    def __init__(self, robot: str, paths: Sequence[Path], block: int) -> None:
+        self.robot, self.block = robot, block
+        self.stamps_ns, self.poses = array("q"), array("d")  # added, not yet written
+        self.rows = 0
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+        self.broken = False
+        self.files: dict[Path, IO[str]] = {}
+        for path in paths:  # open for the whole run, appended to as the poses come
+            self.files[path] = open(_partial_file(path), "w", encoding="utf-8")  # noqa: SIM115
+
+    def add(self, stamp_ns: int, pose: tuple[float, float, float]) -> None:
+        if self.last_ns is not None and stamp_ns <= self.last_ns:
+            self.broken = True
+        if self.broken:
+            return
+        self.stamps_ns.append(stamp_ns)
+        self.poses.extend(pose)
+        if self.first_ns is None:
+            self.first_ns = stamp_ns
+        self.last_ns = stamp_ns
+        self.rows += 1
+        if len(self.stamps_ns) >= self.block:
+            self.flush()
+
+    def flush(self) -> None:
+        """Append the poses added since the last flush (yaw wrapped, as the estimate's)."""
+        if not self.stamps_ns or self.broken:
+            return
+        poses = np.frombuffer(self.poses, np.float64).reshape(-1, 3).copy()
+        poses[:, 2] = wrap_angle(poses[:, 2])
+        text = format_tum(Trajectory(self.robot, np.frombuffer(self.stamps_ns, np.int64).copy(),
+                                     poses))
+        del self.stamps_ns[:], self.poses[:]
+        for f in self.files.values():
+            f.write(text)
+            f.flush()  # the file grows as the run goes, for whoever reads it meanwhile
+
+    def holds(self, trajectory: Trajectory) -> bool:
+        """Whether the text streamed is ``trajectory``'s (the same poses, by construction:
+        checked by their count and end stamps)."""
+        if self.broken or self.rows != len(trajectory) or trajectory.z_m != 0.0:
+            return False
+        return not self.rows or (self.first_ns == int(trajectory.stamps_ns[0])
+                                 and self.last_ns == int(trajectory.stamps_ns[-1]))
+
+    def commit(self, path: Path) -> None:
+        self.flush()
+        self.files.pop(path).close()
+        os.replace(_partial_file(path), path)
+
+    def drop(self, path: Path) -> None:
+        self.files.pop(path).close()
+        _partial_file(path).unlink(missing_ok=True)
+
+
+class OnlinePoseFiles:
+    """The per-pose TUM files of an online run, appended in the partial output folder
+    (:func:`partial_dir`) as the streaming estimator hands its node estimates over
+    (:meth:`take`): each robot's smoothed poses as they leave the window (``<robot>.tum``
+    and ``methods/<smoothed>/<robot>.tum``) and its filtered ones at their stamps
+    (``methods/<filtered>/<robot>.tum``; the smoothed pose where a node has no filtered one,
+    as in :class:`~vo_mrcl.streaming.OnlineRecorder`). Each file grows as ``<name>.partial``
+    until :func:`write_output_dir` (``streamed=``) renames it into place; :meth:`discard`
+    removes the folder. ``block``: poses buffered per file before they are appended
+    (default :data:`POSE_FILE_BLOCK`)."""
+
+    def __init__(self, out_dir: str | Path, robots: Sequence[str], *, smoothed: str = "online",
+                 filtered: str = "online-filtered", block: int | None = None) -> None:
+        self.out = Path(out_dir).resolve()
+        self.folder = partial_dir(self.out)
+        self._smoothed: dict[str, _TumAppender] = {}
+        self._filtered: dict[str, _TumAppender] = {}
+        self._made: dict[str, dict[int, tuple[float, float, float]]] = {r: {} for r in robots}
+        self._last_node = dict.fromkeys(robots, -1)  # newest smoothed node
+        block = POSE_FILE_BLOCK if block is None else block
+        try:
+            if self.folder.exists():
+                shutil.rmtree(self.folder)
+            top, by_filter = self.folder / "methods" / safe_name(smoothed), \
+                self.folder / "methods" / safe_name(filtered)
+            top.mkdir(parents=True)
+            by_filter.mkdir()
+            for r in robots:
+                self._smoothed[r] = _TumAppender(r, [top / f"{r}.tum", self.folder / f"{r}.tum"],
+                                                 block)
+                self._filtered[r] = _TumAppender(r, [by_filter / f"{r}.tum"], block)
+        except OSError as err:
+            self.discard()
+            raise self._error(err) from err
+        self._by_path = {path: a for a in (*self._smoothed.values(), *self._filtered.values())
+                         for path in a.files}
+
+    def take(self, outputs: Iterable[NodeEstimate]) -> None:
+        """Append the smoothed poses among ``outputs`` (and keep the filtered ones until
+        their node's smoothed pose comes)."""
+        try:
+            for out in outputs:
+                made = self._made[out.robot]
+                if not out.smoothed:
+                    made[out.node] = out.pose
+                    if out.node <= self._last_node[out.robot]:  # after its smoothed pose
+                        self._filtered[out.robot].broken = True
+                    continue
+                self._last_node[out.robot] = out.node
+                self._smoothed[out.robot].add(out.stamp_ns, out.pose)
+                self._filtered[out.robot].add(out.stamp_ns, made.pop(out.node, out.pose))
+        except OSError as err:
+            raise self._error(err) from err
+
+    def claim(self, path: Path, trajectory: Trajectory) -> bool:
+        """Rename the streamed ``path`` into place if it holds ``trajectory`` (True); else
+        remove it (False: the caller writes it)."""
+        appender = self._by_path.pop(path, None)
+        if appender is None:
+            return False
+        if appender.holds(trajectory):
+            appender.commit(path)
+            return True
+        appender.drop(path)
+        return False
+
+    def close(self) -> None:
+        """Remove the streamed files nobody claimed (the folder stays)."""
+        for path, appender in list(self._by_path.items()):
+            appender.drop(path)
+        self._by_path.clear()
+
+    def discard(self) -> None:
+        """Close every file and remove the partial folder (a failed run leaves nothing)."""
+        for appender in (*self._smoothed.values(), *self._filtered.values()):
+            for f in appender.files.values():
+                f.close()
+            appender.files.clear()
+        self._by_path = {}
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def _error(self, err: OSError) -> LogWriteError:
+        return LogWriteError(f"{self.out}: cannot write the output folder "
+                             f"({err.strerror or err}); check space and permissions")
 
 
 # --- estimates.mcap --------------------------------------------------------------------------

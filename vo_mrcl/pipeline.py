@@ -28,9 +28,10 @@ from vo_mrcl.scenario import Scenario, load_scenario, parse_scenario
 if TYPE_CHECKING:
     from vo_mrcl.figure_worker import FigureWorker
     from vo_mrcl.frontend import RowTimedDetector
-    from vo_mrcl.outputs import OutputSummary
+    from vo_mrcl.outputs import OnlinePoseFiles, OutputSummary
     from vo_mrcl.report import Report
     from vo_mrcl.simulate import InstallationFaults
+    from vo_mrcl.streaming import NodeEstimate
 
 ProgressFn = Callable[..., None]
 
@@ -261,16 +262,32 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
            progress: ProgressFn | None = None) -> RunResult:
     """Online job: the log's messages fed one at a time, in log order, to the streaming
     estimator (:mod:`vo_mrcl.streaming`); the smoothed estimate is the primary, the filtered
-    one (what was known at each time) goes beside it."""
-    from vo_mrcl.outputs import check_output_dir, write_output_dir
-    from vo_mrcl.streaming import DEFAULT_MAX_LATENCY_S
+    one (what was known at each time) goes beside it. Their TUM files are written as the
+    poses come (:class:`vo_mrcl.outputs.OnlinePoseFiles`); a failed run leaves nothing."""
+    from vo_mrcl.outputs import OnlinePoseFiles, check_output_dir
 
     check_output_dir(out_dir, [log_path], overwrite)
     scenario = resolve_scenario(log_path, scenario_path)
+    pose_files = OnlinePoseFiles(out_dir, scenario.names)
+    try:
+        return _online(log_path, out_dir, scenario, pose_files, fixed_lag_s, max_latency_s,
+                       overwrite, figures, progress)
+    except BaseException:
+        pose_files.discard()
+        raise
+
+
+def _online(log_path: Path, out_dir: Path, scenario: Scenario, pose_files: OnlinePoseFiles,
+            fixed_lag_s: float | None, max_latency_s: float | None, overwrite: bool,
+            figures: bool, progress: ProgressFn | None) -> RunResult:
+    from vo_mrcl.outputs import write_output_dir
+    from vo_mrcl.streaming import DEFAULT_MAX_LATENCY_S
+
     latency = DEFAULT_MAX_LATENCY_S if max_latency_s is None else max_latency_s
     try:
         smoothed, filtered, truth, warnings = stream_log(log_path, scenario, fixed_lag_s,
-                                                          latency, progress)
+                                                          latency, progress,
+                                                          on_outputs=pose_files.take)
     except RuntimeError as err:
         if "ndetermin" not in str(err):
             raise
@@ -287,7 +304,7 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
                 "max_latency_s": latency, "scenario": scenario.source}
     output = write_output_dir(out_dir, [smoothed], truth=truth, scenario=scenario,
                               settings=settings, online=filtered, inputs=[log_path],
-                              overwrite=overwrite, figures=figures)
+                              overwrite=overwrite, figures=figures, streamed=pose_files)
     line = _status_line(out_dir, [smoothed])
     if "latency_median_ms" in info:
         line += (f"; {info['updates']} updates, latency median "
@@ -296,11 +313,19 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
 
 
 def stream_log(log_path: Path, scenario: Scenario, fixed_lag_s: float | None,
-                max_latency_s: float, progress: ProgressFn | None
-                ) -> tuple[Estimates, Estimates, dict[str, Trajectory], list[str]]:
+               max_latency_s: float, progress: ProgressFn | None,
+               on_outputs: Callable[[list[NodeEstimate]], None] | None = None
+               ) -> tuple[Estimates, Estimates, dict[str, Trajectory], list[str]]:
     """One pass over the log through the streaming estimator: (smoothed, filtered, ground
-    truth, warnings). Only the estimator's window and the output poses are held."""
+    truth, warnings). Only the estimator's window and the output poses are held; each batch
+    of node estimates also goes to ``on_outputs`` as it is made."""
     from vo_mrcl.streaming import ClockCheck, OnlineRecorder, StreamingEstimator
+
+    def take() -> None:
+        outputs = estimator.take_outputs()
+        recorder.take(outputs)
+        if on_outputs is not None and outputs:
+            on_outputs(outputs)
 
     with LogReader(log_path) as log:
         topics = _estimator_topics(log, scenario)
@@ -323,11 +348,11 @@ def stream_log(log_path: Path, scenario: Scenario, fixed_lag_s: float | None,
                         notes.append(note)
                 else:
                     estimator.add(record)
-            recorder.take(estimator.take_outputs())
+            take()
             if progress is not None and span and count % 2000 == 0:
                 progress(min(1.0, (message.log_time - span[0]) / max(1, span[1] - span[0])))
         estimator.finish()
-        recorder.take(estimator.take_outputs())
+        take()
         late = clock.warning(str(log_path))
         warnings = [*scenario.warnings, *log.warnings, *notes, *([late] if late else []),
                     *estimator.warnings(str(log_path))]
