@@ -70,7 +70,7 @@ REPORT_JSON = "report.json"
 ESTIMATES_MCAP = "estimates.mcap"
 # Variance given to the pose components a planar estimate does not estimate (z, roll, pitch).
 UNESTIMATED_VARIANCE = 1e6
-PAYLOAD_BLOCK = 4096  # pose messages encoded at once: fast, and bounded memory on long runs
+PAYLOAD_BLOCK = 1024  # pose messages encoded at once: fast, and bounded memory on long runs
 MAX_TRUTH_PATH_POSES = 5000  # the truth Path is decimated to at most this many poses
 POSE_FILE_BLOCK = 256  # online poses formatted and appended at a time (a robot's ~25 s)
 
@@ -262,11 +262,11 @@ def _write_contents(tmp: Path, methods: list[Estimates], online: Estimates | Non
                      result.trajectory, streamed)
             if result.trajectory.covariances is not None:
                 covs[name] = result.trajectory.covariances
-            if truth and name in truth:
-                text = format_tum(truth_at_estimates(result.trajectory, truth[name]))
-                write_text_atomic(d / f"{name}.truth.tum", text)
+            if truth and name in truth:  # a block at a time: a long run's text is large
+                write_tum(d / f"{name}.truth.tum",
+                          truth_at_estimates(result.trajectory, truth[name]))
                 if est is primary:
-                    write_text_atomic(tmp / "ground_truth" / f"{name}.tum", text)
+                    shutil.copyfile(d / f"{name}.truth.tum", tmp / "ground_truth" / f"{name}.tum")
         if covs:
             np.savez_compressed(d / "covariances.npz", **covs)
     # metadata

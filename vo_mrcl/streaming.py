@@ -974,17 +974,20 @@ class OnlineRecorder:
         stamps = np.frombuffer(t.smoothed_ns, np.int64) if t.smoothed_ns else np.zeros(
             0, np.int64)
         n_led = len(t.led_node)
+        # What the output folder does not read (the measurements themselves, the odometry):
+        # read-only zero-stride views of one value, no memory per row.
+        no_ints = np.broadcast_to(np.zeros((), np.int64), (n_led,))
         leds = LedMeasurements(
             np.frombuffer(t.led_node, np.int64) if n_led else np.zeros(0, np.int64),
             np.frombuffer(t.led_world, np.float64).reshape(n_led, 3) if n_led else
-            np.zeros((0, 3)), np.zeros(n_led, np.int64), np.zeros((n_led, 2)),
-            np.tile(np.eye(2), (n_led, 1, 1)),
+            np.zeros((0, 3)), no_ints, np.broadcast_to(np.zeros(()), (n_led, 2)),
+            np.broadcast_to(np.eye(2), (n_led, 2, 2)),
             np.frombuffer(t.led_foot, np.float64).reshape(n_led, 2) if n_led else
-            np.zeros((0, 2)), np.zeros(n_led, np.int64),
+            np.zeros((0, 2)), no_ints,
             np.frombuffer(t.led_active, np.int8).astype(bool) if n_led else np.zeros(0, bool))
-        r = RobotNodes(name, shell.index, stamps.copy(), np.zeros((len(stamps), 3)), leds,
-                       shell.root, shell.T_root_odom, shell.calibration.copy(),
-                       rejected=shell.rejected)
+        r = RobotNodes(name, shell.index, stamps.copy(),
+                       np.broadcast_to(np.zeros(()), (len(stamps), 3)), leds, shell.root,
+                       shell.T_root_odom, shell.calibration.copy(), rejected=shell.rejected)
         if not len(stamps):
             r.observable = False
             r.reason = self.estimator.unlocalized_reason(name)
