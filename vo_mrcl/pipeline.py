@@ -280,6 +280,7 @@ def online(log_path: Path, out_dir: Path, *, fixed_lag_s: float | None = None,
 def _online(log_path: Path, out_dir: Path, scenario: Scenario, pose_files: OnlinePoseFiles,
             fixed_lag_s: float | None, max_latency_s: float | None, overwrite: bool,
             figures: bool, progress: ProgressFn | None) -> RunResult:
+    """:func:`online` once its folder is started: stream, then write the rest of it."""
     from vo_mrcl.outputs import write_output_dir
     from vo_mrcl.streaming import DEFAULT_MAX_LATENCY_S
 
