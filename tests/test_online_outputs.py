@@ -23,7 +23,13 @@ from vo_mrcl.estimates import Estimates, RobotResult, Trajectory, format_tum
 from vo_mrcl.geometry import wrap_angle
 from vo_mrcl.outputs import OnlinePoseFiles, partial_dir, write_output_dir
 from vo_mrcl.pipeline import resolve_scenario, stream_log
-from vo_mrcl.streaming import NodeEstimate, StreamingEstimator, replay_records
+from vo_mrcl.streaming import (
+    NodeEstimate,
+    NodePoses,
+    OnlineRecorder,
+    StreamingEstimator,
+    replay_records,
+)
 
 LAG_S = 3.0  # shorter than the 10 s log: most poses leave the window while it runs
 ONLINE_TUMS = ("{r}.tum", "methods/online/{r}.tum", "methods/online-filtered/{r}.tum")
@@ -66,7 +72,7 @@ def test_streamed_files_are_the_files_written_at_the_end(paper_log: Path, tmp_pa
 
     monkeypatch.setattr(files, "claim", spy)
     smoothed, filtered, truth, _ = stream_log(paper_log, scenario, LAG_S, 0.5, None,
-                                              on_outputs=files.take)
+                                              on_poses=files.take)
     for out, kw in ((streamed, {"streamed": files}), (at_end, {})):
         write_output_dir(out, [smoothed], truth=truth, scenario=scenario, online=filtered,
                          figures=False, **kw)
@@ -106,23 +112,24 @@ def test_the_pose_files_grow_while_the_run_goes(tmp_path: Path) -> None:
     sc = gs.scenario(2)
     obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=3), seed=3, wheel_noise=0.001)
     est = StreamingEstimator(sc, fixed_lag_s=2.0)
+    rec = OnlineRecorder(est)
     files = OnlinePoseFiles(tmp_path / "out", sc.names, block=10)
     growing = files.folder / "methods" / "online" / "robot1.tum.partial"
     seen: list[bytes] = []
     smoothed_so_far = 0
     for k, record in enumerate(replay_records(obs)):
         est.add(record)
-        outs = est.take_outputs()
-        files.take(outs)
-        smoothed_so_far += sum(1 for o in outs if o.smoothed and o.robot == "robot1")
+        done = rec.take(est.take_outputs())
+        files.take(done)
+        smoothed_so_far += sum(1 for d in done if d.robot == "robot1")
         if k % 200 == 0:
             seen.append(growing.read_bytes())
             # Written in blocks of 10: all but the last few smoothed poses are in the file.
             assert smoothed_so_far - 10 < len(_tum_rows(growing)) <= smoothed_so_far
     est.finish()
-    outs = est.take_outputs()
-    files.take(outs)
-    smoothed_so_far += sum(1 for o in outs if o.smoothed and o.robot == "robot1")
+    done = rec.take(est.take_outputs())
+    files.take(done)
+    smoothed_so_far += sum(1 for d in done if d.robot == "robot1")
     files._smoothed["robot1"].flush()
     final = growing.read_bytes()
     assert len(_tum_rows(growing)) == smoothed_so_far > 200
@@ -133,9 +140,24 @@ def test_the_pose_files_grow_while_the_run_goes(tmp_path: Path) -> None:
     assert not files.folder.exists()
 
 
+def test_recorder_pairs_each_smoothed_pose_with_the_newest_filtered_one(paper) -> None:
+    rec = OnlineRecorder(StreamingEstimator(paper))
+
+    def node(k: int, x: float, smoothed: bool) -> NodeEstimate:
+        return NodeEstimate("robot1", k, 10**9 * (k + 1), (x, 0.0, 0.0), smoothed)
+
+    assert rec.take([node(0, 1.0, False), node(1, 2.0, False), node(1, 2.5, False)]) == []
+    done = rec.take([node(0, 1.1, True), node(2, 3.0, False), node(1, 2.6, True),
+                     node(3, 4.1, True)])  # node 3 was never filtered
+    assert [(d.stamp_ns, d.smoothed[0], d.filtered[0]) for d in done] == [
+        (10**9, 1.1, 1.0), (2 * 10**9, 2.6, 2.5), (4 * 10**9, 4.1, 4.1)]
+    track = rec.tracks["robot1"]
+    assert list(track.filtered)[::3] == [1.0, 2.5, 4.1] and list(track.made) == [2]
+
+
 def test_a_streamed_file_that_is_not_the_estimate_is_written_from_it(tmp_path: Path) -> None:
     files = OnlinePoseFiles(tmp_path / "out", ["robot1"], block=2)
-    files.take([NodeEstimate("robot1", k, 10**9 * (k + 1), (0.1 * k, 0.0, 7.0), True)
+    files.take([NodePoses("robot1", 10**9 * (k + 1), (0.1 * k, 0.0, 7.0), (0.0, 0.0, 0.0))
                 for k in range(5)])
     # The run's end decided otherwise (e.g. no LED fit: unlocalized, no poses).
     empty = Estimates("online", {"robot1": RobotResult(Trajectory.empty("robot1"),
@@ -150,7 +172,7 @@ def test_a_streamed_file_that_is_not_the_estimate_is_written_from_it(tmp_path: P
 def test_streamed_yaw_is_wrapped_as_the_estimate(tmp_path: Path) -> None:
     files = OnlinePoseFiles(tmp_path / "out", ["robot1"], block=3)
     yaws = [3.0, 3.3, -3.5, 7.0, 0.2]
-    files.take([NodeEstimate("robot1", k, 10**9 * (k + 1), (0.0, 0.0, y), True)
+    files.take([NodePoses("robot1", 10**9 * (k + 1), (0.0, 0.0, y), (0.0, 0.0, y))
                 for k, y in enumerate(yaws)])
     files._smoothed["robot1"].flush()
     text = (files.folder / "robot1.tum.partial").read_text()
@@ -218,7 +240,7 @@ take, seen = outputs.OnlinePoseFiles.take, []
 
 def take_then_die(self, batch):
     take(self, batch)
-    seen.extend(o for o in batch if o.smoothed and o.robot == "robot1")
+    seen.extend(n for n in batch if n.robot == "robot1")
     if len(seen) >= 60:
         for appender in self._smoothed.values():
             appender.flush()

@@ -62,7 +62,7 @@ from vo_mrcl.scenario import Scenario, parse_scenario
 from vo_mrcl.settings import SECTIONS
 
 if TYPE_CHECKING:
-    from vo_mrcl.streaming import NodeEstimate
+    from vo_mrcl.streaming import NodePoses
 
 OUTPUT_VERSION = 1
 ESTIMATES_JSON = "estimates.json"
@@ -427,14 +427,13 @@ class _TumAppender:
 
 class OnlinePoseFiles:
     """The per-pose TUM files of an online run, appended in the partial output folder
-    (:func:`partial_dir`) as the streaming estimator hands its node estimates over
-    (:meth:`take`): each robot's smoothed poses as they leave the window (``<robot>.tum``
-    and ``methods/<smoothed>/<robot>.tum``) and its filtered ones at their stamps
-    (``methods/<filtered>/<robot>.tum``; the smoothed pose where a node has no filtered one,
-    as in :class:`~vo_mrcl.streaming.OnlineRecorder`). Each file grows as ``<name>.partial``
-    until :func:`write_output_dir` (``streamed=``) renames it into place; :meth:`discard`
-    removes the folder. ``block``: poses buffered per file before they are appended
-    (default :data:`POSE_FILE_BLOCK`)."""
+    (:func:`partial_dir`) as its nodes leave the estimator's window (:meth:`take`, the
+    :class:`~vo_mrcl.streaming.NodePoses` of :meth:`~vo_mrcl.streaming.OnlineRecorder.take`):
+    each robot's smoothed poses (``<robot>.tum`` and ``methods/<smoothed>/<robot>.tum``) and
+    its filtered ones (``methods/<filtered>/<robot>.tum``). Each file grows as
+    ``<name>.partial`` until :func:`write_output_dir` (``streamed=``) renames it into place;
+    :meth:`discard` removes the folder. ``block``: poses buffered per file before they are
+    appended (default :data:`POSE_FILE_BLOCK`)."""
 
     def __init__(self, out_dir: str | Path, robots: Sequence[str], *, smoothed: str = "online",
                  filtered: str = "online-filtered", block: int | None = None) -> None:
@@ -442,8 +441,6 @@ class OnlinePoseFiles:
         self.folder = partial_dir(self.out)
         self._smoothed: dict[str, _TumAppender] = {}
         self._filtered: dict[str, _TumAppender] = {}
-        self._made: dict[str, dict[int, tuple[float, float, float]]] = {r: {} for r in robots}
-        self._last_node = dict.fromkeys(robots, -1)  # newest smoothed node
         block = POSE_FILE_BLOCK if block is None else block
         try:
             if self.folder.exists():
@@ -462,20 +459,12 @@ class OnlinePoseFiles:
         self._by_path = {path: a for a in (*self._smoothed.values(), *self._filtered.values())
                          for path in a.files}
 
-    def take(self, outputs: Iterable[NodeEstimate]) -> None:
-        """Append the smoothed poses among ``outputs`` (and keep the filtered ones until
-        their node's smoothed pose comes)."""
+    def take(self, nodes: Iterable[NodePoses]) -> None:
+        """Append the poses of ``nodes`` (in the order they left the window)."""
         try:
-            for out in outputs:
-                made = self._made[out.robot]
-                if not out.smoothed:
-                    made[out.node] = out.pose
-                    if out.node <= self._last_node[out.robot]:  # after its smoothed pose
-                        self._filtered[out.robot].broken = True
-                    continue
-                self._last_node[out.robot] = out.node
-                self._smoothed[out.robot].add(out.stamp_ns, out.pose)
-                self._filtered[out.robot].add(out.stamp_ns, made.pop(out.node, out.pose))
+            for node in nodes:
+                self._smoothed[node.robot].add(node.stamp_ns, node.smoothed)
+                self._filtered[node.robot].add(node.stamp_ns, node.filtered)
         except OSError as err:
             raise self._error(err) from err
 

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from vo_mrcl.outputs import OnlinePoseFiles, OutputSummary
     from vo_mrcl.report import Report
     from vo_mrcl.simulate import InstallationFaults
-    from vo_mrcl.streaming import NodeEstimate
+    from vo_mrcl.streaming import NodePoses
 
 ProgressFn = Callable[..., None]
 
@@ -288,7 +288,7 @@ def _online(log_path: Path, out_dir: Path, scenario: Scenario, pose_files: Onlin
     try:
         smoothed, filtered, truth, warnings = stream_log(log_path, scenario, fixed_lag_s,
                                                           latency, progress,
-                                                          on_outputs=pose_files.take)
+                                                          on_poses=pose_files.take)
     except RuntimeError as err:
         if "ndetermin" not in str(err):
             raise
@@ -315,18 +315,17 @@ def _online(log_path: Path, out_dir: Path, scenario: Scenario, pose_files: Onlin
 
 def stream_log(log_path: Path, scenario: Scenario, fixed_lag_s: float | None,
                max_latency_s: float, progress: ProgressFn | None,
-               on_outputs: Callable[[list[NodeEstimate]], None] | None = None
+               on_poses: Callable[[list[NodePoses]], None] | None = None
                ) -> tuple[Estimates, Estimates, dict[str, Trajectory], list[str]]:
     """One pass over the log through the streaming estimator: (smoothed, filtered, ground
-    truth, warnings). Only the estimator's window and the output poses are held; each batch
-    of node estimates also goes to ``on_outputs`` as it is made."""
+    truth, warnings). Only the estimator's window and the output poses are held; the poses
+    of the nodes that leave the window also go to ``on_poses`` as they do."""
     from vo_mrcl.streaming import ClockCheck, OnlineRecorder, StreamingEstimator
 
     def take() -> None:
-        outputs = estimator.take_outputs()
-        recorder.take(outputs)
-        if on_outputs is not None and outputs:
-            on_outputs(outputs)
+        done = recorder.take(estimator.take_outputs())
+        if on_poses is not None and done:
+            on_poses(done)
 
     with LogReader(log_path) as log:
         topics = _estimator_topics(log, scenario)

@@ -903,16 +903,27 @@ def replay_records(observations: Observations) -> Iterator[Odometry | LedObserva
 # --- the run's record, for the output folder ------------------------------------------------
 
 
+@dataclass(frozen=True, slots=True)
+class NodePoses:
+    """A node that left the window: its smoothed pose and the filtered one made for it (the
+    smoothed one where none was), each T_world_robot (x, y, yaw)."""
+
+    robot: str
+    stamp_ns: int
+    smoothed: tuple[float, float, float]
+    filtered: tuple[float, float, float]
+
+
 class _RobotTrack:
-    """One robot's node estimates and LED decisions, in flat typed arrays (about 90 bytes a
-    node and 50 an LED measurement)."""
+    """One robot's node estimates and LED decisions, in flat typed arrays (about 56 bytes a
+    node and 50 an LED measurement); the filtered poses of the nodes still in the window by
+    node."""
 
     def __init__(self) -> None:
         self.smoothed_ns = array("q")
         self.smoothed = array("d")
-        self.filtered_node = array("q")
-        self.filtered = array("d")
-        self.smoothed_node = array("q")
+        self.filtered = array("d")  # at the smoothed nodes
+        self.made: dict[int, tuple[float, float, float]] = {}  # filtered, not yet smoothed
         self.led_node = array("q")  # index into the smoothed nodes
         self.led_world = array("d")
         self.led_foot = array("d")
@@ -928,21 +939,26 @@ class OnlineRecorder:
         self.estimator = estimator
         self.tracks = {name: _RobotTrack() for name in estimator.robots}
 
-    def take(self, outputs: Iterable[NodeEstimate]) -> None:
+    def take(self, outputs: Iterable[NodeEstimate]) -> list[NodePoses]:
+        """Record ``outputs``; the nodes among them that left the window, in order (what a
+        writer of the poses appends)."""
+        done = []
         for out in outputs:
             t = self.tracks[out.robot]
             if not out.smoothed:
-                t.filtered_node.append(out.node)
-                t.filtered.extend(out.pose)
+                t.made[out.node] = out.pose
                 continue
-            t.smoothed_node.append(out.node)
+            filtered = t.made.pop(out.node, out.pose)
             t.smoothed_ns.append(out.stamp_ns)
             t.smoothed.extend(out.pose)
+            t.filtered.extend(filtered)
+            done.append(NodePoses(out.robot, out.stamp_ns, out.pose, filtered))
             if out.leds is not None and len(out.leds):
-                t.led_node.extend([len(t.smoothed_node) - 1] * len(out.leds))
+                t.led_node.extend([len(t.smoothed_ns) - 1] * len(out.leds))
                 t.led_world.extend(out.leds.led_world.ravel().tolist())
                 t.led_foot.extend(out.leds.footprint_base.ravel().tolist())
                 t.led_active.extend(out.leds.active.astype(np.int8).tolist())
+        return done
 
     def estimates(self) -> tuple[Estimates, Estimates]:
         """(smoothed ``online``, ``online-filtered``), with the estimator's info."""
@@ -969,8 +985,6 @@ class OnlineRecorder:
     def _robot(self, name: str, t: _RobotTrack
                ) -> tuple[RobotNodes, FloatArray | None, FloatArray | None]:
         shell = self.estimator.robots[name].shell
-        nodes = np.frombuffer(t.smoothed_node, np.int64) if t.smoothed_node else np.zeros(
-            0, np.int64)
         stamps = np.frombuffer(t.smoothed_ns, np.int64) if t.smoothed_ns else np.zeros(
             0, np.int64)
         n_led = len(t.led_node)
@@ -993,13 +1007,8 @@ class OnlineRecorder:
             r.reason = self.estimator.unlocalized_reason(name)
             return r, None, None
         P = np.frombuffer(t.smoothed, np.float64).reshape(-1, 3).copy()
-        f_nodes = np.frombuffer(t.filtered_node, np.int64)
-        F = np.frombuffer(t.filtered, np.float64).reshape(-1, 3)
-        where = np.searchsorted(nodes, f_nodes)
-        ok = (where < len(nodes)) & (nodes[np.minimum(where, len(nodes) - 1)] == f_nodes)
-        F_at = P.copy()
-        F_at[where[ok]] = F[ok]
-        return r, P, F_at
+        F = np.frombuffer(t.filtered, np.float64).reshape(-1, 3).copy()
+        return r, P, F
 
 
 class ClockCheck:
