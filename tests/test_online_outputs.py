@@ -108,6 +108,21 @@ def test_online_job_writes_its_estimates(paper_log: Path, tmp_path: Path) -> Non
     assert not list(tmp_path.rglob("*partial*"))
 
 
+def test_a_forced_rerun_replaces_the_folder_with_its_streamed_files(paper_log: Path,
+                                                                   tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    first = pipeline.online(paper_log, out, fixed_lag_s=LAG_S, figures=False)
+    (out / "stale.txt").write_text("old")
+    second = pipeline.online(paper_log, out, fixed_lag_s=2 * LAG_S, figures=False,
+                             overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert not (out / "stale.txt").exists() and not list(out.rglob("*partial*"))
+    assert json.loads((out / "settings.json").read_text())["settings"]["fixed_lag_s"] == 6.0
+    _assert_rows_are(_tum_rows(out / "robot1.tum"), second.estimates[0].robots["robot1"]
+                     .trajectory)
+    assert first.estimates[0].info["fixed_lag_s"] == LAG_S
+
+
 def test_the_pose_files_grow_while_the_run_goes(tmp_path: Path) -> None:
     sc = gs.scenario(2)
     obs = gs.simulate(sc, gs.moving_paths(2, 30.0, seed=3), seed=3, wheel_noise=0.001)
