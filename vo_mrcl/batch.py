@@ -9,9 +9,11 @@ cannot be localized is reported ``unlocalized`` without touching the others. The
 forward pass of the EKF; each LED observation starts active if it passes the chi-square gate
 against the seed and its covariance (:mod:`vo_mrcl.gating`). Per tree: solve, set each robot's
 robust kernel width from the share of gross errors in its residuals, re-gate LED residuals at
-``gate_sigma`` (in units of their spread) and refit the odometry calibration, re-solve
-warm-started (``calibration_rounds`` times); re-estimate the odometry noise and, where it
-changed, gate again from scratch; then marginal covariances for every pose.
+``gate_sigma`` (in units of their spread) and refit the odometry calibration jointly with the
+poses, which follow the step (``calibration_rounds`` times, solving between them); re-estimate
+the odometry noise there and, where it changed, refit the calibration under it, gate again
+from scratch after a warm-started solve (``odometry_noise_rounds``); then marginal covariances
+for every pose.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than thi
 # a polish to 1e-5 instead moves no pose by more than 0.05 mm and costs two more iterations.
 FINAL_TOL = 1e-4
 INTERMEDIATE_TOL = 1e-3
+ABSOLUTE_TOL = 1e-9  # error decrease below which a solve has converged
 CALIBRATION_SIGNIFICANCE = 2.0  # standard errors by which a calibration term must differ from none
 NOISE_CHANGE = 0.1  # a variance scale changing by less than this (relative) ends the noise rounds
 CLOSED_FORM_AGREE_M = 0.3  # closed-form seed used where it agrees with the odometry seed
@@ -63,6 +66,9 @@ LINEAR_SOLVER = "SEQUENTIAL_CHOLESKY"
 # Trees of fewer poses compute their marginals in the process: a fork costs about 10 ms, the
 # marginals of 2,000 poses about 50 ms.
 FORK_MIN_POSES = 2000
+# The share of a tree's pose marginals the child computes while this process makes the
+# calibration system (a quarter of their cost) and then the rest.
+CHILD_SHARE = 0.7
 
 
 def closed_form_seeds(observations: Observations) -> dict[str, Trajectory]:
@@ -101,46 +107,87 @@ def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
 def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                          robots: list[RobotNodes]) -> dict[str, FloatArray]:
     """Body-frame marginal covariances (N, 3, 3) of every pose, from one Bayes tree."""
+    covs = pose_marginals(graph, values, [k for r in robots for k in r.keys])
+    return _per_robot(covs, robots)
+
+
+def pose_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int]
+                   ) -> FloatArray:
+    """Marginal covariances (K, 3, 3) of the poses ``keys``, from one Bayes tree."""
+    if not keys:
+        return np.zeros((0, 3, 3))
     marginals = gtsam.Marginals(graph, values)
-    out = {}
-    for r in robots:
-        out[r.name] = np.stack([marginals.marginalCovariance(k) for k in r.keys])
-    return out
+    return np.stack([marginals.marginalCovariance(k) for k in keys])
+
+
+def _per_robot(covs: FloatArray, robots: list[RobotNodes]) -> dict[str, FloatArray]:
+    """``covs`` of every robot's keys in turn, split by robot."""
+    ends = np.cumsum([len(r.keys) for r in robots])
+    return {r.name: c for r, c in zip(robots, np.split(covs, ends[:-1]), strict=True)}
 
 
 def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
         relative_tol: float = FINAL_TOL, info: dict | None = None) -> tuple[gtsam.Values, int]:
-    """LM solution and its iterations; ``info`` gets them added to ``lm_iterations`` and the
-    wall time to ``lm_s``."""
+    """The solution from ``values`` and its iterations: Gauss-Newton steps while each lowers
+    the error, Levenberg-Marquardt from the last of them where one does not. Near the optimum
+    (every solve but the first starts at the one before) a Gauss-Newton step is what LM's
+    would be, at three quarters of its cost (no damped copy of the linear system). ``info``
+    gets the iterations added to ``lm_iterations`` and the wall time to ``lm_s``."""
     t = time.perf_counter()
+    params = gtsam.GaussNewtonParams()
+    params.setLinearSolverType(LINEAR_SOLVER)
+    opt = gtsam.GaussNewtonOptimizer(graph, values, params)
+    error, iterations = opt.error(), 0
+    while iterations < max_iterations:
+        opt.iterate()
+        iterations += 1
+        new = opt.error()
+        if not new <= error:  # also NaN: damp from the values before the step
+            values, more = _damped(graph, values, max_iterations - iterations, relative_tol)
+            iterations += more
+            break
+        values = opt.values()
+        if error - new <= max(relative_tol * error, ABSOLUTE_TOL):
+            break
+        error = new
+    if info is not None:
+        info["lm_iterations"] = info.get("lm_iterations", 0) + iterations
+        info["lm_s"] = info.get("lm_s", 0.0) + time.perf_counter() - t
+    return values, iterations
+
+
+def _damped(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+            relative_tol: float) -> tuple[gtsam.Values, int]:
+    """Levenberg-Marquardt from ``values`` and its iterations (none left: ``values``)."""
+    if max_iterations <= 0:
+        return values, 0
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_tol)
-    params.setAbsoluteErrorTol(1e-9)
+    params.setAbsoluteErrorTol(ABSOLUTE_TOL)
     params.setLinearSolverType(LINEAR_SOLVER)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = opt.optimize()
-    if info is not None:
-        info["lm_iterations"] = info.get("lm_iterations", 0) + opt.iterations()
-        info["lm_s"] = info.get("lm_s", 0.0) + time.perf_counter() - t
-    return result, opt.iterations()
+    return opt.optimize(), opt.iterations()
 
 
-def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> None:
-    """One joint calibration step of the tree's robots, from the LED observations outside the
-    spans where the estimate disagrees with them (:func:`health.disagreeing`): a stretch of
-    wrong ids the estimate partly followed would otherwise bend the calibration of the whole
-    robot."""
+def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> gtsam.Values:
+    """One joint calibration step of the tree's robots at the solution ``values``, from the LED
+    observations outside the spans where the estimate disagrees with them
+    (:func:`health.disagreeing`): a stretch of wrong ids the estimate partly followed would
+    otherwise bend the calibration of the whole robot. Returns the poses the step predicts
+    (:meth:`Problem.joint_step`), where the next solve starts and the next noise round is
+    made (it needs a solution with the calibration applied)."""
     active = {r.name: r.leds.active.copy() for r in tree}
     for r in tree:
         r.leds.active &= ~health.disagreeing(r)
     try:
-        step = sub.calibration_step(sub.graph(), values, tree, CALIBRATION_SIGNIFICANCE)
+        step, predicted = sub.joint_step(sub.graph(), values, tree, CALIBRATION_SIGNIFICANCE)
     finally:
         for r in tree:
             r.leds.active = active[r.name]
     for r, d in zip(tree, step, strict=True):
         r.calibration = r.calibration + d
+    return predicted
 
 
 def _fit_kernel_widths(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> bool:
@@ -172,6 +219,7 @@ def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFac
     estimate disagrees with its LEDs somewhere keeps its noise: the outliers it partly followed
     strain its whole solution, a looser odometry would let them pull harder and a stiffer one
     would carry them to the other robots."""
+    t = time.perf_counter()
     robots = [r for r in tree if not health.disagreeing(r).any()]
     changed = False
     scales = odometry_variance_scales(sub, robots, graph, values)
@@ -182,14 +230,16 @@ def _noise_round(sub: Problem, tree: list[RobotNodes], graph: gtsam.NonlinearFac
         ratio = new / r.odometry_variance_scale
         changed |= bool(np.any(np.abs(np.log(ratio)) > math.log1p(NOISE_CHANGE)))
         r.odometry_variance_scale = new
+    sub.info["noise_s"] = sub.info.get("noise_s", 0.0) + time.perf_counter() - t
     return changed
 
 
 def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = True
                ) -> dict[str, tuple[FloatArray, FloatArray | None]]:
-    """Solve one tree: LM, each robot's kernel width from its residuals, gate + calibrate,
-    re-solve; then re-estimate the odometry noise from the solution, solve with every LED
-    measurement and gate again, a few rounds; poses and world covariances."""
+    """Solve one tree: LM, each robot's kernel width from its residuals, gate + calibrate
+    (the poses following the step); then re-estimate the odometry noise there, calibrate under
+    it, solve with every LED measurement and gate again, a few rounds; poses and world
+    covariances."""
     names = {r.name for r in tree}
     sub = Problem({r.name: r for r in tree}, problem.noise, problem.settings, problem.cameras,
                   problem.seeds, [lk for lk in problem.links if lk[1] in names], problem.info,
@@ -201,31 +251,35 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
     rounds = max(0, problem.settings.calibration_rounds)
     max_iterations = problem.settings.lm_max_iterations
     # Solves that feed a calibration step or a noise round need only a loose tolerance; the
-    # last solution is then polished to the final one.
-    for k in range(rounds + 1):
+    # last one is made to the final tolerance.
+    graph = sub.graph()
+    values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
+    if _fit_kernel_widths(sub, tree, values):
         graph = sub.graph()
-        values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
-        if k == 0 and _fit_kernel_widths(sub, tree, values):
-            graph = sub.graph()
-        if k == rounds:
-            break
+    for k in range(rounds):
+        if k:
+            values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
-        _calibrate(sub, tree, values)
-    for _ in range(max(0, problem.settings.odometry_noise_rounds)):
-        t = time.perf_counter()
-        changed = _noise_round(sub, tree, graph, values)
-        problem.info["noise_s"] = problem.info.get("noise_s", 0.0) + time.perf_counter() - t
-        if not changed:
+        values = _calibrate(sub, tree, values)
+        graph = sub.graph()
+    final = False  # whether ``values`` solve ``graph`` to the final tolerance
+    noise_rounds = max(0, problem.settings.odometry_noise_rounds)
+    for n in range(noise_rounds):
+        if not _noise_round(sub, tree, graph, values):
             break
         if rounds:
-            _calibrate(sub, tree, values)
+            values = _calibrate(sub, tree, values)
             _readmit(tree)
         graph = sub.graph()
-        values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
-        if rounds:
-            sub.gate({r.name: sub.poses_from(values, r) for r in tree})
+        # The last round's solve is the final one unless its gate changes the graph.
+        final = n + 1 == noise_rounds
+        values, _ = _lm(graph, values, max_iterations,
+                        FINAL_TOL if final else INTERMEDIATE_TOL, problem.info)
+        if rounds and sub.gate({r.name: sub.poses_from(values, r) for r in tree}):
             graph = sub.graph()
-    values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
+            final = False
+    if not final:
+        values, _ = _lm(graph, values, max_iterations, FINAL_TOL, problem.info)
     poses = {r.name: sub.poses_from(values, r) for r in tree}
     covs = _finish(problem, sub, tree, graph, values, poses, covariances)
     return {r.name: (poses[r.name], covs.get(r.name)) for r in tree}
@@ -236,10 +290,13 @@ def _finish(problem: Problem, sub: Problem, tree: list[RobotNodes],
             poses: dict[str, FloatArray], covariances: bool) -> dict[str, FloatArray]:
     """After the last solve: the installation's report and, with ``covariances``, each
     robot's world covariances (the marginals plus the calibration's part) and LED noise
-    scales. The marginals go to the second core while the calibration system is made here."""
+    scales. Most marginals go to the second core; the calibration system and the rest of
+    them are made here meanwhile."""
     with_calibration = covariances and problem.settings.calibration_rounds > 0
-    marginals = Forked(marginal_covariances, graph, values, tree,
-                       in_child=sum(len(r.keys) for r in tree) >= FORK_MIN_POSES) \
+    keys = [k for r in tree for k in r.keys]
+    share = CHILD_SHARE if with_calibration else 0.5
+    cut = round(share * len(keys)) if len(keys) >= FORK_MIN_POSES else len(keys)
+    marginals = Forked(pose_marginals, graph, values, keys[:cut], in_child=cut < len(keys)) \
         if covariances else None
     try:
         if with_calibration or sub.installation.enabled:
@@ -249,7 +306,8 @@ def _finish(problem: Problem, sub: Problem, tree: list[RobotNodes],
         if marginals is None:
             return {}
         t = time.perf_counter()  # what the covariances add after the calibration system
-        body = marginals.result()
+        own = pose_marginals(graph, values, keys[cut:])
+        body = _per_robot(np.concatenate([marginals.result(), own]), tree)
     finally:
         if marginals is not None:
             marginals.close()
@@ -413,3 +471,4 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     est.info.update({"build_s": t_build - t0, "total_s": time.perf_counter() - t0,
                      "time_offsets": {name: e.as_dict() for name, e in offsets.items()}})
     return est
+

@@ -3,9 +3,9 @@
 Drawing the PNGs (matplotlib's import included) takes about as long as everything else a batch
 job writes after its estimate, and the machine has a second core. A :class:`FigureWorker` forks
 when the job starts and imports matplotlib while the job reads and estimates; it is then given
-the one report, draws its figures (:func:`vo_mrcl.plots.write_figures`) while the job writes
-the other files, and sends back their paths or its error, which :meth:`FigureWorker.result`
-raises again in the job. The files are the ones the job would have drawn itself, and it draws
+the one report, draws its figures (:func:`vo_mrcl.plots.write_figures`; one of them in a
+child of its own) while the job writes the other files, and sends back their paths or its
+error, which :meth:`FigureWorker.result` raises again in the job. The files are the ones the job would have drawn itself, and it draws
 them itself where ``os.fork`` is missing or the worker is gone.
 """
 
@@ -16,9 +16,13 @@ import os
 import threading
 from pathlib import Path
 
-from vo_mrcl.forked import end_child, exit_child, receive, reply_of, send, start_child
-from vo_mrcl.plots import write_figures
+from vo_mrcl.forked import Forked, end_child, exit_child, receive, reply_of, send, start_child
+from vo_mrcl.plots import FIGURES, write_figures
 from vo_mrcl.report import Report
+
+# Drawn by a second child of the worker: each of the three figures takes about as long, and the
+# job writes its other files meanwhile on the other core.
+APART = ("trajectories.png",)
 
 
 def _warm_up() -> None:
@@ -45,7 +49,15 @@ def _draw_a_small_figure() -> None:
 
 
 def _draw(report: Report, out_dir: Path) -> list[str]:
-    return [str(p) for p in write_figures(report, out_dir)]
+    """The figures, :data:`APART` drawn by a child of the worker meanwhile (forked warm: it
+    has matplotlib and the fonts loaded)."""
+    apart = Forked(write_figures, report, out_dir, APART)
+    try:
+        own = write_figures(report, out_dir, tuple(n for n in FIGURES if n not in APART))
+        paths = own + apart.result()
+    finally:
+        apart.close()
+    return [str(p) for p in sorted(paths, key=lambda p: FIGURES.index(p.name))]
 
 
 def _serve(jobs: int, replies: int) -> None:

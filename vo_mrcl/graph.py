@@ -709,6 +709,13 @@ class Problem:
         columns follow the odometry calibration's (the free ones, in the installation's order)
         with their priors, so both are estimated jointly with the poses.
         """
+        Y, schur, rhs = self._calibration_solution(graph, values, tree)
+        return Y[:, :-1], schur, rhs
+
+    def _calibration_solution(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                              tree: list[RobotNodes]) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """:meth:`calibration_system`, with H^-1 A'b (the poses' Gauss-Newton step with the
+        calibration held) as Y's last column."""
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
 
@@ -741,7 +748,7 @@ class Problem:
         Y = _flush_tiny(lu.solve(np.column_stack([AtB, A.T @ b])))
         schur = (B.T @ B).toarray() - AtB.T @ Y[:, :-1] + np.diag(prior)
         rhs = B.T @ b - AtB.T @ Y[:, -1] - prior * (theta - theta0)
-        return Y[:, :-1], schur, rhs
+        return Y, schur, rhs
 
     def calibration_prior_sigma(self, r: RobotNodes) -> FloatArray:
         """Ridge prior sigmas (4,) of ``r``'s odometry calibration. A camera mounted off the
@@ -852,12 +859,21 @@ class Problem:
     def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                          tree: list[RobotNodes], significance: float = 0.0) -> FloatArray:
         """Gauss-Newton step (R, 4) of every robot's odometry calibration, jointly with the
-        poses (see :meth:`calibration_system`). With ``significance`` > 0, a term the data do
-        not show to differ from none by that many standard errors is set to none (the batch:
-        four terms fitted to the noise of exact odometry made it worse, e.g. 1.17 against
-        0.47 mm on ten robots). The installation's parameters, which have priors, take their
-        part of the same step (:meth:`step_installation`)."""
-        _, schur, rhs = self.calibration_system(graph, values, tree)
+        poses (see :meth:`calibration_system`): :meth:`joint_step` without the poses' part."""
+        return self.joint_step(graph, values, tree, significance)[0]
+
+    def joint_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                   tree: list[RobotNodes], significance: float = 0.0
+                   ) -> tuple[FloatArray, gtsam.Values]:
+        """Gauss-Newton step (R, 4) of every robot's odometry calibration, jointly with the
+        poses, and ``values`` moved by the poses' part of that step (the solution it predicts:
+        where a solve from the new calibration lands, to first order). With ``significance``
+        > 0, a term the data do not show to differ from none by that many standard errors is
+        set to none (the batch: four terms fitted to the noise of exact odometry made it worse,
+        e.g. 1.17 against 0.47 mm on ten robots), and the poses follow the step as taken. The
+        installation's parameters, which have priors, take their part of the same step
+        (:meth:`step_installation`)."""
+        Y, schur, rhs = self._calibration_solution(graph, values, tree)
         theta = np.concatenate([r.calibration for r in tree])
         none = np.tile(NO_CALIBRATION, len(tree))
         n = NC * len(tree)
@@ -867,7 +883,9 @@ class Problem:
             sigma = np.sqrt(np.diag(np.linalg.inv(schur)))[:n]
             new = np.where(np.abs(new - none) > significance * sigma, new, none)
         self.step_installation(full[n:])
-        return (new - theta).reshape(len(tree), NC)
+        # The normal equations' first block row: H dx + A'B dtheta = A'b.
+        dx = Y[:, -1] - Y[:, :-1] @ np.concatenate([new - theta, full[n:]])
+        return (new - theta).reshape(len(tree), NC), retract_poses(values, tree, dx)
 
     def solve_calibration(self, schur: FloatArray, rhs: FloatArray, n_odometry: int
                           ) -> FloatArray:
@@ -922,6 +940,15 @@ class Problem:
             Yr = Y[idx]  # (N, 3, 4R)
             out[r.name] = np.einsum("nia,ab,njb->nij", Yr, cov, Yr)
         return out
+
+
+def retract_poses(values: gtsam.Values, tree: list[RobotNodes], dx: FloatArray) -> gtsam.Values:
+    """``values`` moved by the tangent step ``dx`` (3 per pose of ``tree``, the poses in key
+    order as in the calibration system's columns)."""
+    step = gtsam.VectorValues()
+    for i, k in enumerate(sorted(k for r in tree for k in r.keys)):
+        step.insert(k, dx[3 * i:3 * i + 3])
+    return values.retract(step)
 
 
 TINY = 1e-150  # below this an entry of the calibration system's dense blocks is zero

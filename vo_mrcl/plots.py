@@ -270,13 +270,13 @@ def plot_error_over_time(report: Report, path: str | Path) -> Path:
     return _save(fig, Path(path))
 
 
-def write_figures(report: Report, out_dir: str | Path) -> list[Path]:
-    """Write :data:`FIGURES` into ``out_dir`` (the CDF is skipped without ground truth)."""
+def write_figures(report: Report, out_dir: str | Path, names: tuple[str, ...] = FIGURES
+                  ) -> list[Path]:
+    """Write those of :data:`FIGURES` in ``names`` into ``out_dir``, in that order (the CDF and
+    the error over time are skipped without ground truth)."""
     d = Path(out_dir)
-    paths = []
-    if report.has_truth:
-        paths.append(plot_error_distribution(report, d / FIGURES[0]))
-    paths.append(plot_trajectories(report, d / FIGURES[1]))
-    if report.has_truth:
-        paths.append(plot_error_over_time(report, d / FIGURES[2]))
-    return paths
+    draw = {FIGURES[0]: plot_error_distribution, FIGURES[1]: plot_trajectories,
+            FIGURES[2]: plot_error_over_time}
+    needs_truth = {FIGURES[0], FIGURES[2]}
+    return [draw[name](report, d / name) for name in FIGURES
+            if name in names and (report.has_truth or name not in needs_truth)]
