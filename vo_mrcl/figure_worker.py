@@ -5,8 +5,9 @@ job writes after its estimate, and the machine has a second core. A :class:`Figu
 when the job starts and imports matplotlib while the job reads and estimates; it is then given
 the one report, draws its figures (:func:`vo_mrcl.plots.write_figures`; one of them in a
 child of its own) while the job writes the other files, and sends back their paths or its
-error, which :meth:`FigureWorker.result` raises again in the job. The files are the ones the job would have drawn itself, and it draws
-them itself where ``os.fork`` is missing or the worker is gone.
+error, which :meth:`FigureWorker.result` raises again in the job. The files are the ones
+the job would have drawn itself, and it draws them itself where ``os.fork`` is missing or the
+worker is gone.
 """
 
 from __future__ import annotations
