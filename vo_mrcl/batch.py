@@ -95,6 +95,13 @@ def forward_seeds(observations: Observations) -> dict[str, Trajectory]:
             if res.status != "unlocalized" and len(res.trajectory)}
 
 
+def _import_solvers() -> None:
+    """Import what the calibration steps and the noise rounds use, scipy's sparse solver and
+    special functions (half a second, most of it scipy's own start), while the EKF runs."""
+    import scipy.sparse.linalg
+    import scipy.special  # noqa: F401
+
+
 def _seed_at(traj: Trajectory, stamps_ns: np.ndarray) -> FloatArray:
     P = interpolate_se2(traj.stamps_ns, traj.poses, stamps_ns)
     pos = np.searchsorted(traj.stamps_ns, stamps_ns).clip(1, len(traj) - 1)
@@ -413,9 +420,16 @@ def trees_of(problem: Problem) -> list[list[RobotNodes]]:
 def seeded_problem(observations: Observations) -> Problem:
     """The problem of method ``graph`` before any solve: seeded by the EKF's forward pass (whose
     covariance gates the LED observations), with the closed-form poses where they agree with it
-    (within ``CLOSED_FORM_AGREE_M``)."""
-    cf = closed_form_seeds(observations)
-    problem = build_problem(observations, forward_seeds(observations))
+    (within ``CLOSED_FORM_AGREE_M``). The EKF runs on the second core meanwhile."""
+    odometry = sum(len(ro.odometry.stamps_ns) for ro in observations.robots.values())
+    ekf = Forked(forward_seeds, observations, in_child=odometry >= FORK_MIN_POSES)
+    try:
+        _import_solvers()
+        cf = closed_form_seeds(observations)
+        seeds = ekf.result()
+    finally:
+        ekf.close()
+    problem = build_problem(observations, seeds)
     for r in problem.active:
         if r.name in cf:
             P = _seed_at(cf[r.name], r.stamps_ns)

@@ -351,7 +351,7 @@ class _Tree:
                 continue
             PH = self.P[:, k:k + 3].dot(H.T)  # (n, 2)
             S = H.dot(PH[k:k + 3]) + m.cov[j]
-            Si = np.linalg.inv(S)
+            Si = _inverse2(S)
             d2 = float(y.dot(Si).dot(y))
             if not np.isfinite(d2) or d2 > self.gate_chi2:
                 r.rejected += 1
@@ -370,6 +370,14 @@ class _Tree:
             self.P -= K.dot(PH.T)  # K S K'
             self.P = 0.5 * (self.P + self.P.T)
             r.updates += 1
+
+
+def _inverse2(S: FloatArray) -> FloatArray:
+    """Inverse of a 2 x 2 matrix (an innovation covariance), in closed form: numpy's general
+    inverse costs several times more per call than the whole formula."""
+    (a, b), (c, d) = S.tolist()
+    det = a * d - b * c
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
 def _miss(r: _Robot, pose: FloatArray, j: int) -> float:
