@@ -177,16 +177,21 @@ def _damped(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterati
     return opt.optimize(), opt.iterations()
 
 
-def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> gtsam.Values:
+def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values
+               ) -> gtsam.Values | None:
     """One joint calibration step of the tree's robots at the solution ``values``, from the LED
     observations outside the spans where the estimate disagrees with them
     (:func:`health.disagreeing`): a stretch of wrong ids the estimate partly followed would
     otherwise bend the calibration of the whole robot. Returns the poses the step predicts
-    (:meth:`Problem.joint_step`), where the next solve starts and the next noise round is
-    made (it needs a solution with the calibration applied)."""
+    (:meth:`Problem.joint_step`: where the next solve lands, and a solution with the
+    calibration applied for the next noise round), or None where LEDs were left out: those
+    are in the next solve, the step's poses are of a graph without them."""
     active = {r.name: r.leds.active.copy() for r in tree}
+    left_out = False
     for r in tree:
-        r.leds.active &= ~health.disagreeing(r)
+        out = health.disagreeing(r)
+        left_out |= bool(np.any(r.leds.active & out))
+        r.leds.active &= ~out
     try:
         step, predicted = sub.joint_step(sub.graph(), values, tree, CALIBRATION_SIGNIFICANCE)
     finally:
@@ -194,7 +199,7 @@ def _calibrate(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> gt
             r.leds.active = active[r.name]
     for r, d in zip(tree, step, strict=True):
         r.calibration = r.calibration + d
-    return predicted
+    return None if left_out else predicted
 
 
 def _fit_kernel_widths(sub: Problem, tree: list[RobotNodes], values: gtsam.Values) -> bool:
@@ -267,15 +272,18 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         if k:
             values, _ = _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
-        values = _calibrate(sub, tree, values)
+        predicted = _calibrate(sub, tree, values)
         graph = sub.graph()
+        values = predicted if predicted is not None else \
+            _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)[0]
     final = False  # whether ``values`` solve ``graph`` to the final tolerance
     noise_rounds = max(0, problem.settings.odometry_noise_rounds)
     for n in range(noise_rounds):
         if not _noise_round(sub, tree, graph, values):
             break
         if rounds:
-            values = _calibrate(sub, tree, values)
+            predicted = _calibrate(sub, tree, values)
+            values = values if predicted is None else predicted
             _readmit(tree)
         graph = sub.graph()
         # The last round's solve is the final one unless its gate changes the graph.
