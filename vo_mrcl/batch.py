@@ -67,8 +67,8 @@ LINEAR_SOLVER = "SEQUENTIAL_CHOLESKY"
 # marginals of 2,000 poses about 50 ms.
 FORK_MIN_POSES = 2000
 # The share of a tree's pose marginals the child computes while this process makes the
-# calibration system (a quarter of their cost) and then the rest.
-CHILD_SHARE = 0.7
+# calibration system (half as long as the marginals) and then the rest.
+CHILD_SHARE = 0.8
 
 
 def closed_form_seeds(observations: Observations) -> dict[str, Trajectory]:
