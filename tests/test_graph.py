@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -219,6 +220,54 @@ def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> No
     for r in tree:
         assert np.all(np.linalg.eigvalsh(extra[r.name]) > -1e-15)
         assert np.max(extra[r.name][:, 2, 2]) > 0
+
+
+def test_joint_step_predicts_the_solve_at_the_new_calibration() -> None:
+    # From a solution with no calibration of wheels 1 % off, the joint step's poses are where
+    # the solve at the stepped calibration lands: much closer to it than the unmoved poses.
+    sc = gs.scenario(2)
+    obs = gs.simulate(sc, gs.moving_paths(2, 15.0, seed=4), seed=4,
+                      wheel_errors=[(0.01, 0.01), (0.005, -0.005)], wheel_noise=0.001)
+    problem = seeded_problem(obs)
+    tree = problem.active
+    graph = problem.graph()
+    values, _ = _lm(graph, problem.values(problem.seeds), 100, 1e-12)
+    step, predicted = problem.joint_step(graph, values, tree)
+    assert np.max(np.abs(step)) > 1e-3
+    for r, d in zip(tree, step, strict=True):
+        r.calibration = r.calibration + d
+    solved, _ = _lm(problem.graph(), values, 100, 1e-14)
+    keys = sorted(key for r in tree for key in r.keys)
+
+    def off(v) -> float:
+        return max(float(np.abs(solved.atPose2(k).localCoordinates(v.atPose2(k))).max())
+                   for k in keys)
+
+    moved = off(values)
+    assert moved > 1e-3
+    assert off(predicted) < 0.05 * moved
+
+
+def test_solve_damps_where_a_gauss_newton_step_raises_the_error() -> None:
+    # A pose 1 m ahead of a fixed one must end up 90 deg to its left, the fixed one's heading
+    # free: started at -1 rad, the undamped step overshoots the rotation and goes uphill; the
+    # solve still ends at the minimum LM finds.
+    fixed_xy = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01, 0.01, 10.0]))
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(0.0, 0.0, 0.0), fixed_xy))
+    graph.add(gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(1.0, 0.0, 0.0),
+                                       gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
+    graph.add(gtsam.PriorFactorPose2(1, gtsam.Pose2(0.0, 1.0, 0.0), fixed_xy))
+    start = gtsam.Values()
+    start.insert(0, gtsam.Pose2(0.0, 0.0, -1.0))
+    start.insert(1, gtsam.Pose2(np.cos(-1.0), np.sin(-1.0), -1.0))
+    plain = gtsam.GaussNewtonOptimizer(graph, start, gtsam.GaussNewtonParams())
+    plain.iterate()
+    assert plain.error() > graph.error(start)  # the case: the first step goes uphill
+    reference = gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
+    solved, _ = _lm(graph, start, 100, 1e-12)
+    assert graph.error(solved) <= graph.error(reference) + 1e-9
+    assert graph.error(solved) < 1e-3 * graph.error(start)
 
 
 def test_exact_odometry_keeps_no_calibration_and_biased_keeps_its_terms(biased) -> None:
