@@ -1,4 +1,5 @@
-"""Batch smoothing (method ``graph``): the full factor graph solved by Levenberg-Marquardt.
+"""Batch smoothing (method ``graph``): the full factor graph solved by Gauss-Newton steps,
+damped (Levenberg-Marquardt) where one does not lower the error.
 
 With ``[graph] estimate_time_offset`` each camera's clock offset to its odometry is estimated
 first and removed from the LED and frame stamps where significant (:mod:`vo_mrcl.time_offset`;
@@ -51,9 +52,9 @@ from vo_mrcl.time_offset import OffsetEstimate, align_clocks
 Progress = Callable[[float], None]
 NO_LED_GAP_NS = 500_000_000  # stretches longer than this without an LED are reported
 CLOSED_FORM_MAX_GAP_NS = 50_000_000  # closed-form pose farther in time than this: not a seed
-# LM relative error tolerances: the last solve (a polish of the solution before it), and the
-# ones before (which feed a calibration step or a noise round). On the 2-robot robustness log
-# a polish to 1e-5 instead moves no pose by more than 0.05 mm and costs two more iterations.
+# Relative error tolerances of the solves: the last one, and the ones before (which feed a
+# calibration step or a noise round). On the 2-robot robustness log a last solve to 1e-5
+# instead moves no pose by more than 0.05 mm and costs two more iterations.
 FINAL_TOL = 1e-4
 INTERMEDIATE_TOL = 1e-3
 ABSOLUTE_TOL = 1e-9  # error decrease below which a solve has converged
@@ -493,4 +494,3 @@ def smooth_graph(observations: Observations, *, progress: Progress | None = None
     est.info.update({"build_s": t_build - t0, "total_s": time.perf_counter() - t0,
                      "time_offsets": {name: e.as_dict() for name, e in offsets.items()}})
     return est
-
