@@ -72,6 +72,7 @@ CALIB_SIGMA = (0.05, 0.01, 0.2)  # prior sigmas: distance scale, turn scale (1),
 CALIB_WALK_PER_SQRT_M = (1e-4, 1e-4, 1e-3)  # their random walk per sqrt(m) travelled
 _CALIB_WALK_VAR = tuple(w * w for w in CALIB_WALK_PER_SQRT_M)  # variance per m
 _EYE = np.eye(NS)
+_TWO_PI = 2.0 * math.pi
 
 
 def world_jacobian(H_body: FloatArray, yaw: float) -> FloatArray:
@@ -161,7 +162,7 @@ def propagate_run(state: FloatArray, inc: FloatArray, q_sigma: FloatArray, P: Fl
         cos, sin = math.cos(yaw), math.sin(yaw)  # heading before the step
         dx, dy = cos * ux - sin * uy, sin * ux + cos * uy
         x, y, yaw = x + dx, y + dy, yaw + uw
-        poses.append((x, y, yaw))
+        poses.append((x, y, (yaw + math.pi) % _TWO_PI - math.pi))  # wrap_angle, in floats
         F[0, 2], F[1, 2] = -dy, dx
         F[0, 3], F[1, 3] = cos * ix - sin * iy, sin * ix + cos * iy
         F[2, 4], F[2, 5] = iw, d
@@ -178,7 +179,6 @@ def propagate_run(state: FloatArray, inc: FloatArray, q_sigma: FloatArray, P: Fl
         covs[j] = P
     states = np.empty((K, NS))
     states[:, :3] = poses
-    states[:, 2] = wrap_angle(states[:, 2])
     states[:, 3:] = state[3:]
     return states, covs, Phi
 
