@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import synth_estimates as synth
 
+from vo_mrcl import plots
 from vo_mrcl.estimates import Estimates, RobotResult, Trajectory
 from vo_mrcl.metrics import error_stats, pose_errors, rest_intervals
 from vo_mrcl.plots import (
@@ -244,3 +245,13 @@ def test_rich_table_renders_every_row(moving: tuple) -> None:
     text = console.export_text()
     assert text.count("closed-form") == 3 and "95% CI of mean cm" in text
     assert model.rows[0][3] in text
+
+
+def test_ellipses_every_interval_from_the_last_one_drawn() -> None:
+    # Stamps every 0.3 s with a 0.05 s hiccup after 2.4 s: every 1 s means the first stamp at
+    # least 1 s after the last one taken: 0, 1.2, 2.4 and 3.45 s (not 3.4 s, which is not there).
+    t = np.r_[np.arange(0, 9) * 300_000_000, 2_450_000_000 + np.arange(0, 5) * 250_000_000]
+    t = t.astype(np.int64) + 1_700_000_000_000_000_000
+    assert plots._ellipse_indices(t, 1.0) == [0, 4, 8, 13]
+    assert plots._ellipse_indices(t, 0.0) == []
+    assert plots._ellipse_indices(t[:1], 1.0) == [0]

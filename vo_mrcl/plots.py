@@ -219,15 +219,18 @@ def _circle(xy: tuple[float, float], radius: float) -> Any:
 
 
 def _ellipse_indices(stamps_ns: np.ndarray, interval_s: float) -> list[int]:
+    """The first estimate, then each first one at least ``interval_s`` after the last taken
+    (stamps in increasing order): one search per ellipse, not a step per estimate."""
     if interval_s <= 0 or not len(stamps_ns):
         return []
-    step = interval_s * 1e9
-    out, last = [], None
-    for i, t in enumerate(stamps_ns):
-        if last is None or t - last >= step:
-            out.append(i)
-            last = t
-    return out
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    step = math.ceil(interval_s * 1e9)  # the stamps differ by whole nanoseconds
+    out = [0]
+    while True:
+        i = int(np.searchsorted(t, t[out[-1]] + step, side="left"))
+        if i >= len(t):
+            return out
+        out.append(i)
 
 
 def plot_error_over_time(report: Report, path: str | Path) -> Path:
