@@ -191,16 +191,22 @@ def test_position_camera_observations_without_pixels() -> None:
         assert _mean_mm(est, obs, name) < 5.0
 
 
-def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> None:
-    # Y = H^-1 A'B of the joint system: moving one calibration term by eps and re-solving the
-    # poses moves them by -Y eps (checked against GTSAM's own solve, in its key order).
+def _solved_with_wheel_errors() -> tuple[Any, list, Any, Any]:
+    """Problem, tree, graph and solution (no calibration) of two robots whose wheels are
+    1 % and 0.5 % off, 15 s."""
     sc = gs.scenario(2)
     obs = gs.simulate(sc, gs.moving_paths(2, 15.0, seed=4), seed=4,
                       wheel_errors=[(0.01, 0.01), (0.005, -0.005)], wheel_noise=0.001)
     problem = seeded_problem(obs)
-    tree = problem.active
     graph = problem.graph()
     values, _ = _lm(graph, problem.values(problem.seeds), 100, 1e-12)
+    return problem, problem.active, graph, values
+
+
+def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> None:
+    # Y = H^-1 A'B of the joint system: moving one calibration term by eps and re-solving the
+    # poses moves them by -Y eps (checked against GTSAM's own solve, in its key order).
+    problem, tree, graph, values = _solved_with_wheel_errors()
     Y, schur, _ = problem.calibration_system(graph, values, tree)
     assert np.all(np.linalg.eigvalsh(schur) > 0)
     eps = 1e-4
@@ -225,13 +231,7 @@ def test_calibration_system_says_how_the_poses_move_with_the_calibration() -> No
 def test_joint_step_predicts_the_solve_at_the_new_calibration() -> None:
     # From a solution with no calibration of wheels 1 % off, the joint step's poses are where
     # the solve at the stepped calibration lands: much closer to it than the unmoved poses.
-    sc = gs.scenario(2)
-    obs = gs.simulate(sc, gs.moving_paths(2, 15.0, seed=4), seed=4,
-                      wheel_errors=[(0.01, 0.01), (0.005, -0.005)], wheel_noise=0.001)
-    problem = seeded_problem(obs)
-    tree = problem.active
-    graph = problem.graph()
-    values, _ = _lm(graph, problem.values(problem.seeds), 100, 1e-12)
+    problem, tree, graph, values = _solved_with_wheel_errors()
     step, predicted = problem.joint_step(graph, values, tree)
     assert np.max(np.abs(step)) > 1e-3
     for r, d in zip(tree, step, strict=True):
