@@ -219,15 +219,18 @@ def _circle(xy: tuple[float, float], radius: float) -> Any:
 
 
 def _ellipse_indices(stamps_ns: np.ndarray, interval_s: float) -> list[int]:
+    """The first estimate, then each first one at least ``interval_s`` after the last taken
+    (stamps in increasing order): one search per ellipse, not a step per estimate."""
     if interval_s <= 0 or not len(stamps_ns):
         return []
-    step = interval_s * 1e9
-    out, last = [], None
-    for i, t in enumerate(stamps_ns):
-        if last is None or t - last >= step:
-            out.append(i)
-            last = t
-    return out
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    step = math.ceil(interval_s * 1e9)  # the stamps differ by whole nanoseconds
+    out = [0]
+    while True:
+        i = int(np.searchsorted(t, t[out[-1]] + step, side="left"))
+        if i >= len(t):
+            return out
+        out.append(i)
 
 
 def plot_error_over_time(report: Report, path: str | Path) -> Path:
@@ -270,13 +273,13 @@ def plot_error_over_time(report: Report, path: str | Path) -> Path:
     return _save(fig, Path(path))
 
 
-def write_figures(report: Report, out_dir: str | Path) -> list[Path]:
-    """Write :data:`FIGURES` into ``out_dir`` (the CDF is skipped without ground truth)."""
+def write_figures(report: Report, out_dir: str | Path, names: tuple[str, ...] = FIGURES
+                  ) -> list[Path]:
+    """Write those of :data:`FIGURES` in ``names`` into ``out_dir``, in that order (the CDF and
+    the error over time are skipped without ground truth)."""
     d = Path(out_dir)
-    paths = []
-    if report.has_truth:
-        paths.append(plot_error_distribution(report, d / FIGURES[0]))
-    paths.append(plot_trajectories(report, d / FIGURES[1]))
-    if report.has_truth:
-        paths.append(plot_error_over_time(report, d / FIGURES[2]))
-    return paths
+    draw = {FIGURES[0]: plot_error_distribution, FIGURES[1]: plot_trajectories,
+            FIGURES[2]: plot_error_over_time}
+    needs_truth = {FIGURES[0], FIGURES[2]}
+    return [draw[name](report, d / name) for name in FIGURES
+            if name in names and (report.has_truth or name not in needs_truth)]
