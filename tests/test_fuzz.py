@@ -166,7 +166,7 @@ def test_estimators_on_mutated_observations_end_in_a_status_or_our_error(
         tmp_path_factory, edits, odom_gap) -> None:
     from vo_mrcl.batch import smooth_graph
     from vo_mrcl.closed_form import solve_closed_form
-    from vo_mrcl.online import run_online
+    from vo_mrcl.streaming import run_online
 
     records: list = list(BASE_RECORDS)
     for index, field_name, x, k in edits:

@@ -23,9 +23,9 @@ from vo_mrcl.graph import SPREAD_MAX, SPREAD_MIN_ROWS, build_problem, residual_s
 from vo_mrcl.logio import LogReader
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
-from vo_mrcl.online import run_online
 from vo_mrcl.scenario import load_scenario, parse_scenario
 from vo_mrcl.simulate import excursion_windows, simulate
+from vo_mrcl.streaming import run_online
 
 
 @pytest.mark.parametrize("p", [0.9, 0.99, 0.999])

@@ -20,7 +20,7 @@ from vo_mrcl.ekf import solve_ekf
 from vo_mrcl.health import disagreement_spans
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import Observations
-from vo_mrcl.online import run_online
+from vo_mrcl.streaming import run_online
 
 S = 1_000_000_000
 

@@ -16,11 +16,16 @@ from vo_mrcl.geometry import interpolate_se2, yaw_to_quat
 from vo_mrcl.logio import LogReader, LogWriter
 from vo_mrcl.metrics import pose_errors
 from vo_mrcl.observations import collect
-from vo_mrcl.online import run_online
 from vo_mrcl.pipeline import stream_log
 from vo_mrcl.records import GroundTruth, LedObservation, Odometry
 from vo_mrcl.scenario import with_settings
-from vo_mrcl.streaming import OnlineRecorder, StreamingEstimator, replay_records, run_streaming
+from vo_mrcl.streaming import (
+    OnlineRecorder,
+    StreamingEstimator,
+    replay_records,
+    run_online,
+    run_streaming,
+)
 
 LAG_S = 5.0
 
@@ -101,14 +106,11 @@ def test_one_message_at_a_time_from_a_log_is_the_replay(sim, tmp_path: Path) -> 
         from_log, _, est = _run(sc, log.records(kinds={Odometry, LedObservation}))
     replay, _ = run_streaming(dataclasses.replace(
         obs, scenario=with_settings(sc, online={"fixed_lag_s": LAG_S})))
-    old = run_online(obs, fixed_lag_s=LAG_S, covariances=False).smoothed
     for name in ("robot1", "robot2"):
         a, b = _traj(from_log, name), _traj(replay, name)
         np.testing.assert_array_equal(a.stamps_ns, b.stamps_ns)
         # The same up to the log's rounding (yaw goes through a quaternion).
         np.testing.assert_allclose(a.poses, b.poses, rtol=0, atol=1e-6)
-        # Against the whole-log replay of vo_mrcl.online (its own node times): as accurate.
-        assert _mean_cm(from_log, obs, name) < 1.2 * _mean_cm(old, obs, name) + 0.05
         assert _mean_cm(from_log, obs, name) < 1.0
         e = est.estimate(name)
         assert e.status == "ok" and e.stamp_ns == obs.robots[name].odometry.end_ns
@@ -117,6 +119,33 @@ def test_one_message_at_a_time_from_a_log_is_the_replay(sim, tmp_path: Path) -> 
                                 np.array([e.stamp_ns]))[0]
         assert np.hypot(e.x_m - truth[0], e.y_m - truth[1]) < 0.05
     assert est.info()["late_dropped"] == {}
+
+
+@pytest.mark.parametrize("lag_s", [LAG_S, 0.0])
+def test_run_online_is_the_estimator_fed_by_hand(sim, lag_s: float) -> None:
+    # run_online is a replay through StreamingEstimator and nothing else: fed the same records
+    # by hand (calibration refits applied where they start, as a replay does), the estimator
+    # gives the same poses, filtered and smoothed, and the same updates.
+    sc, obs = sim
+    sc = with_settings(sc, online={"calibration_period_s": 10.0})
+    obs = dataclasses.replace(obs, scenario=sc)
+    res = run_online(obs, fixed_lag_s=lag_s, covariances=False)
+    est = StreamingEstimator(sc, fixed_lag_s=lag_s, refit_after_s=0.0)
+    rec = OnlineRecorder(est)
+    for record in replay_records(obs):
+        est.add(record)
+        rec.take(est.take_outputs())
+    est.finish()
+    rec.take(est.take_outputs())
+    smoothed, filtered = rec.estimates()
+    assert res.smoothed.info["calibration_refits"] >= 3
+    for name in ("robot1", "robot2"):
+        for a, b in ((res.smoothed, smoothed), (res.filtered, filtered)):
+            np.testing.assert_array_equal(_traj(a, name).stamps_ns, _traj(b, name).stamps_ns)
+            np.testing.assert_array_equal(_traj(a, name).poses, _traj(b, name).poses)
+        assert _mean_cm(res.smoothed, obs, name) < 1.0
+    np.testing.assert_array_equal(res.update_stamps_ns, np.asarray(est.update_stamps_ns))
+    assert len(res.latencies_s) == len(est.latencies_s) == est.info()["updates"]
 
 
 def _delayed(records: list, delay_ns: int, every: int = 1) -> tuple[list, int]:

@@ -52,10 +52,10 @@ from vo_mrcl.closed_form import solve_closed_form  # noqa: E402
 from vo_mrcl.ekf import run_ekf  # noqa: E402
 from vo_mrcl.estimates import write_text_atomic  # noqa: E402
 from vo_mrcl.observations import Observations  # noqa: E402
-from vo_mrcl.online import run_online  # noqa: E402
 from vo_mrcl.scenario import load_scenario  # noqa: E402
 from vo_mrcl.settings import OnlineSettings  # noqa: E402
 from vo_mrcl.simulate import simulate  # noqa: E402
+from vo_mrcl.streaming import run_online  # noqa: E402
 
 METHODS = ("closed-form", "graph", "online", "online-filtered", "ekf")
 LAG_S = OnlineSettings().fixed_lag_s  # online: the default window

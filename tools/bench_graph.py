@@ -34,9 +34,9 @@ from vo_mrcl.graph import build_problem  # noqa: E402
 from vo_mrcl.logio import LogReader  # noqa: E402
 from vo_mrcl.metrics import pose_errors  # noqa: E402
 from vo_mrcl.observations import Observations, OdometryTrack, collect  # noqa: E402
-from vo_mrcl.online import run_online  # noqa: E402
 from vo_mrcl.scenario import parse_scenario, with_settings  # noqa: E402
 from vo_mrcl.simulate import simulate  # noqa: E402
+from vo_mrcl.streaming import run_online  # noqa: E402
 
 PAPER = ROOT / "graphs" / "paper_two_robot.toml"
 ROOM = ROOT / "graphs" / "large_room.toml"

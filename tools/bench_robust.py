@@ -32,10 +32,10 @@ import numpy as np
 
 from vo_mrcl.metrics import pose_errors, position_nees, stats_of_errors
 from vo_mrcl.observations import Observations
-from vo_mrcl.online import run_online
 from vo_mrcl.pipeline import estimate, read_observations, resolve_scenario
 from vo_mrcl.scenario import load_scenario
 from vo_mrcl.simulate import simulate
+from vo_mrcl.streaming import run_online
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_graph import cpp_graph_time

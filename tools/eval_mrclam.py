@@ -10,8 +10,8 @@ and every method is run on the same observations:
 - ``closed-form``: the paper's method (vo_mrcl.closed_form.solve_closed_form);
 - ``ekf``: the centralized EKF baseline (vo_mrcl.ekf.solve_ekf);
 - ``graph``: the batch factor graph (vo_mrcl.batch.smooth_graph, without marginals);
-- ``online`` / ``online-filtered``: fixed-lag iSAM2 (vo_mrcl.online.run_online, 3 s lag), its
-  smoothed and its causal estimate;
+- ``online`` / ``online-filtered``: fixed-lag iSAM2 (vo_mrcl.streaming.run_online, the
+  scenario's lag), its smoothed and its causal estimate;
 - ``dead-reckoning``: each robot's odometry composed with its true (Vicon) pose at its first
   odometry message, i.e. what odometry alone gives from a perfect start.
 
@@ -145,7 +145,7 @@ def run_methods(observations: Observations, methods: list[str], log=print) -> di
             from vo_mrcl.batch import smooth_graph
             ests = [smooth_graph(observations)]
         elif method == "online":
-            from vo_mrcl.online import run_online
+            from vo_mrcl.streaming import run_online
             r = run_online(observations, covariances=False)
             ests = [r.smoothed, r.filtered]
             if r.latencies_s.size:

@@ -1,72 +1,30 @@
-"""Online estimation: iSAM2 fed in time order, one update per observation time (all robots).
+"""The online estimator's engine, driven by :class:`vo_mrcl.streaming.StreamingEstimator`.
 
-As a live system would: at each node time the new pose (predicted by odometry from the robot's
-latest estimate), its odometry factor, its LED factors (gated against the prediction by the
-chi-square test of :class:`_Gates`, which also re-localizes a lost robot) and, once a
-robot and its reference have both started, its initial relative pose (T21/Q21) go into one
-update. A robot's factors wait until that relative pose joins it to its tree, and a tree's
-until its joined robots have seen LEDs at two places (before that the system is not
-observable); they go in with the first update that makes it so.
-
-Odometry calibration online: every ``[online] calibration_period_s`` the last
-``ONLINE_CALIB_WINDOW_S`` of estimates are re-solved as a small anchored graph and one joint
-calibration step is taken (as in batch), with one step of the odometry noise scales
-(``[online] estimate_odometry_noise``); new edges use the new calibration and noise, with sigmas
-widened by the calibration's uncertainty. This periodic refit is timed separately from the
-per-update latency (the streaming estimator runs it on the second core).
-
-Outputs the estimate available right after each node's update (``online-filtered``), the
-smoothed one (``online``) and the latency of every update (``update`` plus reading the new
-poses). ``fixed_lag_s`` > 0 (the default, 60 s) bounds memory and time for unbounded runs: the
-poses older than the lag are marginalized, and a pose's smoothed estimate is its estimate when
-it leaves the window, with every observation up to the lag after it (a robot coming back from
-an excursion corrects the whole excursion; a robot's poses since its last LED sighting wait for
-its next one, up to ``MAX_HOLD_LAGS`` lags). ``fixed_lag_s`` = 0 keeps the whole history in
-iSAM2 and re-solves it at the end with the final calibration (with smoothed covariances).
+- :class:`Engine`: iSAM2 with every robot's newest pose last in the elimination order;
+  ``fixed_lag_s`` > 0 (the default, 60 s) bounds memory and time: the poses older than the lag
+  are marginalized, and a pose's smoothed estimate is its estimate when it leaves the window,
+  with every observation up to the lag after it (a robot's poses since its last LED sighting
+  wait for its next one, up to ``MAX_HOLD_LAGS`` lags). Without a lag it keeps the whole
+  history.
+- :class:`Gates`: the chi-square test of each LED observation against the odometry prediction,
+  and re-localization of a lost robot.
+- :func:`fit_calibration`: the odometry calibration (and noise scales) refitted on the last
+  ``ONLINE_CALIB_WINDOW_S`` of estimates, every ``[online] calibration_period_s``; new edges
+  use it, with sigmas widened by its uncertainty (:func:`calibrated_sigmas`).
+- :func:`join_order`: when a robot's initial relative pose (T21/Q21) joins it to its tree.
 """
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Container, Iterable
-from dataclasses import dataclass, field
+from collections.abc import Iterable
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from vo_mrcl import gating, health, noise_scale
-from vo_mrcl.batch import marginal_covariances, results_from
-from vo_mrcl.estimates import Estimates
-from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_compose, se2_inverse, world_covariances
-from vo_mrcl.graph import (
-    NC,
-    NODE_MASK,
-    ROBOT_KEY_SHIFT,
-    LedMeasurements,
-    Problem,
-    RobotNodes,
-    build_problem,
-    correct_increments,
-    footprint_misses,
-    nodes_in,
-)
-from vo_mrcl.observations import Observations
-from vo_mrcl.settings import OnlineSettings
-
-Progress = Callable[[float], None]
-
-
-@dataclass
-class OnlineResult:
-    """``filtered``: estimate available at each node's time; ``smoothed``: final estimate;
-    ``latencies_s`` (U,): wall time of each update; ``update_stamps_ns`` (U,) their times."""
-
-    filtered: Estimates
-    smoothed: Estimates
-    latencies_s: FloatArray
-    update_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-
+from vo_mrcl.geometry import FloatArray, se2_adjoint, se2_inverse
+from vo_mrcl.graph import NC, ROBOT_KEY_SHIFT, Problem, RobotNodes, footprint_misses
 
 ONLINE_CALIB_WINDOW_S = 120.0  # online odometry calibration: fit on this much recent history
 # Online odometry variance scales stay within this (0.3x-3x the [noise] sigmas): a window's
@@ -98,7 +56,7 @@ def _isam2() -> gtsam.ISAM2:
     return gtsam.ISAM2(params)
 
 
-class _Engine:
+class Engine:
     """iSAM2 with every robot's newest pose last in the elimination order; with a lag, the
     poses older than it are marginalized every ``MARGINALIZE_EVERY`` lag (the window holds
     1-1.5 lags).
@@ -231,360 +189,33 @@ def _marginal_priors(gone: gtsam.NonlinearFactorGraph, estimate: gtsam.Values,
     return priors
 
 
-def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
-               progress: Progress | None = None, covariances: bool = True) -> OnlineResult:
-    """Incremental estimate of every robot (see the module docstring)."""
-    if fixed_lag_s is None:
-        fixed_lag_s = observations.scenario.online.fixed_lag_s
-    replay = _Replay(observations, fixed_lag_s)
-    events = _events(replay.robots)
-    for e, (stamp, group) in enumerate(events):
-        replay.step(stamp, group)
-        replay.calibrate(stamp)
-        if progress is not None and e % 500 == 0:
-            progress(e / max(1, len(events)))
-    return replay.result(covariances)
-
-
-class _Replay:
-    """One online run over a log's nodes in time order: :meth:`step` feeds one node time's
-    nodes to the engine (:meth:`_node` for each node, :meth:`_update_tree` for each tree),
-    :meth:`calibrate` refits the odometry calibration every period, and :meth:`result`
-    packages the filtered and smoothed estimates at the end."""
-
-    def __init__(self, observations: Observations, fixed_lag_s: float | None) -> None:
-        self.settings = observations.scenario.online
-        self.fixed_lag_s = fixed_lag_s
-        self.problem = problem = build_problem(observations)
-        self.robots = robots = problem.active
-        # Online gating is against the odometry prediction, not the seed: re-activate all.
-        for r in robots:
-            r.leds.active = np.ones(len(r.leds), bool)
-            r.rejected = 0
-        self.engine = _Engine(fixed_lag_s)
-        self.gates = _Gates(problem)
-        self.latest: dict[str, FloatArray] = {r.name: np.full((len(r.stamps_ns), 3), np.nan)
-                                              for r in robots}
-        self.filtered = {r.name: np.full((len(r.stamps_ns), 3), np.nan) for r in robots}
-        self.tree_of = {r.name: r.root for r in robots}
-        self.places: dict[str, set] = {}  # LED positions seen by the joined robots of a tree
-        self.buffered: dict[str, _Batch] = {}  # per tree, until it is observable
-        self.pending: dict[str, _Batch] = {}  # per robot, until its tree joins it
-        self.live: set[str] = set()  # trees given to the engine
-        self.ref_of = {child: ref for ref, child, _, _ in problem.links}
-        observable = [lk for lk in problem.links
-                      if problem.robots[lk[0]].observable and problem.robots[lk[1]].observable]
-        self.link_factors: dict[str, gtsam.NonlinearFactor] = {
-            child: f for f, (_, child, _, _) in zip(problem.link_factors(), observable,
-                                                    strict=True)}
-        self.started: set[str] = set()
-        self.joined: set[str] = set()
-        self.odo = {r.name: problem.odometry(r) for r in robots}
-        self.led_rows = {r.name: _rows_by_node(r) for r in robots}
-        self.latencies: list[float] = []
-        self.update_ns: list[int] = []
-        self.robot_by_index = {r.index + 1: r.name for r in robots}
-        self.fitted: set[str] = set()  # robots whose odometry calibration has been fitted
-        self.calib_info: dict[str, FloatArray] = {}  # information of each calibration so far
-        self.calib_s: list[float] = []  # wall time of each periodic calibration refit
-        self.calib_period_ns = int(self.settings.calibration_period_s * 1e9)
-        first_ns = min(int(r.stamps_ns[0]) for r in robots) if robots else 0
-        self.next_calib = first_ns + self.calib_period_ns if robots else 0
-        self.t_ref = float(min(r.stamps_ns[0] for r in robots)) if robots else 0.0
-
-    def step(self, stamp: int, group: list[tuple[RobotNodes, int]]) -> None:
-        """The nodes ``group`` at time ``stamp``: one engine update per tree."""
-        tree_groups: dict[str, list[tuple[RobotNodes, int]]] = {}
-        for r, i in group:
-            tree_groups.setdefault(self.tree_of[r.name], []).append((r, i))
-        for tree, items in tree_groups.items():
-            batch = self.buffered.pop(tree, None) or _Batch()
-            for r, i in items:
-                self._node(batch, r, i, stamp)
-            self._update_tree(tree, batch, stamp)
-
-    def _node(self, batch: _Batch, r: RobotNodes, i: int, stamp: int) -> None:
-        """Node ``i`` of ``r``: its predicted pose, odometry edge and gated LED factors."""
-        # A robot's factors wait until its relative pose can join it to its tree (its
-        # reference has started and is joined): alone, one LED leaves it undetermined.
-        into = batch if r.name in self.joined else self.pending.setdefault(r.name, _Batch())
-        pred = _predict(self.problem, r, i, self.latest[r.name], self.odo[r.name][0])
-        edge = self._odometry_edge(r, i)
-        ok, pred = self._gate(r, i, pred)
-        if edge is not None:
-            z, s = edge
-            into.graph.add(gtsam.BetweenFactorPose2(
-                r.key(i - 1), r.key(i), gtsam.Pose2(*z), gtsam.noiseModel.Diagonal.Sigmas(s)))
-        for f in self.problem.led_factors(r, np.asarray(ok, np.int64)):
-            into.graph.add(f)
-        if ok:
-            into.sighted.append(r.key(i))
-        into.places.update(tuple(np.round(r.leds.led_world[j, :2], 3)) for j in ok)
-        into.values.insert(r.key(i), gtsam.Pose2(*pred))
-        into.stamps[r.key(i)] = (r.stamps_ns[i] - self.t_ref) * 1e-9
-        into.nodes.append((r, i))
-        self.latest[r.name][i] = pred
-        if i == 0:
-            self._start(batch, r, stamp)
-
-    def _odometry_edge(self, r: RobotNodes, i: int) -> tuple[FloatArray, FloatArray] | None:
-        """The calibrated odometry increment into node ``i`` and its sigmas (None for the
-        first node), carried into ``r``'s gate covariance."""
-        if i == 0:
-            return None
-        raw, _, sig = self.odo[r.name]
-        z = correct_increments(raw[i - 1:i], r.calibration)[0]
-        s = _calibrated_sigmas(raw[i - 1], sig[i - 1], CALIB_SIGMA_FITTED
-                               if r.name in self.fitted else CALIB_SIGMA_UNFITTED)
-        self.gates.propagate(r, z, s)
-        return z, s
-
-    def _gate(self, r: RobotNodes, i: int, pred: FloatArray) -> tuple[list[int], FloatArray]:
-        """The LED rows of node ``i`` that pass the gate at ``pred``, and the node's initial
-        value: ``pred``, or moved onto those LEDs where they re-localize ``r``."""
-        rows = self.led_rows[r.name].get(i, [])
-        ok, back = self.gates.test(r, rows, pred, int(r.stamps_ns[i])) if rows else ([], False)
-        if not back:
-            return ok, pred
-        moved = _onto_leds(r, np.asarray(ok, np.int64), pred)
-        jump_m = float(np.hypot(*(moved - pred)[:2]))
-        self.gates.logs[r.name].relocalize(int(r.stamps_ns[i]), jump_m,
-                                           r.leds.led_world[ok[0], :2])
-        return ok, moved
-
-    def _start(self, batch: _Batch, r: RobotNodes, stamp: int) -> None:
-        """``r`` has started: the robots that can now join their tree go into ``batch`` with
-        their relative-pose factors and their waiting nodes."""
-        self.started.add(r.name)
-        for name in _join(self.started, self.joined, self.ref_of, self.link_factors):
-            if name in self.ref_of:
-                batch.graph.add(self.link_factors[name])
-            waited = self.pending.pop(name, None)
-            if waited is not None:
-                # Date the waiting poses to when they join, so that they stay in the window
-                # for the lag after that.
-                waited.stamps = dict.fromkeys(waited.stamps, (stamp - self.t_ref) * 1e-9)
-            batch.merge(waited)
-
-    def _update_tree(self, tree: str, batch: _Batch, stamp: int) -> None:
-        """Give ``batch`` to the engine once ``tree`` is observable (LEDs seen at two places),
-        else keep it for the next update; read back the new and the retired poses."""
-        self.places.setdefault(tree, set()).update(batch.places)
-        batch.places.clear()
-        if tree not in self.live and len(self.places[tree]) < 2:
-            self.buffered[tree] = batch
-            return
-        if batch.values.size() == 0:
-            return
-        if tree not in self.live:
-            # Same for a tree's first update, which may hold more than the lag's worth.
-            batch.stamps = dict.fromkeys(batch.stamps, (stamp - self.t_ref) * 1e-9)
-        self.live.add(tree)
-        t0 = time.perf_counter()
-        self.engine.update(batch.graph, batch.values, batch.stamps, batch.sighted)
-        for r, i in batch.nodes:
-            self.latest[r.name][i] = self.filtered[r.name][i] = self.engine.pose(r.key(i))
-        self.latencies.append(time.perf_counter() - t0)
-        self.update_ns.append(int(stamp))
-        for key, p in self.engine.retired:
-            self.latest[self.robot_by_index[key >> ROBOT_KEY_SHIFT]][key & NODE_MASK] = p
-        self.engine.retired.clear()
-
-    def calibrate(self, stamp: int) -> None:
-        """Once a calibration period has passed: refit the odometry calibration of every live
-        tree's robots, and their odometry edges from now on."""
-        if not self.calib_period_ns or stamp < self.next_calib:
-            return
-        self.next_calib = stamp + self.calib_period_ns
-        t0 = time.perf_counter()
-        for tree in self.live:
-            members = [r for r in self.robots if self.tree_of[r.name] == tree]
-            refitted = _refit_calibration(self.problem, members, self.latest, stamp,
-                                          self.calib_info, self.settings)
-            self.fitted.update(refitted)
-            # Their noise may have changed with it.
-            self.odo.update({r.name: self.problem.odometry(r)
-                             for r in members if r.name in refitted})
-        self.calib_s.append(time.perf_counter() - t0)
-
-    def _smoothed(self) -> tuple[gtsam.Values | None, gtsam.NonlinearFactorGraph | None]:
-        """The final smoothed estimate (None if no tree went live), and with full iSAM2 the
-        graph it re-solved."""
-        if not self.live:
-            return None, None
-        if self.engine.lag is not None:
-            return self.engine.estimate(), None
-        # End of the run (full iSAM2 only): the smoothed estimate re-solves the whole graph
-        # from iSAM2's estimate with every odometry edge corrected by the final calibration
-        # (edges made before the calibration converged would otherwise twist the yaw) and the
-        # online gating decisions; a few iterations, warm-started, let relinearization settle.
-        problem = self.problem
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(problem.settings.lm_max_iterations)
-        params.setRelativeErrorTol(1e-7)
-        live_tree = Problem({r.name: r for r in self.robots if self.tree_of[r.name] in self.live},
-                            problem.noise, problem.settings, problem.cameras, {},
-                            [lk for lk in problem.links if self.tree_of.get(lk[1]) in self.live])
-        graph = live_tree.graph()
-        return gtsam.LevenbergMarquardtOptimizer(graph, self.engine.estimate(),
-                                                 params).optimize(), graph
-
-    def result(self, covariances: bool) -> OnlineResult:
-        """The filtered and smoothed estimates of every robot (the robots of trees that never
-        went live are marked unobservable), with the run's figures in their ``info``."""
-        smoothed_values, graph = self._smoothed()
-        body_covs: dict[str, FloatArray] = {}
-        if smoothed_values is not None and graph is not None and covariances:
-            live_robots = [r for r in self.robots if self.tree_of[r.name] in self.live]
-            try:
-                body_covs = marginal_covariances(graph, smoothed_values, live_robots)
-            except RuntimeError:
-                body_covs = {}
-        smoothed: dict[str, tuple[FloatArray, FloatArray | None]] = {}
-        filt: dict[str, tuple[FloatArray, FloatArray | None]] = {}
-        smoothed_jumps: dict[str, list[health.Relocalization]] = {}
-        for r in self.robots:
-            if self.tree_of[r.name] not in self.live:
-                r.observable = False
-                r.reason = r.reason or "the LED observations never fixed this robot"
-                continue
-            P = self.latest[r.name].copy()
-            if smoothed_values is not None:
-                nodes, poses = nodes_in(smoothed_values, r)
-                P[nodes] = poses
-            C = world_covariances(P, body_covs[r.name]) if r.name in body_covs else None
-            smoothed[r.name] = (P, C)
-            F = self.filtered[r.name]
-            missing = ~np.all(np.isfinite(F), axis=1)
-            F[missing] = P[missing]
-            filt[r.name] = (F, None)
-            smoothed_jumps[r.name] = [health.smoothed_back(j, r.stamps_ns, P[:, :2], F[:, :2])
-                                      for j in self.gates.logs[r.name].history]
-        info = self._info()
-        history = {name: log.history for name, log in self.gates.logs.items()}
-        return OnlineResult(
-            Estimates("online-filtered", results_from(self.problem, filt, history), dict(info)),
-            Estimates("online", results_from(self.problem, smoothed, smoothed_jumps), info),
-            np.asarray(self.latencies), np.asarray(self.update_ns, np.int64))
-
-    def _info(self) -> dict:
-        """The run's figures: updates and their latency, the window, the calibration refits
-        and their results, the gates' decisions."""
-        robots = self.robots
-        info = {"updates": len(self.latencies), "fixed_lag_s": self.fixed_lag_s or 0.0,
-                "window_poses_max": self.engine.window_max,
-                "calibration_refits": len(self.calib_s),
-                "calibration_refit_s": float(np.sum(self.calib_s)),
-                "calibration": {r.name: [float(v) for v in r.calibration] for r in robots},
-                "odometry_noise": {r.name: noise_scale.estimated_noise(
-                    self.problem.noise, r.odometry_variance_scale) for r in robots},
-                "rejected": {r.name: r.rejected for r in robots},
-                "gate": self.gates.counts.as_dict(),
-                "resets": {name: log.losses for name, log in self.gates.logs.items()
-                           if log.losses}}
-        lat = np.asarray(self.latencies)
-        if len(lat):
-            info.update({"latency_p50_s": float(np.median(lat)),
-                         "latency_p99_s": float(np.percentile(lat, 99))})
-        return info
-
-
-@dataclass
-class _Batch:
-    """New factors, values (with their times for the fixed-lag smoother) and nodes not yet
-    given to the engine, and the LED positions they saw."""
-
-    graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
-    values: gtsam.Values = field(default_factory=gtsam.Values)
-    stamps: dict[int, float] = field(default_factory=dict)
-    nodes: list[tuple[RobotNodes, int]] = field(default_factory=list)
-    places: set = field(default_factory=set)
-    sighted: list[int] = field(default_factory=list)  # keys with an LED factor
-
-    def merge(self, other: _Batch | None) -> None:
-        if other is None:
-            return
-        self.sighted.extend(other.sighted)
-        self.graph.push_back(other.graph)
-        self.values.insert(other.values)
-        self.stamps.update(other.stamps)
-        self.nodes.extend(other.nodes)
-        self.places.update(other.places)
-
-
-def _join(started: set[str], joined: set[str], ref_of: dict[str, str],
-          link_factors: Container[str]) -> list[str]:
-    """Robots that can now join their tree, in order: a root once it has started, a linked
-    robot once it and its reference have started and the reference has joined."""
+def join_order(started: set[str], joined: set[str], ref_of: dict[str, str]) -> list[str]:
+    """Robots that can now join their tree (added to ``joined``), in order: a root once it has
+    started, a linked robot once it and its reference have started and the reference has
+    joined."""
     out: list[str] = []
     grew = True
     while grew:
         grew = False
         for name in sorted(started - joined):
             ref = ref_of.get(name)
-            if ref is None or (ref in joined and name in link_factors):
+            if ref is None or ref in joined:
                 joined.add(name)
                 out.append(name)
                 grew = True
     return out
 
 
-def _events(robots: list[RobotNodes]) -> list[tuple[int, list[tuple[RobotNodes, int]]]]:
-    """Node times of all robots merged in time order, grouped by identical time."""
-    if not robots:
-        return []
-    t = np.concatenate([r.stamps_ns for r in robots])
-    who = np.concatenate([np.full(len(r.stamps_ns), k) for k, r in enumerate(robots)])
-    idx = np.concatenate([np.arange(len(r.stamps_ns)) for r in robots])
-    order = np.lexsort((who, t))
-    out: list[tuple[int, list[tuple[RobotNodes, int]]]] = []
-    for j in order:
-        item = (robots[who[j]], int(idx[j]))
-        if out and out[-1][0] == t[j]:
-            out[-1][1].append(item)
-        else:
-            out.append((int(t[j]), [item]))
-    return out
-
-
-def _window(r: RobotNodes, lo: int, hi: int) -> RobotNodes:
-    """Nodes lo..hi-1 of a robot as a robot of their own (keys and LED rows re-indexed, the
-    rows the gates rejected kept inactive)."""
-    m = r.leds
-    sel = (m.node >= lo) & (m.node < hi)
-    leds = LedMeasurements(m.node[sel] - lo, m.led_world[sel], m.kind[sel], m.value[sel],
-                           m.cov[sel], m.footprint_base[sel], m.led_id[sel], m.active[sel])
-    return RobotNodes(r.name, r.index, r.stamps_ns[lo:hi], r.odom[lo:hi], leds, r.root,
-                      r.T_root_odom, r.calibration.copy(), r.odometry_variance_scale.copy())
-
-
-def _refit_calibration(problem: Problem, members: list[RobotNodes],
-                       latest: dict[str, FloatArray], stamp: int,
-                       info: dict[str, FloatArray], settings: OnlineSettings) -> list[str]:
-    """Refit the odometry calibration of a tree's robots on the last ``ONLINE_CALIB_WINDOW_S``
-    of estimates (causal). The window's graph (odometry + LED factors, its first poses anchored
-    at their current estimates) is solved and one joint calibration step taken (as in batch).
-    Each robot's step is fused with what earlier windows said (``info``, its information,
-    forgotten by ``CALIB_FORGET`` per refit: the windows overlap, and the calibration may
-    drift), so that one window, poorly conditioned or spent lost, cannot throw it far. The new
-    calibration applies to edges made from now on. Returns the robots refitted."""
-    wins = []
-    for r in members:
-        done = np.flatnonzero((r.stamps_ns <= stamp) & np.all(np.isfinite(latest[r.name]), 1))
-        if len(done) < 50:
-            continue
-        hi = int(done[-1]) + 1
-        lo = int(np.searchsorted(r.stamps_ns, stamp - int(ONLINE_CALIB_WINDOW_S * 1e9)))
-        wins.append((r, _window(r, lo, hi), latest[r.name][lo:hi]))
-    return fit_calibration(problem, wins, info, settings.estimate_odometry_noise)
-
-
 def fit_calibration(problem: Problem, wins: list[tuple[RobotNodes, RobotNodes, FloatArray]],
                     info: dict[str, FloatArray], noise: bool = True) -> list[str]:
     """One calibration step on the windows ``wins`` (robot, its recent nodes as a robot of
-    their own, their estimates) fused into each robot's calibration (see
-    :func:`_refit_calibration`), and with ``noise`` one step of its odometry noise
-    (:func:`_refit_noise`); returns the robots refitted."""
+    their own, their estimates); returns the robots refitted. The window's graph (odometry +
+    LED factors, its first poses anchored at their estimates) is solved and one joint
+    calibration step taken (as in batch). Each robot's step is fused with what earlier windows
+    said (``info``, its information, forgotten by ``CALIB_FORGET`` per refit: the windows
+    overlap, and the calibration may drift), so that one window, poorly conditioned or spent
+    lost, cannot throw it far. With ``noise``, one step of the odometry noise too
+    (:func:`_refit_noise`)."""
     if not wins:
         return []
     sub = Problem({w.name: w for _, w, _ in wins}, problem.noise, problem.settings,
@@ -635,7 +266,7 @@ def _refit_noise(sub: Problem, pairs: list[tuple[RobotNodes, RobotNodes]],
             r.odometry_variance_scale = np.clip(new, *ONLINE_NOISE_SCALE_RANGE)
 
 
-def _calibrated_sigmas(raw: FloatArray, sig: FloatArray, relative: float) -> FloatArray:
+def calibrated_sigmas(raw: FloatArray, sig: FloatArray, relative: float) -> FloatArray:
     """Odometry sigmas (3,) plus the uncertainty of the calibration applied to them (a
     relative error ``relative`` on distance and turn): edges made before the calibration is
     known must not be trusted as if it were."""
@@ -644,22 +275,7 @@ def _calibrated_sigmas(raw: FloatArray, sig: FloatArray, relative: float) -> Flo
     return np.sqrt(sig ** 2 + extra ** 2)
 
 
-def _rows_by_node(r: RobotNodes) -> dict[int, list[int]]:
-    out: dict[int, list[int]] = {}
-    for j, n in enumerate(r.leds.node):
-        out.setdefault(int(n), []).append(j)
-    return out
-
-
-def _predict(problem: Problem, r: RobotNodes, i: int, latest: FloatArray, raw: FloatArray
-             ) -> FloatArray:
-    """Initial value of a new node: the previous estimate moved by odometry, else the seed."""
-    if i > 0 and np.all(np.isfinite(latest[i - 1])):
-        return se2_compose(latest[i - 1], correct_increments(raw[i - 1:i], r.calibration)[0])
-    return problem.seeds[r.name][i].copy()
-
-
-class _Gates:
+class Gates:
     """Chi-square gating of each robot's LED observations against its prediction
     (:mod:`vo_mrcl.gating`), and re-localization.
 
@@ -747,7 +363,7 @@ class _Gates:
         return [int(j) for j in ok], back
 
 
-def _onto_leds(r: RobotNodes, rows: NDArray[np.int64], pred: FloatArray) -> FloatArray:
+def onto_leds(r: RobotNodes, rows: NDArray[np.int64], pred: FloatArray) -> FloatArray:
     """``pred`` translated so that the footprints of LED ``rows`` land on their LEDs."""
     shift = footprint_misses(r.leds, np.tile(pred, (len(rows), 1)), rows).mean(axis=0)
     return np.array([pred[0] + shift[0], pred[1] + shift[1], pred[2]])

@@ -22,7 +22,9 @@ through a detector) as they arrive and keeps a cooperative estimate of every rob
   by the newest odometry, with its covariance and status); :meth:`take_outputs` hands over the
   filtered estimate of each node as it is made and its smoothed one when it leaves the window,
   so a caller can write them as they are produced. Memory holds the window and the last
-  ``ONLINE_CALIB_WINDOW_S`` of nodes, whatever the length of the run.
+  ``ONLINE_CALIB_WINDOW_S`` of nodes, whatever the length of the run. Without a lag, the
+  whole graph is re-solved at the end with the final calibration.
+- Replay: :func:`run_online` feeds collected observations through it in stamp order.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import itertools
 import time
 from array import array
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import gtsam
@@ -40,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vo_mrcl import factors, health
-from vo_mrcl.batch import results_from
+from vo_mrcl.batch import marginal_covariances, results_from
 from vo_mrcl.estimates import Estimates
 from vo_mrcl.forked import Forked
 from vo_mrcl.geometry import (
@@ -50,6 +52,7 @@ from vo_mrcl.geometry import (
     se2_between,
     se2_compose,
     se2_inverse,
+    world_covariances,
 )
 from vo_mrcl.graph import (
     NODE_MASK,
@@ -60,6 +63,7 @@ from vo_mrcl.graph import (
     correct_increments,
     footprint_residuals,
     led_measurements,
+    nodes_in,
     seed_tree,
 )
 from vo_mrcl.noise_scale import estimated_noise
@@ -76,12 +80,12 @@ from vo_mrcl.online import (
     CALIB_SIGMA_FITTED,
     CALIB_SIGMA_UNFITTED,
     ONLINE_CALIB_WINDOW_S,
-    _calibrated_sigmas,
-    _Engine,
-    _Gates,
-    _join,
-    _onto_leds,
+    Engine,
+    Gates,
+    calibrated_sigmas,
     fit_calibration,
+    join_order,
+    onto_leds,
 )
 from vo_mrcl.records import Image, LedObservation, Odometry
 from vo_mrcl.scenario import Camera, Scenario, odom_frames_in_root
@@ -169,11 +173,14 @@ class _Robot:
 class StreamingEstimator:
     """Cooperative localization of a scenario's robots from messages fed one at a time (see
     the module docstring). ``fixed_lag_s`` None takes the scenario's ``[online]
-    fixed_lag_s``; 0 keeps the whole history (memory then grows with the run)."""
+    fixed_lag_s``; 0 keeps the whole history (memory then grows with the run).
+    ``refit_after_s``: log time from the start of a calibration refit to its use; 0 (a
+    replay, which can wait for it) runs it here and uses it at once."""
 
     def __init__(self, scenario: Scenario, *, fixed_lag_s: float | None = None,
                  max_latency_s: float = DEFAULT_MAX_LATENCY_S,
-                 detector: Detector | None = None) -> None:
+                 detector: Detector | None = None,
+                 refit_after_s: float = REFIT_APPLY_AFTER_S) -> None:
         self.scenario = scenario
         self.fixed_lag_s = scenario.online.fixed_lag_s if fixed_lag_s is None else fixed_lag_s
         self.max_latency_ns = round(max_latency_s * 1e9)
@@ -185,8 +192,8 @@ class StreamingEstimator:
         self.robots = {name: _robot_state(scenario, self.problem, name)
                        for name in scenario.names}
         self._by_key = {r.shell.index + 1: r for r in self.robots.values()}
-        self.engine = _Engine(self.fixed_lag_s)
-        self.gates = _Gates(self.problem)
+        self.engine = Engine(self.fixed_lag_s)
+        self.gates = Gates(self.problem)
         self.joined: set[str] = set()
         self.started: set[str] = set()
         self.live: set[str] = set()  # trees (root names) in the engine
@@ -199,6 +206,7 @@ class StreamingEstimator:
         self._seq = itertools.count()
         self._newest_ns: int | None = None
         self._watermark_ns: int | None = None
+        self._released_ns = 0  # stamp of the message being processed
         self._t_ref_ns: int | None = None
         self._outputs: list[NodeEstimate] = []
         self._fitted: set[str] = set()
@@ -208,12 +216,17 @@ class StreamingEstimator:
         self._refit: tuple[int, Forked[tuple[list[tuple[str, FloatArray, FloatArray,
                                                       FloatArray]], float]]] | None = None
         self.refits_skipped = 0
-        self.refit_in_child = True  # False: each refit runs here when it applies
+        self._refit_after_ns = round(refit_after_s * 1e9)
+        self.refit_in_child = refit_after_s > 0  # False: each refit runs here when it applies
         period = scenario.online.calibration_period_s
         self._calib_period_ns = round(period * 1e9) if period > 0 else 0
         self._estimate_noise = scenario.online.estimate_odometry_noise
         self._next_calib_ns: int | None = None
         self._next_try_ns: dict[str, int] = {}  # tree -> when to try to start it again
+        self._link_factors: list[gtsam.NonlinearFactor] = []
+        # Full history, after finish(): the re-solved graph, its values and robots.
+        self._final: tuple[gtsam.NonlinearFactorGraph, gtsam.Values,
+                           list[RobotNodes]] | None = None
 
     # --- input ------------------------------------------------------------------------------
 
@@ -259,6 +272,8 @@ class StreamingEstimator:
             self._refit[1].close()
             self._refit = None
         estimate = self.engine.estimate() if self.live else None
+        if estimate is not None and self.engine.lag is None:
+            estimate = self._resolved(estimate)
         for r in self.robots.values():
             for node in r.nodes.values():
                 key = r.shell.key(node.index)
@@ -266,6 +281,43 @@ class StreamingEstimator:
                     continue
                 p = estimate.atPose2(key)
                 self._retire(r, node, np.array([p.x(), p.y(), p.theta()]))
+
+    def _resolved(self, estimate: gtsam.Values) -> gtsam.Values:
+        """Full history, at the end: the whole graph re-solved from the engine's ``estimate``
+        with every odometry edge corrected by the final calibration (edges made before the
+        calibration converged would otherwise twist the yaw), the gates' decisions and the
+        links; a few warm-started iterations let relinearization settle. The graph is kept for
+        :meth:`smoothed_covariances`."""
+        robots = []
+        for r in self.robots.values():
+            nodes = [n for n in r.nodes.values() if estimate.exists(r.shell.key(n.index))]
+            if [n.index for n in nodes] != list(range(len(nodes))):
+                return estimate  # not the whole history of this robot: nothing to re-solve
+            if nodes:
+                robots.append(_as_robot_nodes(r, nodes))
+        problem = Problem({r.name: r for r in robots}, self.problem.noise,
+                          self.problem.settings, self.problem.cameras, {}, [])
+        graph = problem.graph()
+        for f in self._link_factors:
+            graph.add(f)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(problem.settings.lm_max_iterations)
+        params.setRelativeErrorTol(1e-7)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, estimate, params).optimize()
+        self._final = (graph, values, robots)
+        return values
+
+    def smoothed_covariances(self) -> dict[str, FloatArray]:
+        """Full history, after :meth:`finish`: each robot's marginal covariances (N, 3, 3) of
+        (x, y, yaw) in world at its smoothed poses; empty with a lag (or a singular graph)."""
+        if self._final is None:
+            return {}
+        graph, values, robots = self._final
+        try:
+            body = marginal_covariances(graph, values, robots)
+        except RuntimeError:
+            return {}
+        return {r.name: world_covariances(nodes_in(values, r)[1], body[r.name]) for r in robots}
 
     def _arrive(self, stamp_ns: int, rank: int, record: object, topic: str) -> bool:
         """Hold a message until the latency has passed; count it (and say False) if it is
@@ -290,6 +342,7 @@ class StreamingEstimator:
             self._watermark_ns = max(self._watermark_ns or upto_ns, upto_ns)
         while self._heap and (upto_ns is None or self._heap[0][0] <= upto_ns):
             stamp, _, _, record = heapq.heappop(self._heap)
+            self._released_ns = stamp
             if isinstance(record, Odometry):
                 self._on_odometry(self.robots[record.robot], stamp, record)
             else:
@@ -391,11 +444,10 @@ class StreamingEstimator:
         return nodes
 
     def _join_started(self) -> None:
-        """Join the robots that now can (see :func:`vo_mrcl.online._join`): a robot joining a
+        """Join the robots that now can (see :func:`vo_mrcl.online.join_order`): a robot joining a
         live tree brings its link factor and its waiting nodes in one update."""
-        links = {name: True for name, r in self.robots.items() if r.ref is not None}
         ref_of = {name: r.ref for name, r in self.robots.items() if r.ref is not None}
-        for name in _join(self.started, self.joined, ref_of, links):
+        for name in join_order(self.started, self.joined, ref_of):
             r = self.robots[name]
             if r.shell.root not in self.live:
                 continue
@@ -416,9 +468,7 @@ class StreamingEstimator:
         drift = np.zeros((3, 3)) if early else a.drift_cov
         b_odom = r.waiting[0].odom
         Z, cov = link_measurement(ref_node.odom, b_odom, r.T21, r.sigma21, drift)
-        graph.add(gtsam.BetweenFactorPose2(a.shell.key(ref_node.index), r.shell.key(0),
-                                           gtsam.Pose2(*Z),
-                                           gtsam.noiseModel.Gaussian.Covariance(cov)))
+        graph.add(self._link_factor(a.shell.key(ref_node.index), r.shell.key(0), Z, cov))
         if not early:  # a late joiner is gated by the link's and its reference's uncertainty
             A = se2_adjoint(se2_inverse(Z))
             P_a = self.gates.cov.get(a.name, np.zeros((3, 3)))
@@ -453,14 +503,20 @@ class StreamingEstimator:
                 a = self.robots[r.ref]
                 Z, cov = link_measurement(a.nodes[0].odom, r.nodes[0].odom, r.T21, r.sigma21,
                                           np.zeros((3, 3)))
-                graph.add(gtsam.BetweenFactorPose2(a.shell.key(0), r.shell.key(0),
-                                                   gtsam.Pose2(*Z),
-                                                   gtsam.noiseModel.Gaussian.Covariance(cov)))
+                graph.add(self._link_factor(a.shell.key(0), r.shell.key(0), Z, cov))
         items = sorted(((r, n) for r in members for n in self._take_waiting(r)),
                        key=lambda rn: (rn[1].stamp_ns, rn[0].shell.index))
         firsts = {r.name: seeds[r.name][0] for r in members if r.name in seeds}
         self.live.add(root)
         self._update(items, graph=graph, firsts=firsts, now_ns=items[-1][1].stamp_ns)
+
+    def _link_factor(self, key_a: int, key_b: int, Z: FloatArray, cov: FloatArray
+                     ) -> gtsam.NonlinearFactor:
+        """The between factor of a link (kept for the full-history re-solve at the end)."""
+        f = gtsam.BetweenFactorPose2(key_a, key_b, gtsam.Pose2(*Z),
+                                     gtsam.noiseModel.Gaussian.Covariance(cov))
+        self._link_factors.append(f)
+        return f
 
     def _fitting_places(self, waiting: Mapping[str, RobotNodes],
                         seeds: Mapping[str, FloatArray]) -> set[tuple[float, float]]:
@@ -502,7 +558,7 @@ class StreamingEstimator:
         for r, node in items:
             node.pose = self.engine.pose(r.shell.key(node.index))
         self.latencies_s.append(time.perf_counter() - t0)
-        self.update_stamps_ns.append(now_ns)
+        self.update_stamps_ns.append(self._released_ns)  # the log time of the update
         for r, node in items:
             assert node.pose is not None  # read from the engine above
             self._outputs.append(NodeEstimate(r.name, node.index, node.stamp_ns,
@@ -512,14 +568,14 @@ class StreamingEstimator:
     def _step(self, r: _Robot, node: _Node, graph: gtsam.NonlinearFactorGraph,
               start: FloatArray | None) -> FloatArray:
         """Odometry edge from ``r``'s newest pose, gating of ``node``'s LEDs against the
-        prediction, LED factors: as :func:`vo_mrcl.online.run_online` does for each node."""
+        prediction, LED factors."""
         prev = r.tip
         if prev is not None and prev.pose is not None:
             raw = se2_between(prev.odom, node.odom)
             z = correct_increments(raw[None], r.shell.calibration)[0]
             sig = factors.odometry_sigmas(np.hypot(raw[None, 0], raw[None, 1]), raw[None, 2],
                                           self.problem.noise, r.shell.odometry_variance_scale)[0]
-            s = _calibrated_sigmas(raw, sig, CALIB_SIGMA_FITTED if r.name in self._fitted
+            s = calibrated_sigmas(raw, sig, CALIB_SIGMA_FITTED if r.name in self._fitted
                                    else CALIB_SIGMA_UNFITTED)
             self.gates.propagate(r.shell, z, s)
             A = se2_adjoint(se2_inverse(z))
@@ -541,7 +597,7 @@ class StreamingEstimator:
         r.shell.leds = node.leds
         ok, back = self.gates.test(r.shell, list(range(len(node.leds))), pred, node.stamp_ns)
         if back:
-            moved = _onto_leds(r.shell, np.asarray(ok, np.int64), pred)
+            moved = onto_leds(r.shell, np.asarray(ok, np.int64), pred)
             self.gates.logs[r.name].relocalize(node.stamp_ns, float(np.hypot(*(moved - pred)[:2])),
                                                node.leds.led_world[ok[0], :2])
             pred = moved
@@ -681,8 +737,8 @@ class StreamingEstimator:
         """Every ``[online] calibration_period_s``, refit each live tree's odometry
         calibration (and noise) on its last ``ONLINE_CALIB_WINDOW_S`` of estimates. The fit
         runs in a child process on the second core while the estimator goes on, and applies
-        ``REFIT_APPLY_AFTER_S`` of log time after it started (the same place in every run of
-        the same log: a replay gives what live gave)."""
+        ``refit_after_s`` of log time after it started (the same place in every run of the
+        same log and delay: a replay with the delay gives what live gave)."""
         if not self._calib_period_ns:
             return
         if self._refit is not None and stamp_ns >= self._refit[0]:
@@ -697,7 +753,9 @@ class StreamingEstimator:
                  for root in sorted(self.live)]
         job = Forked(_refit_trees, self.problem, trees, dict(self._calib_info),
                      self._estimate_noise, in_child=self.refit_in_child)
-        self._refit = (stamp_ns + round(REFIT_APPLY_AFTER_S * 1e9), job)
+        self._refit = (stamp_ns + self._refit_after_ns, job)
+        if not self._refit_after_ns:
+            self._apply_refit()
 
     def _apply_refit(self) -> None:
         """The pending refit's calibrations, noise scales and information, into the robots. A
@@ -848,8 +906,6 @@ def _pixel_stamp_ns(r: _Robot, obs: LedObservation) -> int:
 
 
 def _restamped(obs: LedObservation, stamp_ns: int) -> LedObservation:
-    from dataclasses import replace
-
     return replace(obs, stamp_ns=stamp_ns)
 
 
@@ -1036,15 +1092,49 @@ class ClockCheck:
                 "processed by header.stamp")
 
 
-def run_streaming(observations: Observations, fixed_lag_s: float | None = None
-                  ) -> tuple[Estimates, Estimates]:
-    """(smoothed, filtered) estimates of collected ``observations`` replayed through the
-    streaming estimator in stamp order (see :func:`replay_records`)."""
-    estimator = StreamingEstimator(observations.scenario, fixed_lag_s=fixed_lag_s)
+@dataclass
+class OnlineResult:
+    """``filtered``: estimate available at each node's time; ``smoothed``: final estimate;
+    ``latencies_s`` (U,): wall time of each update; ``update_stamps_ns`` (U,) their times."""
+
+    filtered: Estimates
+    smoothed: Estimates
+    latencies_s: FloatArray
+    update_stamps_ns: NDArray[np.int64]
+
+
+def run_online(observations: Observations, *, fixed_lag_s: float | None = None,
+               refit_after_s: float = 0.0, progress: Callable[[float], None] | None = None,
+               covariances: bool = True) -> OnlineResult:
+    """Collected ``observations`` replayed through the streaming estimator in stamp order
+    (see :func:`replay_records`); ``fixed_lag_s`` None takes the scenario's. A replay has
+    time to wait for each calibration refit: by default it applies where it started
+    (``refit_after_s``: as live, ``REFIT_APPLY_AFTER_S``). ``covariances``: the smoothed
+    poses' marginal covariances (full history only)."""
+    estimator = StreamingEstimator(observations.scenario, fixed_lag_s=fixed_lag_s,
+                                   refit_after_s=refit_after_s)
     recorder = OnlineRecorder(estimator)
-    for record in replay_records(observations):
+    total = sum(len(ro.odometry.stamps_ns) + len(ro.leds)
+                for ro in observations.robots.values())
+    for count, record in enumerate(replay_records(observations)):
         estimator.add(record)
         recorder.take(estimator.take_outputs())
+        if progress is not None and count % 2000 == 0:
+            progress(count / max(1, total))
     estimator.finish()
     recorder.take(estimator.take_outputs())
-    return recorder.estimates()
+    smoothed, filtered = recorder.estimates()
+    for name, C in (estimator.smoothed_covariances() if covariances else {}).items():
+        res = smoothed.robots[name]
+        res.trajectory = replace(res.trajectory, covariances=C)
+    return OnlineResult(filtered, smoothed, np.array(estimator.latencies_s, np.float64),
+                        np.array(estimator.update_stamps_ns, np.int64))
+
+
+def run_streaming(observations: Observations, fixed_lag_s: float | None = None
+                  ) -> tuple[Estimates, Estimates]:
+    """(smoothed, filtered) estimates of :func:`run_online` with the calibration refits
+    applied as live mode does: what ``vo-mrcl online`` gives on the same log."""
+    result = run_online(observations, fixed_lag_s=fixed_lag_s,
+                        refit_after_s=REFIT_APPLY_AFTER_S, covariances=False)
+    return result.smoothed, result.filtered
