@@ -129,7 +129,9 @@ def test_run_online_is_the_estimator_fed_by_hand(sim, lag_s: float) -> None:
     sc, obs = sim
     sc = with_settings(sc, online={"calibration_period_s": 10.0})
     obs = dataclasses.replace(obs, scenario=sc)
-    res = run_online(obs, fixed_lag_s=lag_s, covariances=False)
+    seen: list[float] = []
+    res = run_online(obs, fixed_lag_s=lag_s, covariances=False, progress=seen.append)
+    assert len(seen) > 1 and seen == sorted(seen) and 0.0 <= seen[0] <= seen[-1] <= 1.0
     est = StreamingEstimator(sc, fixed_lag_s=lag_s, refit_after_s=0.0)
     rec = OnlineRecorder(est)
     for record in replay_records(obs):

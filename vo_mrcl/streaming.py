@@ -223,7 +223,7 @@ class StreamingEstimator:
         self._estimate_noise = scenario.online.estimate_odometry_noise
         self._next_calib_ns: int | None = None
         self._next_try_ns: dict[str, int] = {}  # tree -> when to try to start it again
-        self._link_factors: list[gtsam.NonlinearFactor] = []
+        self._link_factors: list[gtsam.NonlinearFactor] = []  # full history only
         # Full history, after finish(): the re-solved graph, its values and robots.
         self._final: tuple[gtsam.NonlinearFactorGraph, gtsam.Values,
                            list[RobotNodes]] | None = None
@@ -515,7 +515,8 @@ class StreamingEstimator:
         """The between factor of a link (kept for the full-history re-solve at the end)."""
         f = gtsam.BetweenFactorPose2(key_a, key_b, gtsam.Pose2(*Z),
                                      gtsam.noiseModel.Gaussian.Covariance(cov))
-        self._link_factors.append(f)
+        if self.engine.lag is None:
+            self._link_factors.append(f)
         return f
 
     def _fitting_places(self, waiting: Mapping[str, RobotNodes],
