@@ -225,11 +225,15 @@ def distort_normalized(xy: ArrayLike, distortion: ArrayLike) -> FloatArray:
 
 
 def undistort_normalized(xy_distorted: ArrayLike, distortion: ArrayLike) -> FloatArray:
-    """Invert :func:`distort_normalized` by fixed-point iteration (converges for real lenses)."""
+    """Invert :func:`distort_normalized` by fixed-point iteration (converges for real lenses),
+    at most 20 steps, ending once no point moves by more than 1e-15 (1e-12 px at f = 1000)."""
     pd = np.asarray(xy_distorted, dtype=float)
     if not np.any(np.asarray(distortion, dtype=float)[:4]):
         return pd.copy()
     p = pd.copy()
     for _ in range(20):
-        p = p - (distort_normalized(p, distortion) - pd)
+        step = distort_normalized(p, distortion) - pd
+        p = p - step
+        if not np.any(np.abs(step) > 1e-15):
+            break
     return p
