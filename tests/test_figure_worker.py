@@ -72,3 +72,34 @@ def test_close_ends_an_unused_worker() -> None:
     worker.close()  # twice is harmless
     with pytest.raises(RuntimeError, match="before submit"):
         worker.result()
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_close_mid_drawing_ends_the_child_drawing_beside_the_worker(report: Report,
+                                                                     tmp_path: Path) -> None:
+    worker = FigureWorker()
+    time.sleep(2.0)  # warmed up
+    worker.submit(report, tmp_path)
+    children: list[int] = []
+    for _ in range(100):  # the worker forks its helper when the job arrives
+        children = _children(worker._pid)
+        if children:
+            break
+        time.sleep(0.02)
+    assert children, "the worker drew nothing apart"
+    worker.close()  # returns once the worker is reaped: its helper must be gone by then
+    assert not [pid for pid in children if Path(f"/proc/{pid}").exists()
+                and Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"]
+
+
+def _children(pid: int | None) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if pid is not None and int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vo_mrcl import observation_sim as gs
-from vo_mrcl.batch import _lm, forward_seeds, seeded_problem, smooth_graph
+from vo_mrcl.batch import _lm, forward_seeds, marginal_covariances, seeded_problem, smooth_graph
 from vo_mrcl.graph import (
     NO_CALIBRATION,
     build_problem,
@@ -268,6 +268,58 @@ def test_solve_damps_where_a_gauss_newton_step_raises_the_error() -> None:
     solved, _ = _lm(graph, start, 100, 1e-12)
     assert graph.error(solved) <= graph.error(reference) + 1e-9
     assert graph.error(solved) < 1e-3 * graph.error(start)
+
+
+def test_solve_damps_where_a_later_gauss_newton_step_raises_the_error() -> None:
+    # x0 -> 0 (linear, from 100) and atan(x1) -> 0 from x1 = 1.3925: the first undamped step
+    # goes down (the linear factor), the second up (atan overshoots); the solve goes on from
+    # the values before that step and ends at both zeros.
+    unit = gtsam.noiseModel.Unit.Create(1)
+
+    def linear(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        if H is not None:
+            H[0] = np.eye(1)
+        return v.atVector(this.keys()[0]).copy()
+
+    def arctan(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        x = v.atVector(this.keys()[0])
+        if H is not None:
+            H[0] = np.array([[1.0 / (1.0 + x[0] ** 2)]])
+        return np.arctan(x)
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(unit, [0], linear))
+    graph.add(gtsam.CustomFactor(unit, [1], arctan))
+    start = gtsam.Values()
+    start.insert(0, np.array([100.0]))
+    start.insert(1, np.array([1.3925]))
+    plain = gtsam.GaussNewtonOptimizer(graph, start, gtsam.GaussNewtonParams())
+    plain.iterate()
+    first = plain.error()
+    plain.iterate()
+    assert first < graph.error(start) and plain.error() > first  # the case
+    solved, _ = _lm(graph, start, 50, 1e-8)
+    assert graph.error(solved) < 1e-12
+    assert abs(solved.atVector(1)[0]) < 1e-6
+
+
+def test_marginals_of_no_robots_are_none() -> None:
+    assert marginal_covariances(gtsam.NonlinearFactorGraph(), gtsam.Values(), []) == {}
+
+
+def test_solve_of_a_rank_deficient_system_is_damped() -> None:
+    # One between factor and no prior: Gauss-Newton's system is singular, LM's damped one is
+    # not; the solve gives the between's motion.
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(1.0, 0.0, 0.0),
+                                       gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    start = gtsam.Values()
+    start.insert(0, gtsam.Pose2())
+    start.insert(1, gtsam.Pose2(0.5, 0.0, 0.0))
+    solved, _ = _lm(graph, start, 50, 1e-10)
+    motion = solved.atPose2(0).between(solved.atPose2(1))
+    np.testing.assert_allclose([motion.x(), motion.y(), motion.theta()], [1.0, 0.0, 0.0],
+                               atol=1e-6)
 
 
 def test_exact_odometry_keeps_no_calibration_and_biased_keeps_its_terms(biased) -> None:

@@ -130,6 +130,8 @@ def pose_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys
 
 def _per_robot(covs: FloatArray, robots: list[RobotNodes]) -> dict[str, FloatArray]:
     """``covs`` of every robot's keys in turn, split by robot."""
+    if not robots:
+        return {}
     ends = np.cumsum([len(r.keys) for r in robots])
     return {r.name: c for r, c in zip(robots, np.split(covs, ends[:-1]), strict=True)}
 
@@ -147,14 +149,21 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     opt = gtsam.GaussNewtonOptimizer(graph, values, params)
     error, iterations = opt.error(), 0
     while iterations < max_iterations:
-        opt.iterate()
+        try:
+            opt.iterate()
+        except RuntimeError as err:  # a rank-deficient system: LM's damping gets through
+            if "ndetermin" not in str(err):
+                raise
+            new = math.nan
+        else:
+            new = opt.error()
         iterations += 1
-        new = opt.error()
         if not new <= error:  # also NaN: damp from the values before the step
             values, more = _damped(graph, values, max_iterations - iterations, relative_tol)
             iterations += more
             break
-        values = opt.values()
+        # A copy: the optimizer's own values are freed by its next step.
+        values = gtsam.Values(opt.values())
         if error - new <= max(relative_tol * error, ABSOLUTE_TOL):
             break
         error = new
@@ -275,7 +284,10 @@ def solve_tree(problem: Problem, tree: list[RobotNodes], covariances: bool = Tru
         sub.gate({r.name: sub.poses_from(values, r) for r in tree})
         predicted = _calibrate(sub, tree, values)
         graph = sub.graph()
-        values = predicted if predicted is not None else \
+        # The calibration step's poses are a first-order prediction: kept where they lower
+        # the error at the new calibration, else solved for.
+        values = predicted if predicted is not None and \
+            graph.error(predicted) <= graph.error(values) else \
             _lm(graph, values, max_iterations, INTERMEDIATE_TOL, problem.info)[0]
     final = False  # whether ``values`` solve ``graph`` to the final tolerance
     noise_rounds = max(0, problem.settings.odometry_noise_rounds)

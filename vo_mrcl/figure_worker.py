@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import threading
 from pathlib import Path
 
@@ -61,11 +62,17 @@ def _draw(report: Report, out_dir: Path) -> list[str]:
     return [str(p) for p in sorted(paths, key=lambda p: FIGURES.index(p.name))]
 
 
+def _stop(signum: int, frame: object) -> None:
+    """SIGTERM in the worker: unwind, so that the child drawing beside it is ended too."""
+    raise SystemExit(1)
+
+
 def _serve(jobs: int, replies: int) -> None:
     """The worker: warm up while the job arrives, draw it, reply, exit (never returns)."""
     code = 0
     try:
         start_child()
+        signal.signal(signal.SIGTERM, _stop)
         warm = threading.Thread(target=_warm_up, daemon=True)
         warm.start()
         job = receive(jobs)
