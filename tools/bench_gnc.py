@@ -199,7 +199,7 @@ def refine(problem: Problem, values: gtsam.Values) -> gtsam.Values:
     :func:`vo_mrcl.batch.solve_tree` taken by GNC's weights)."""
     tree = problem.active
     for _ in range(max(0, problem.settings.calibration_rounds)):
-        step = problem.calibration_step(problem.graph(robust=False), values, tree)
+        step = problem.joint_step(problem.graph(robust=False), values, tree)[0]
         for r, d in zip(tree, step, strict=True):
             r.calibration = r.calibration + d
         values = gtsam.LevenbergMarquardtOptimizer(problem.graph(robust=False), values,

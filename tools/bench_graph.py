@@ -383,19 +383,15 @@ def main() -> None:
                                    "poses": moving["graph"]["robot1"]["poses"]
                                    + moving["graph"]["robot2"]["poses"]}
 
-    log("online: full iSAM2 (default and newest-last ordering) on a prefix, fixed lag on the "
-        "long log")
-    import vo_mrcl.online as online_mod
+    log("online: full iSAM2 on a prefix, fixed lag on the long log")
     on = {}
     span = 120.0 if args.quick else 300.0
     prefix = truncate(obs_long, span)
-    runs = [(f"isam2_default_ordering_{span:.0f}s", None, prefix, False),
-            (f"isam2_tips_last_{span:.0f}s", None, prefix, True),
-            ("fixed_lag_3s", 3.0, obs_long, True), ("fixed_lag_10s", 10.0, obs_long, True)]
+    runs = [(f"isam2_tips_last_{span:.0f}s", None, prefix),
+            ("fixed_lag_3s", 3.0, obs_long), ("fixed_lag_10s", 10.0, obs_long)]
     if not args.quick:
-        runs.insert(2, ("isam2_tips_last_full", None, obs_long, True))
-    for label, lag, data, tips in runs:
-        online_mod.TIP_ORDERING = tips
+        runs.insert(1, ("isam2_tips_last_full", None, obs_long))
+    for label, lag, data in runs:
         t = time.perf_counter()
         res = run_online(data, fixed_lag_s=lag, covariances=False)
         wall = time.perf_counter() - t
@@ -413,7 +409,6 @@ def main() -> None:
                      "filtered_mean_mm": mean_of(errors_mm(res.filtered, data)),
                      "smoothed": errors_mm(res.smoothed, data),
                      "filtered": errors_mm(res.filtered, data)}
-    online_mod.TIP_ORDERING = True
     R["online"] = on
     log("iSAM2 by itself on one Pose2 chain (reference)")
     R["isam2_chain_reference"] = isam2_chain_reference(6000 if args.quick else 20000)

@@ -856,12 +856,6 @@ class Problem:
                 self.cameras[r.name] = inst.camera(r.name)
         self._led_cache.clear()
 
-    def calibration_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         tree: list[RobotNodes], significance: float = 0.0) -> FloatArray:
-        """Gauss-Newton step (R, 4) of every robot's odometry calibration, jointly with the
-        poses (see :meth:`calibration_system`): :meth:`joint_step` without the poses' part."""
-        return self.joint_step(graph, values, tree, significance)[0]
-
     def joint_step(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                    tree: list[RobotNodes], significance: float = 0.0
                    ) -> tuple[FloatArray, gtsam.Values]:

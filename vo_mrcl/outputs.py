@@ -133,6 +133,12 @@ def check_output_dir(out: Path, inputs: Sequence[str | Path], overwrite: bool) -
                             "give an output folder in a writable place")
 
 
+def folder_write_error(out: Path, why: str) -> LogWriteError:
+    """The one-line error for an output folder that could not be written."""
+    return LogWriteError(f"{out}: cannot write the output folder ({why}); check space and "
+                         "permissions")
+
+
 def write_output_dir(
     out_dir: str | Path,
     estimates: Estimates | Sequence[Estimates],
@@ -190,8 +196,7 @@ def write_output_dir(
         _commit(tmp, out, overwrite)
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise LogWriteError(f"{out}: cannot write the output folder ({err.strerror or err}); "
-                            "check space and permissions") from err
+        raise folder_write_error(out, err.strerror or str(err)) from err
     except LogWriteError as err:
         shutil.rmtree(tmp, ignore_errors=True)
         cause = err.__cause__
@@ -199,8 +204,7 @@ def write_output_dir(
             raise
         # A file inside the partial folder failed: name the folder the user asked for.
         why = getattr(cause, "strerror", None) or str(cause or err)
-        raise LogWriteError(f"{out}: cannot write the output folder ({why}); check space "
-                            "and permissions") from err
+        raise folder_write_error(out, why) from err
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -496,8 +500,7 @@ class OnlinePoseFiles:
         shutil.rmtree(self.folder, ignore_errors=True)
 
     def _error(self, err: OSError) -> LogWriteError:
-        return LogWriteError(f"{self.out}: cannot write the output folder "
-                             f"({err.strerror or err}); check space and permissions")
+        return folder_write_error(self.out, err.strerror or str(err))
 
 
 # --- estimates.mcap --------------------------------------------------------------------------

@@ -298,18 +298,15 @@ def _online(log_path: Path, out_dir: Path, scenario: Scenario, pose_files: Onlin
             f"{str(err).strip().splitlines()[0]}); use `vo-mrcl smooth` for this log, or "
             "another --fixed-lag") from err
     info = smoothed.info
-    if "latency_p50_s" in info:
-        info.update({"latency_median_ms": info["latency_p50_s"] * 1e3,
-                     "latency_p99_ms": info["latency_p99_s"] * 1e3})
     settings = {"command": "online", "log": str(log_path), "fixed_lag_s": fixed_lag_s,
                 "max_latency_s": latency, "scenario": scenario.source}
     output = write_output_dir(out_dir, [smoothed], truth=truth, scenario=scenario,
                               settings=settings, online=filtered, inputs=[log_path],
                               overwrite=overwrite, figures=figures, streamed=pose_files)
     line = _status_line(out_dir, [smoothed])
-    if "latency_median_ms" in info:
+    if "latency_p50_s" in info:
         line += (f"; {info['updates']} updates, latency median "
-                 f"{info['latency_median_ms']:.2f} ms, p99 {info['latency_p99_ms']:.2f} ms")
+                 f"{info['latency_p50_s'] * 1e3:.2f} ms, p99 {info['latency_p99_s'] * 1e3:.2f} ms")
     return RunResult(output, [smoothed, filtered], warnings, line)
 
 
